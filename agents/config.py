@@ -1,0 +1,317 @@
+"""Scenario configuration: one frozen dataclass tree, loaded from TOML and validated.
+
+Every field carries its allowed range or choices; a broken file is refused with the dotted
+key and what was allowed. Values marked [choice] in the docs are ours, not the paper's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, unknown, of the wrong type or out of range."""
+
+
+def _f(default, *, lo=None, hi=None, choices=None, doc=""):
+    """A config field with its validation rule kept beside its default."""
+    meta = {"lo": lo, "hi": hi, "choices": choices, "doc": doc}
+    if isinstance(default, list | dict):
+        return field(default_factory=lambda: type(default)(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class ScenarioCfg:
+    name: str = _f("paper", doc="scenario name written into the results")
+    followers: int = _f(6, lo=1, hi=64, doc="number of follower quadrotors M")
+    dt: float = _f(0.2, lo=0.01, hi=1.0, doc="control step, s")
+    horizon: int = _f(20, lo=2, hi=100, doc="prediction horizon N, steps")
+    max_steps: int = _f(60, lo=1, hi=10000,
+                         doc="steps to run at most (stops early when all landed)")
+    seed: int = _f(0, lo=0, doc="seed of every random draw of a run")
+
+
+@dataclass(frozen=True)
+class PlatformCfg:
+    radius: float = _f(2.5, lo=0.1, doc="landing platform radius r, m (paper: 5 r_safe)")
+    r_safe: float = _f(0.5, lo=0.01, doc="radius needed for a safe landing, m")
+    spot_radius: float = _f(1.5, lo=0.0, doc="radius of the circle of landing spots, m (3 r_safe)")
+    h_s: float = _f(2.0, lo=0.0, doc="funnel safety height h_s, m")
+    beta: float = _f(1.0, lo=1e-3, hi=100.0, doc="funnel slope beta")
+    assignment: str = _f("opposite", choices=("opposite", "nearest"),
+                         doc="spot assignment: diagonally opposite the start (paper) or nearest")
+
+
+@dataclass(frozen=True)
+class FollowerCfg:
+    start_radius: float = _f(5.0, lo=0.0, doc="initial circle radius, m")
+    start_height: float = _f(10.0, lo=0.0, doc="initial height, m")
+    q: list = _f([10.0, 10.0, 5.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0], doc="diagonal of Q_f (9)")
+    input_rate_weight: float = _f(0.0, lo=0.0, doc="[choice] weight of ||u_k - u_{k-1}||^2, off")
+    eps: float = _f(0.1, lo=1e-3, hi=1.0, doc="landing tolerance epsilon, m")
+    thrust_min_g: float = _f(0.5, lo=0.0, hi=1.0, doc="minimum thrust, multiples of g")
+    thrust_max_g: float = _f(1.5, lo=1.0, hi=4.0, doc="maximum thrust, multiples of g")
+    tilt_max: float = _f(0.5, lo=0.05, hi=1.2, doc="|phi|,|theta| and their references, rad")
+    yaw_rate_max: float = _f(1.0, lo=0.0, hi=10.0, doc="|psi_dot_ref|, rad/s")
+    vxy_max: float = _f(3.0, lo=0.1, hi=30.0, doc="|v_x|, |v_y| bound, m/s")
+    vz_min: float = _f(-3.0, lo=-30.0, hi=0.0, doc="lowest vertical speed, m/s")
+    vz_max: float = _f(2.0, lo=0.0, hi=30.0, doc="highest vertical speed, m/s")
+    reference_velocity: str = _f("leader", choices=("leader", "zero"),
+                                 doc="[choice] velocity part of the follower reference")
+
+
+@dataclass(frozen=True)
+class LeaderCfg:
+    speed: float = _f(0.0, lo=0.0, hi=3.0, doc="[choice] reference surge speed, m/s")
+    heading: float = _f(0.0, lo=-3.15, hi=3.15, doc="reference heading, rad")
+    turn_rate: float = _f(0.0, lo=-0.35, hi=0.35, doc="reference yaw rate (gentle arc), rad/s")
+    q: list = _f([10.0, 10.0, 10.0, 1.0, 1.0, 1.0], doc="diagonal of Q_l (6)")
+    tau_x_max: float = _f(130.0, lo=0.0, doc="|tau_X| bound, N")
+    tau_n_max: float = _f(70.0, lo=0.0, doc="|tau_N| bound, N m")
+
+
+@dataclass(frozen=True)
+class SafetyCfg:
+    R: float = _f(1.0, lo=0.0, doc="minimum inter-agent distance R, m (paper: 2 r_safe)")
+    c_z: float = _f(1.0, lo=1.0, hi=10.0, doc="C = diag(1, 1, c_z): downwash shape")
+    p: float = _f(0.95, lo=0.5, hi=0.9999, doc="probabilistic confidence p; s = -2 ln(1-p)")
+    margin: float = _f(0.1, lo=0.0, hi=1.0,
+                       doc="[choice] added to R in the OCP: covers the model-plant gap, m")
+    hc_margin: float = _f(0.1, lo=0.0, hi=1.0,
+                          doc="[choice] the OCP's funnel is h_s + hc_margin high, m")
+    intersample: int = _f(2, lo=1, hi=8, doc="constraint points per step (2: mid-step and end)")
+    predicted_steps: int = _f(4, lo=1, hi=100,
+                              doc="[choice] horizon steps over which EKF-predicted neighbour "
+                                  "points are constrained (paper's remark: the sets grow)")
+    tighten: bool = _f(True, doc="tighten by sqrt(s lambda_max(P)) against EKF predictions")
+    soft_penalty: float = _f(1e4, lo=0.0, doc="L1 exact-penalty weight of constraint slacks")
+
+
+@dataclass(frozen=True)
+class SolverCfg:
+    name: str = _f("fatrop", choices=("fatrop", "ipopt"), doc="NLP solver")
+    max_iter: int = _f(60, lo=1, hi=10000, doc="iteration limit per solve")
+    tol: float = _f(1e-4, lo=1e-10, hi=1e-1, doc="solver tolerance")
+    accept_violation: float = _f(1e-3, lo=0.0, hi=1.0,
+                                 doc="largest constraint violation of an accepted iterate")
+
+
+@dataclass(frozen=True)
+class PredictorCfg:
+    use_ekf: bool = _f(True, doc="false: naive baseline, last received plan used unshifted")
+    meas_rate: float = _f(20.0, lo=1.0, hi=1000.0, doc="measurement rate, Hz")
+    sigma_p: float = _f(0.1, lo=0.0, hi=10.0, doc="position measurement noise, m")
+    sigma_psi: float = _f(0.05, lo=0.0, hi=3.0, doc="heading measurement noise, rad")
+    q_u: float = _f(5e-4, lo=0.0, doc="boat surge process noise, m^2/s^3")
+    q_v: float = _f(5e-4, lo=0.0, doc="boat sway process noise, m^2/s^3")
+    q_r: float = _f(5e-5, lo=0.0, doc="boat yaw process noise, rad^2/s^3")
+    q_acc: float = _f(0.1, lo=0.0, doc="quadrotor white-acceleration density, m^2/s^3")
+    warmup: float = _f(2.0, lo=0.0, hi=60.0,
+                       doc="[choice] seconds of measurements the filters get before t = 0, s")
+    max_age: int = _f(19, lo=0, hi=1000, doc="plans older than this (steps) are not used")
+
+
+@dataclass(frozen=True)
+class DisturbanceCfg:
+    enabled: bool = _f(True, doc="plant disturbances on")
+    boat_sigma: float = _f(0.02, lo=0.0, doc="boat body-velocity OU intensity, m/s/sqrt(s)")
+    boat_tau: float = _f(2.0, lo=0.01, doc="boat OU time constant, s")
+    boat_bound: float = _f(0.2, lo=0.0, doc="bound of the boat velocity disturbance, m/s")
+    quad_sigma: float = _f(0.1, lo=0.0, doc="quadrotor acceleration OU intensity, m/s^2/sqrt(s)")
+    quad_tau: float = _f(1.0, lo=0.01, doc="quadrotor OU time constant, s")
+    quad_bound: float = _f(0.15, lo=0.0, doc="bound of the quadrotor acceleration disturbance")
+
+
+@dataclass(frozen=True)
+class CommCfg:
+    leader_heard: bool = _f(False, doc="whether the followers receive the leader's plans")
+    silent: list = _f([{"agent": "f1", "from_step": 10}],
+                      doc="agents that lose every link: [{agent, from_step, until_step?}]")
+    loss: float = _f(0.0, lo=0.0, hi=1.0, doc="Bernoulli loss probability on every link")
+    sequential_first: bool = _f(True, doc="first iteration solved sequentially (paper's remark)")
+
+
+@dataclass(frozen=True)
+class PlantCfg:
+    substeps: int = _f(10, lo=10, hi=1000, doc="integration substeps per control step")
+
+
+@dataclass(frozen=True)
+class Config:
+    scenario: ScenarioCfg = field(default_factory=ScenarioCfg)
+    platform: PlatformCfg = field(default_factory=PlatformCfg)
+    follower: FollowerCfg = field(default_factory=FollowerCfg)
+    leader: LeaderCfg = field(default_factory=LeaderCfg)
+    safety: SafetyCfg = field(default_factory=SafetyCfg)
+    solver: SolverCfg = field(default_factory=SolverCfg)
+    predictor: PredictorCfg = field(default_factory=PredictorCfg)
+    disturbance: DisturbanceCfg = field(default_factory=DisturbanceCfg)
+    comm: CommCfg = field(default_factory=CommCfg)
+    plant: PlantCfg = field(default_factory=PlantCfg)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def digest(self) -> str:
+        """Short stable hash of the resolved configuration."""
+        blob = json.dumps(self.to_dict(), sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def _check_value(key: str, f: dataclasses.Field, value: Any) -> Any:
+    meta, ftype = f.metadata, f.type
+    if ftype in ("bool", bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}: expected true or false, got {value!r}")
+        return value
+    if ftype in ("int", int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+    elif ftype in ("float", float):
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        value = float(value)
+        if value != value or value in (float("inf"), float("-inf")):
+            raise ConfigError(f"{key}: must be finite, got {value!r}")
+    elif ftype in ("str", str):
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+    elif ftype in ("list", list) and not isinstance(value, list):
+        raise ConfigError(f"{key}: expected a list, got {value!r}")
+    lo, hi, choices = meta.get("lo"), meta.get("hi"), meta.get("choices")
+    if choices is not None and value not in choices:
+        raise ConfigError(f"{key}: {value!r} is not one of {', '.join(map(repr, choices))}")
+    if (lo is not None and value < lo) or (hi is not None and value > hi):
+        rng = f"[{lo if lo is not None else '-inf'}, {hi if hi is not None else 'inf'}]"
+        raise ConfigError(f"{key}: {value!r} is outside the allowed range {rng}")
+    return value
+
+
+def _build(cls: type, data: dict[str, Any], prefix: str):
+    if not isinstance(data, dict):
+        raise ConfigError(f"{prefix or 'config'}: expected a table, got {data!r}")
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(known))
+    if unknown:
+        where = f"{prefix}." if prefix else ""
+        raise ConfigError(
+            f"unknown key {where}{unknown[0]}; allowed: {', '.join(sorted(known))}")
+    kwargs = {}
+    for name, f in known.items():
+        key = f"{prefix}.{name}" if prefix else name
+        if name not in data:
+            continue
+        sub = _section_type(f)
+        kwargs[name] = (_build(sub, data[name], key) if sub is not None
+                        else _check_value(key, f, data[name]))
+    return cls(**kwargs)
+
+
+def _section_type(f: dataclasses.Field) -> type | None:
+    t = f.type
+    if isinstance(t, str):
+        t = globals().get(t)
+    return t if isinstance(t, type) and dataclasses.is_dataclass(t) else None
+
+
+def parse_override(item: str) -> tuple[list[str], Any]:
+    """Parse `dotted.key=value`; the value is read as a TOML value, else as a bare string."""
+    if "=" not in item:
+        raise ConfigError(f"override {item!r}: expected dotted.key=value")
+    key, raw = item.split("=", 1)
+    key = key.strip()
+    if not key or any(not part for part in key.split(".")):
+        raise ConfigError(f"override {item!r}: empty key")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return key.split("."), value
+
+
+def _apply(data: dict[str, Any], path: list[str], value: Any) -> None:
+    node = data
+    for part in path[:-1]:
+        node = node.setdefault(part, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"override {'.'.join(path)}: {part} is not a table")
+    node[path[-1]] = value
+
+
+def load_config(path: str | Path | None = None, overrides: typing.Sequence[str] = (),
+                seed: int | None = None) -> Config:
+    """Load a scenario: TOML file (or defaults), then `dotted.key=value` overrides, then seed."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        try:
+            data = tomllib.loads(p.read_text())
+        except FileNotFoundError as exc:
+            raise ConfigError(f"config file {p} does not exist") from exc
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"config file {p}: {exc}") from exc
+    for item in overrides:
+        _apply(data, *parse_override(item))
+    if seed is not None:
+        _apply(data, ["scenario", "seed"], seed)
+    cfg = _build(Config, data, "")
+    validate(cfg)
+    return cfg
+
+
+def validate(cfg: Config) -> None:
+    """Cross-field checks that single-field ranges cannot express."""
+    if len(cfg.follower.q) != 9:
+        raise ConfigError(f"follower.q: expected 9 weights, got {len(cfg.follower.q)}")
+    if len(cfg.leader.q) != 6:
+        raise ConfigError(f"leader.q: expected 6 weights, got {len(cfg.leader.q)}")
+    for key, q in (("follower.q", cfg.follower.q), ("leader.q", cfg.leader.q)):
+        if any(not isinstance(v, int | float) or isinstance(v, bool) or v < 0 for v in q):
+            raise ConfigError(f"{key}: weights must be numbers >= 0, got {q}")
+    if cfg.platform.spot_radius + cfg.platform.r_safe > cfg.platform.radius + 1e-9:
+        raise ConfigError(
+            f"platform.spot_radius: {cfg.platform.spot_radius} + r_safe must fit inside "
+            f"platform.radius {cfg.platform.radius}")
+    if cfg.predictor.max_age > cfg.scenario.horizon:
+        raise ConfigError(f"predictor.max_age: {cfg.predictor.max_age} is outside the allowed "
+                          f"range [0, scenario.horizon={cfg.scenario.horizon}]")
+    names = {f"f{i}" for i in range(1, cfg.scenario.followers + 1)} | {"leader"}
+    for i, item in enumerate(cfg.comm.silent):
+        key = f"comm.silent[{i}]"
+        if not isinstance(item, dict) or "agent" not in item:
+            raise ConfigError(f"{key}: expected a table with agent and from_step")
+        extra = set(item) - {"agent", "from_step", "until_step"}
+        if extra:
+            raise ConfigError(f"{key}: unknown key {sorted(extra)[0]}; "
+                              "allowed: agent, from_step, until_step")
+        if item["agent"] not in names:
+            raise ConfigError(f"{key}.agent: {item['agent']!r} is not one of {sorted(names)}")
+        for k in ("from_step", "until_step"):
+            v = item.get(k, 0)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ConfigError(f"{key}.{k}: expected an integer >= 0, got {v!r}")
+
+
+def iter_fields(cls: type = Config, prefix: str = ""):
+    """Yield (dotted key, type name, default, rule, doc) for the config reference docs."""
+    inst = cls()
+    for f in dataclasses.fields(cls):
+        key = f"{prefix}.{f.name}" if prefix else f.name
+        sub = _section_type(f)
+        if sub is not None:
+            yield from iter_fields(sub, key)
+            continue
+        m = f.metadata
+        rule = (f"one of {', '.join(m['choices'])}" if m.get("choices") else
+                f"[{m.get('lo', '')}, {m.get('hi', '')}]" if m.get("lo") is not None
+                or m.get("hi") is not None else "")
+        yield key, str(f.type), getattr(inst, f.name), rule, m.get("doc", "")
+

@@ -1,0 +1,51 @@
+"""Safe plans for when an OCP solve fails: the shifted previous plan, then brake and hover."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agents import models
+from agents.config import FollowerCfg
+
+
+def brake_input(x: np.ndarray, qp: models.QuadParams, fc: FollowerCfg,
+                gain: float = 1.5) -> np.ndarray:
+    """Input that brakes a quadrotor towards hover where it is: (4,) within the input bounds.
+
+    Desired acceleration a = -gain * v (all axes), mapped through the yaw to attitude
+    references and a tilt-compensated thrust; the yaw rate is zeroed.
+    """
+    v = x[models.QVEL]
+    a = -gain * v
+    psi = x[8]
+    c, s = np.cos(psi), np.sin(psi)
+    ax_b = c * a[0] + s * a[1]
+    ay_b = -s * a[0] + c * a[1]
+    theta = np.clip(np.arctan2(ax_b, qp.g), -fc.tilt_max, fc.tilt_max)
+    phi = np.clip(np.arctan2(-ay_b, qp.g), -fc.tilt_max, fc.tilt_max)
+    thrust = (qp.g + a[2]) / max(np.cos(phi) * np.cos(theta), 0.5)
+    thrust = np.clip(thrust, fc.thrust_min_g * qp.g, fc.thrust_max_g * qp.g)
+    return np.array([thrust, phi, theta, 0.0])
+
+
+def brake_plan(x: np.ndarray, N: int, dt: float, qp: models.QuadParams,
+               fc: FollowerCfg) -> tuple[np.ndarray, np.ndarray]:
+    """Roll the braking law out over the horizon: states (N+1, 9), inputs (N, 4)."""
+    states = np.zeros((N + 1, models.Q_NX))
+    inputs = np.zeros((N, models.Q_NU))
+    states[0] = x
+    for k in range(N):
+        inputs[k] = brake_input(states[k], qp, fc)
+        states[k + 1] = models.rk4_np(models.quad_rhs_np, states[k], inputs[k], dt, qp)
+    return states, inputs
+
+
+def shifted_plan(states: np.ndarray, inputs: np.ndarray,
+                 age: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """The previous plan moved `age` steps ahead, last point held; None when used up."""
+    N = inputs.shape[0]
+    if age >= N:
+        return None
+    st = np.vstack([states[age:], np.repeat(states[-1:], age, 0)])
+    ui = np.vstack([inputs[age:], np.repeat(inputs[-1:], age, 0)])
+    return st, ui

@@ -1,0 +1,201 @@
+"""One follower's controller: data collection, predictors, OCP and fallback ladder. Pure.
+
+A caller (the one-process runner or the agent daemon) feeds it measurements and received
+plans, then calls `step(t, x)` once per control step; the result says what to apply and
+what to broadcast. Nothing here sleeps, reads a clock or does I/O.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agents import models
+from agents.collection import DataCollection, ReceivedPlan, Track
+from agents.config import Config
+from agents.constraints import tightened_radius
+from agents.fallback import brake_plan, shifted_plan
+from agents.ocp import FollowerOCP, Solution
+from agents.predictor import BoatPredictor, Prediction, QuadPredictor
+from agents.rendezvous import follower_reference, landing_error
+
+LEADER = "leader"
+
+MODE_OPTIMAL = "optimal"
+MODE_ACCEPTABLE = "acceptable"
+MODE_SHIFTED = "fallback_shifted"
+MODE_BRAKE = "fallback_brake"
+MODE_LANDED = "landed"
+
+
+@dataclass
+class StepOutput:
+    """What a follower decided at one step."""
+
+    mode: str
+    u: np.ndarray | None  # (4,) input to apply, None once landed (the deck carries it)
+    plan: np.ndarray  # (N+1, 9) trajectory to broadcast
+    solve_ms: float = float("nan")
+    iterations: int = 0
+    solver_status: str = ""
+    max_slack: float = 0.0
+    lam_leader: float = 0.0  # lambda_max of the leader-prediction position covariance, max over k
+    lam_leader0: float = 0.0  # the same at k = 0
+    landing_error: float = float("nan")
+    sources: dict[str, str] = field(default_factory=dict)  # neighbour -> plan/shift/ekf/naive
+
+
+def hermite_points(track_pos: np.ndarray, track_vel: np.ndarray, fractions: tuple[float, ...],
+                   dt: float) -> np.ndarray:
+    """Positions inside every step by cubic Hermite interpolation: (N, nf, 3) from (N+1, 3)."""
+    p0, p1 = track_pos[:-1, None, :], track_pos[1:, None, :]
+    v0, v1 = track_vel[:-1, None, :] * dt, track_vel[1:, None, :] * dt
+    s = np.asarray(fractions)[None, :, None]
+    h00 = 2 * s**3 - 3 * s**2 + 1
+    h10 = s**3 - 2 * s**2 + s
+    h01 = -2 * s**3 + 3 * s**2
+    h11 = s**3 - s**2
+    return h00 * p0 + h10 * v0 + h01 * p1 + h11 * v1
+
+
+class FollowerAgent:
+    """Follower `name` landing on spot `spot` (offset from the platform centre, (3,))."""
+
+    def __init__(self, cfg: Config, name: str, spot: np.ndarray, neighbours: list[str]):
+        self.cfg, self.name, self.spot = cfg, name, np.asarray(spot, float)
+        self.neighbours = list(neighbours)
+        sc, pr = cfg.scenario, cfg.predictor
+        self.N, self.dt = sc.horizon, sc.dt
+        self.ocp = FollowerOCP(cfg, len(self.neighbours))
+        self.collection = DataCollection(name, self.N, max_age=pr.max_age)
+        self.boat = BoatPredictor(sigma_p=max(pr.sigma_p, 1e-3), sigma_psi=max(pr.sigma_psi, 1e-3),
+                                  q_u=pr.q_u, q_v=pr.q_v, q_r=pr.q_r)
+        self.quads = {n: QuadPredictor(sigma_p=max(pr.sigma_p, 1e-3), q_acc=pr.q_acc)
+                      for n in self.neighbours}
+        self.last_meas: dict[str, np.ndarray] = {}
+        self.prev: tuple[int, np.ndarray, np.ndarray] | None = None  # (step, states, inputs)
+        self.landed_step: int | None = None
+        self.deck_offset: np.ndarray | None = None
+        self.fallback_count = 0
+
+    # -- inputs -------------------------------------------------------------------------
+    def observe_leader(self, t_s: float, z: np.ndarray) -> None:
+        """Boat pose measurement [x, y, psi] taken at time t_s (s)."""
+        self.boat.update(t_s, z)
+        self.last_meas[LEADER] = np.array([z[0], z[1], self.cfg_deck()])
+
+    def observe(self, name: str, t_s: float, z: np.ndarray) -> None:
+        """Position measurement (3,) of follower `name` at time t_s (s)."""
+        self.quads[name].update(t_s, z)
+        self.last_meas[name] = np.asarray(z, float).copy()
+
+    def receive(self, plan: ReceivedPlan) -> bool:
+        return self.collection.receive(plan)
+
+    @staticmethod
+    def cfg_deck() -> float:
+        return 0.0
+
+    # -- what the follower believes -----------------------------------------------------
+    def _constant_track(self, pos: np.ndarray) -> Track:
+        n = self.N + 1
+        return Track(pos=np.repeat(pos[None, :], n, 0), vel=np.zeros((n, 3)),
+                     lam=np.zeros(n), predicted=np.zeros(n, bool), age=None)
+
+    def _naive_track(self, name: str, t: int) -> Track:
+        """Baseline without the EKF: the last received plan unshifted, else the last measurement."""
+        plan = self.collection.latest(name)
+        if plan is not None:
+            track = self.collection.track(name, plan.step, None)  # age 0: the plan as it was
+            return Track(track.pos, track.vel, track.lam, track.predicted,
+                         age=t - plan.step)
+        return self._constant_track(self.last_meas[name])
+
+    def leader_prediction(self, t: int) -> Prediction:
+        return self.boat.predict(t * self.dt, self.dt, self.N)
+
+    def track(self, name: str, t: int) -> tuple[Track, str]:
+        """Neighbour (or leader) track and where it came from: plan / shift / ekf / naive."""
+        if not self.cfg.predictor.use_ekf:
+            return self._naive_track(name, t), "naive"
+        pred = None
+        if self.collection.needs_prediction(name, t):
+            pred = (self.leader_prediction(t) if name == LEADER
+                    else self.quads[name].predict(t * self.dt, self.dt, self.N))
+        tr = self.collection.track(name, t, pred)
+        src = "ekf" if tr.age is None else ("plan" if tr.age == 0 else "shift")
+        return tr, src
+
+    # -- the step -----------------------------------------------------------------------
+    def step(self, t: int, x: np.ndarray) -> StepOutput:
+        """Algorithm 1 for this follower at step t with measured own state x (9,)."""
+        cfg, N = self.cfg, self.N
+        lead, lsrc = self.track(LEADER, t)
+        lam_pred = self.leader_prediction(t).lam_max if cfg.predictor.use_ekf else np.zeros(N + 1)
+        out_common = {"lam_leader": float(np.max(lam_pred)), "lam_leader0": float(lam_pred[0])}
+        err = landing_error(x, lead.pos[0], self.spot)
+        # The test is on the estimated platform position: keep one standard deviation of the
+        # estimate inside epsilon so that the true error is within epsilon too.
+        est = float(np.sqrt(lam_pred[0])) if cfg.predictor.use_ekf else 0.0  # one sigma
+        if self.landed_step is not None or err + est <= cfg.follower.eps:
+            if self.landed_step is None:
+                self.landed_step = t
+                self.deck_offset = x[:3] - lead.pos[0]
+            plan = np.zeros((N + 1, models.Q_NX))
+            plan[:, models.QPOS] = lead.pos + self.deck_offset
+            plan[:, models.QVEL] = lead.vel
+            return StepOutput(MODE_LANDED, None, plan, landing_error=err,
+                              sources={LEADER: lsrc}, **out_common)
+
+        sources = {LEADER: lsrc}
+        nf = len(self.ocp.fractions)
+        fr = self.ocp.fractions
+        centre = hermite_points(lead.pos, lead.vel, fr, self.dt)[..., :2]
+        nb_pos = np.zeros((len(self.neighbours), N, nf, 3))
+        nb_rad = np.zeros((len(self.neighbours), N, nf))
+        sf = cfg.safety
+        for j, name in enumerate(self.neighbours):
+            tr, src = self.track(name, t)
+            sources[name] = src
+            nb_pos[j] = hermite_points(tr.pos, tr.vel, fr, self.dt)
+            lam = np.maximum(tr.lam[:-1], tr.lam[1:])
+            lam = np.where(np.logical_or(tr.predicted[:-1], tr.predicted[1:]), lam, 0.0)
+            if not sf.tighten:
+                lam = np.zeros_like(lam)
+            rad = tightened_radius(sf.R, lam, sf.p, sf.margin)
+            # Beyond predicted_steps an EKF prediction is too uncertain to constrain against
+            # (its tightened set would swallow the platform); the receding horizon replans.
+            pred = np.logical_or(tr.predicted[:-1], tr.predicted[1:])
+            far = pred & (np.arange(N) >= sf.predicted_steps)
+            nb_rad[j] = np.where(far, 0.0, rad)[:, None]
+        xref = follower_reference(lead.pos, lead.vel, self.spot,
+                                  cfg.follower.reference_velocity == "leader")
+        u_prev = self.prev[2][min(t - self.prev[0], N - 1)] if self.prev is not None else None
+        sol = self.ocp.solve(x, xref, centre, nb_pos, nb_rad, u_prev=u_prev)
+        return self._decide(t, x, sol, err, sources, out_common)
+
+    def _decide(self, t: int, x: np.ndarray, sol: Solution, err: float,
+                sources: dict[str, str], common: dict) -> StepOutput:
+        """The fallback ladder: solution, else the shifted previous plan, else brake."""
+        stats = {"solve_ms": sol.solve_s * 1e3, "iterations": sol.iterations,
+                 "solver_status": sol.solver_status, "max_slack": sol.max_slack,
+                 "landing_error": err, "sources": sources, **common}
+        if sol.ok and np.all(np.isfinite(sol.u0)):
+            self.prev = (t, sol.states, sol.inputs)
+            self.fallback_count = 0
+            return StepOutput(sol.status, self._clip(sol.u0), sol.states, **stats)
+        self.fallback_count += 1
+        if self.prev is not None:
+            shifted = shifted_plan(self.prev[1], self.prev[2], t - self.prev[0])
+            if shifted is not None:
+                states, inputs = shifted
+                states = states.copy()
+                states[0] = x
+                return StepOutput(MODE_SHIFTED, self._clip(inputs[0]), states, **stats)
+        states, inputs = brake_plan(x, self.N, self.dt, self.ocp.quad, self.cfg.follower)
+        self.prev = (t, states, inputs)
+        return StepOutput(MODE_BRAKE, self._clip(inputs[0]), states, **stats)
+
+    def _clip(self, u: np.ndarray) -> np.ndarray:
+        return np.clip(u, self.ocp.ulo, self.ocp.uhi)

@@ -1,0 +1,45 @@
+"""The leader's (boat's) controller: track its own reference; hold the last plan on failure."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from agents.config import Config
+from agents.fallback import shifted_plan
+from agents.ocp import LeaderOCP, leader_reference
+
+
+@dataclass
+class LeaderOutput:
+    mode: str
+    u: np.ndarray  # (2,) [tau_X N, tau_N N m]
+    plan: np.ndarray  # (N+1, 6)
+    solve_ms: float
+    iterations: int
+
+
+class LeaderAgent:
+    def __init__(self, cfg: Config):
+        self.cfg = cfg
+        self.ocp = LeaderOCP(cfg)
+        self.prev: tuple[int, np.ndarray, np.ndarray] | None = None
+
+    def step(self, t: int, x: np.ndarray) -> LeaderOutput:
+        """One step at step index t from the measured boat state x (6,)."""
+        ref = leader_reference(self.cfg, t * self.cfg.scenario.dt)
+        sol = self.ocp.solve(x, ref)
+        if sol.ok and np.all(np.isfinite(sol.u0)):
+            self.prev = (t, sol.states, sol.inputs)
+            return LeaderOutput(sol.status, np.clip(sol.u0, self.ocp.ulo, self.ocp.uhi),
+                                sol.states, sol.solve_s * 1e3, sol.iterations)
+        if self.prev is not None:
+            shifted = shifted_plan(self.prev[1], self.prev[2], t - self.prev[0])
+            if shifted is not None:
+                st, ui = shifted
+                return LeaderOutput("fallback_shifted", np.clip(ui[0], self.ocp.ulo, self.ocp.uhi),
+                                    st, sol.solve_s * 1e3, sol.iterations)
+        # No usable plan: cut the thrusters; the boat's damping brings it to rest.
+        plan = np.repeat(np.asarray(x, float)[None, :], self.cfg.scenario.horizon + 1, 0)
+        return LeaderOutput("fallback_idle", np.zeros(2), plan, sol.solve_s * 1e3, sol.iterations)

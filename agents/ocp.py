@@ -1,0 +1,386 @@
+"""The per-agent optimal control problems (paper Problem 2): built once, fed numbers per solve.
+
+Variables are ordered stage-wise (x0, u0, x1, u1, ..., xN) and constraints stage by stage, so
+fatrop's structure detection sees the optimal-control structure; ipopt solves the very same
+NLP as the reference solver. Every solve returns an explicit status and never raises.
+
+Follower safety, beyond the paper's stage-point constraints (see docs/CONCEPTS.md):
+- constraints are imposed at `intersample` points inside every step (mid-step and step end by
+  default), each computed by an RK4 step of the right fraction from the stage start, so fast
+  head-on pairs cannot cut the sphere between samples;
+- all safety constraints are soft with an exact L1 penalty, one slack per stage and kind, so a
+  disturbed start never makes the problem infeasible; a used slack is reported.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from agents import models
+from agents.config import Config
+from agents.constraints import h_c
+
+STATUS_OPTIMAL = "optimal"
+STATUS_ACCEPTABLE = "acceptable"
+STATUS_FAILED = "failed"
+
+FAR = 1e3  # position of an unused neighbour slot, m
+
+
+@dataclass(frozen=True)
+class Solution:
+    """Result of one OCP solve. states: (N+1, nx); inputs: (N, nu) (physical inputs only)."""
+
+    status: str
+    u0: np.ndarray
+    states: np.ndarray
+    inputs: np.ndarray
+    solve_s: float
+    iterations: int
+    violation: float
+    max_slack: float
+    solver_status: str
+
+    @property
+    def ok(self) -> bool:
+        return self.status != STATUS_FAILED
+
+
+def _solver_options(cfg: Config, equality: list[bool]) -> tuple[str, dict]:
+    s = cfg.solver
+    if s.name == "fatrop":
+        return "fatrop", {
+            "expand": True,
+            "structure_detection": "auto",
+            "equality": equality,
+            "print_time": False,
+            "fatrop": {"print_level": 0, "max_iter": s.max_iter, "tol": s.tol,
+                       "mu_init": 1e-1, "bound_push": 1e-7},
+        }
+    return "ipopt", {
+        "expand": True,
+        "print_time": False,
+        "ipopt": {"print_level": 0, "sb": "yes", "max_iter": s.max_iter, "tol": s.tol,
+                  "acceptable_tol": 10 * s.tol, "mu_strategy": "adaptive"},
+    }
+
+
+class _StageNLP:
+    """Shared mechanics: assemble a stage-ordered NLP, solve it, check and unpack the result."""
+
+    nx: int  # stage state size (physical state plus slack states)
+    nx_phys: int
+    nu_phys: int
+    nu: int  # physical inputs plus the next stage's slacks
+
+    def _finish(self, cfg: Config, w: list, g: list, lbg: list, ubg: list, eq: list,
+                cost, p) -> None:
+        self._w = ca.vertcat(*w)
+        self._g = ca.vertcat(*g)
+        self.lbg = np.concatenate(lbg)
+        self.ubg = np.concatenate(ubg)
+        plugin, opts = _solver_options(cfg, eq)
+        nlp = {"x": self._w, "p": p, "f": cost, "g": self._g}
+        self.solver = ca.nlpsol(f"{type(self).__name__}_{plugin}", plugin, nlp, opts)
+        self._gfun = ca.Function("g", [self._w, p], [self._g])
+        self.accept_violation = cfg.solver.accept_violation
+        self._guess: np.ndarray | None = None
+        self._lam_g: np.ndarray | None = None
+
+    def _unpack(self, wv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        N, nx, nu = self.N, self.nx, self.nu
+        stages = wv[: N * (nx + nu)].reshape(N, nx + nu)
+        states = np.vstack([stages[:, :nx], wv[N * (nx + nu):][None, :]])
+        return states, stages[:, nx:]
+
+    def _pack(self, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+        stages = np.hstack([states[:-1], inputs])
+        return np.concatenate([stages.ravel(), states[-1]])
+
+    def shifted_guess(self, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+        """Previous solution moved one step ahead, last stage repeated (the warm start)."""
+        st = np.vstack([states[1:], states[-1:]])
+        ui = np.vstack([inputs[1:], inputs[-1:]])
+        return self._pack(st, ui)
+
+    def _solve(self, x0: np.ndarray, pv: np.ndarray, guess: np.ndarray) -> Solution:
+        t0 = time.perf_counter()
+        args = {"x0": guess, "p": pv, "lbx": self.lbx, "ubx": self.ubx,
+                "lbg": self.lbg, "ubg": self.ubg}
+        if self._lam_g is not None:
+            args["lam_g0"] = self._lam_g
+        try:
+            res = self.solver(**args)
+            stats = self.solver.stats()
+            wv = np.asarray(res["x"]).ravel()
+            lam_g = np.asarray(res["lam_g"]).ravel()
+            solver_status = str(stats.get("return_status", stats.get("success")))
+            success = bool(stats.get("success", False))
+            iters = int(stats.get("iter_count", -1))
+        except RuntimeError as exc:  # casadi raises on evaluation errors; never into the loop
+            wv, lam_g, solver_status, success, iters = guess, None, f"error: {exc}", False, -1
+        solve_s = time.perf_counter() - t0
+        states, inputs = self._unpack(wv)
+        gv = np.asarray(self._gfun(wv, pv)).ravel()
+        viol = float(max(np.max(self.lbg - gv, initial=0.0), np.max(gv - self.ubg, initial=0.0),
+                         np.max(self.lbx - wv, initial=0.0), np.max(wv - self.ubx, initial=0.0)))
+        finite = bool(np.all(np.isfinite(wv)))
+        if not finite:
+            viol = float("inf")
+        if success and finite and viol <= self.accept_violation:
+            status = STATUS_OPTIMAL
+        elif finite and viol <= self.accept_violation:
+            status = STATUS_ACCEPTABLE
+        else:
+            status = STATUS_FAILED
+        if status != STATUS_FAILED:
+            self._guess = self.shifted_guess(states, inputs)
+            self._lam_g = lam_g if lam_g is not None and np.all(np.isfinite(lam_g)) else None
+        else:
+            self._guess, self._lam_g = None, None
+        slack = states[:, self.nx_phys:]
+        return Solution(
+            status=status, u0=inputs[0, : self.nu_phys].copy(),
+            states=states[:, : self.nx_phys].copy(),
+            inputs=inputs[:, : self.nu_phys].copy(), solve_s=solve_s, iterations=iters,
+            violation=viol, max_slack=float(slack.max(initial=0.0)), solver_status=solver_status)
+
+    def reset_warm_start(self) -> None:
+        self._guess, self._lam_g = None, None
+
+
+class FollowerOCP(_StageNLP):
+    """Problem 2 for a follower: track p_l + c_i under the funnel and the inter-agent ellipsoids.
+
+    Parameters fed per solve (shapes in `solve`): the measured state, the reference, the
+    platform centre at every constraint point and, per neighbour slot, its positions and
+    collision radius at every constraint point (radius 0 disables a slot).
+
+    Stage layout (fatrop-friendly, every constraint local to its stage):
+    x_k = [quadrotor state (9), slack_col, slack_hc], u_k = [T, phi_ref, theta_ref,
+    psi_rate_ref, next slack_col, next slack_hc]. Node k's constraints use the slacks of x_k;
+    the intermediate points inside step k (fractions < 1) are second-order Taylor expansions
+    from x_k (error ~ jerk h^3 / 6, a few mm at h = 0.1 s, covered by the margin).
+    """
+
+    def __init__(self, cfg: Config, n_neighbours: int):
+        self.cfg = cfg
+        sc, fc, pc, sf = cfg.scenario, cfg.follower, cfg.platform, cfg.safety
+        self.N = N = sc.horizon
+        self.nb = nb = n_neighbours
+        nq = models.Q_NX
+        self.nx_phys, self.nu_phys = nq, models.Q_NU
+        self.nx, self.nu = nq + 2, self.nu_phys + 2
+        self.fractions = tuple((i + 1) / sf.intersample for i in range(sf.intersample))
+        nf = len(self.fractions)
+        qp = models.QuadParams()
+        self.quad = qp
+        F = models.quad_casadi(qp, sc.dt)[0]
+        xs, us = ca.SX.sym("x", nq), ca.SX.sym("u", models.Q_NU)
+        acc = ca.Function("acc", [xs, us], [ca.vertcat(*models._quad_rhs(xs, us, qp, ca))[3:6]])
+
+        P_x0 = ca.SX.sym("x0", nq)
+        P_ref = ca.SX.sym("xref", nq, N + 1)
+        P_ctr = ca.SX.sym("centre", 2, N * nf)
+        P_nb = ca.SX.sym("nbpos", 3, N * nf * max(nb, 1))
+        P_rad = ca.SX.sym("nbrad", N * nf * max(nb, 1))
+        P_up = ca.SX.sym("u_prev", self.nu_phys)
+        p = ca.vertcat(P_x0, ca.vec(P_ref), ca.vec(P_ctr), ca.vec(P_nb), P_rad, P_up)
+
+        Q = ca.diag(ca.DM(fc.q))
+        X = [ca.SX.sym(f"X{k}", self.nx) for k in range(N + 1)]
+        U = [ca.SX.sym(f"U{k}", self.nu) for k in range(N)]
+        w, g, lbg, ubg, eq = [], [], [], [], []
+        cost = 0
+        rho, rate_w, cz, dt = sf.soft_penalty, fc.input_rate_weight, sf.c_z, sc.dt
+
+        def add(expr, lo, hi, is_eq):
+            n = expr.shape[0]
+            g.append(expr)
+            lbg.append(np.full(n, lo))
+            ubg.append(np.full(n, hi))
+            eq.extend([is_eq] * n)
+
+        def safety(pos, col, s_col, s_hc):
+            # The margin inflates the funnel height (h_s + margin): it guards the rim and the
+            # obstacles around the platform but vanishes on the deck, where the spot is.
+            add(h_c(pos, P_ctr[:, col], pc.h_s + sf.hc_margin, pc.beta, pc.radius, lib=ca)
+                + s_hc, 0.0, np.inf, False)
+            for j in range(nb):
+                idx = j * N * nf + col
+                d = pos - P_nb[:, idx]
+                # Distance form (not squared): slacks and multipliers stay in metres, which
+                # keeps the interior-point iterations well scaled.
+                dist = ca.sqrt(d[0] ** 2 + d[1] ** 2 + (cz * d[2]) ** 2 + 1e-6)
+                add(dist - P_rad[idx] + s_col, 0.0, np.inf, False)
+
+        for k in range(N + 1):
+            xk = X[k][:nq]
+            s_col, s_hc = X[k][nq], X[k][nq + 1]
+            e = xk - P_ref[:, k]
+            cost += ca.dot(e, Q @ e) + rho * (s_col + s_hc)
+            w.append(X[k])
+            if k == N:
+                safety(xk[0:3], (N - 1) * nf + nf - 1, s_col, s_hc)
+                break
+            w.append(U[k])
+            uk = U[k][: self.nu_phys]
+            if k == 0:
+                add(xk - P_x0, 0.0, 0.0, True)
+            add(X[k + 1] - ca.vertcat(F(xk, uk), U[k][self.nu_phys:]), 0.0, 0.0, True)
+            if k > 0:  # node k is the end point of step k-1
+                safety(xk[0:3], (k - 1) * nf + nf - 1, s_col, s_hc)
+            a = acc(xk, uk)
+            for fi, fr in enumerate(self.fractions[:-1]):
+                h = fr * dt
+                safety(xk[0:3] + h * xk[3:6] + 0.5 * h * h * a, k * nf + fi, s_col, s_hc)
+            if rate_w > 0:
+                du = uk - (P_up if k == 0 else U[k - 1][: self.nu_phys])
+                cost += rate_w * ca.dot(du, du)
+
+        g_ = qp.g
+        xlo = np.array([-np.inf, -np.inf, 0.0, -fc.vxy_max, -fc.vxy_max, fc.vz_min,
+                        -fc.tilt_max, -fc.tilt_max, -np.inf, 0.0, 0.0])
+        xhi = np.array([np.inf, np.inf, np.inf, fc.vxy_max, fc.vxy_max, fc.vz_max,
+                        fc.tilt_max, fc.tilt_max, np.inf, np.inf, np.inf])
+        ulo = np.array([fc.thrust_min_g * g_, -fc.tilt_max, -fc.tilt_max, -fc.yaw_rate_max,
+                        0.0, 0.0])
+        uhi = np.array([fc.thrust_max_g * g_, fc.tilt_max, fc.tilt_max, fc.yaw_rate_max,
+                        np.inf, np.inf])
+        self.ulo, self.uhi = ulo[: self.nu_phys], uhi[: self.nu_phys]
+        x0lo, x0hi = xlo.copy(), xhi.copy()
+        # The measured state is fixed by the initial equality; free its bounds so a disturbed
+        # start slightly outside the box stays feasible.
+        x0lo[:nq], x0hi[:nq] = -np.inf, np.inf
+        self.lbx = np.concatenate([x0lo, ulo] + [np.concatenate([xlo, ulo])] * (N - 1) + [xlo])
+        self.ubx = np.concatenate([x0hi, uhi] + [np.concatenate([xhi, uhi])] * (N - 1) + [xhi])
+        self._finish(cfg, w, g, lbg, ubg, eq, cost, p)
+
+    def hover_guess(self, x0: np.ndarray) -> np.ndarray:
+        """Cold start: hold the measured state with hover trim."""
+        states = np.zeros((self.N + 1, self.nx))
+        states[:, : self.nx_phys] = x0
+        states[:, 3:8] = 0.0
+        states[0, : self.nx_phys] = x0
+        inputs = np.zeros((self.N, self.nu))
+        inputs[:, : self.nu_phys] = models.hover_input(self.quad)
+        return self._pack(states, inputs)
+
+    def solve(self, x0: np.ndarray, xref: np.ndarray, centre: np.ndarray,
+              nb_pos: np.ndarray, nb_rad: np.ndarray, u_prev: np.ndarray | None = None,
+              guess: np.ndarray | None = None) -> Solution:
+        """One solve.
+
+        x0: (9,) measured state; xref: (N+1, 9) reference; centre: (N, nf, 2) platform
+        centre at the constraint points (fractions of every step); nb_pos: (nb, N, nf, 3)
+        neighbour positions; nb_rad: (nb, N, nf) collision radii, m (0 = slot unused).
+        """
+        N, nf = self.N, len(self.fractions)
+        nbs = max(self.nb, 1)
+        if self.nb == 0:
+            nb_pos = np.full((1, N, nf, 3), FAR)
+            nb_rad = np.zeros((1, N, nf))
+        if u_prev is None:
+            u_prev = models.hover_input(self.quad)
+        pv = np.concatenate([
+            x0, xref.ravel(),
+            centre.reshape(N * nf, 2).ravel(),
+            nb_pos.reshape(nbs * N * nf, 3).ravel(),
+            nb_rad.reshape(nbs * N * nf), u_prev,
+        ])
+        if guess is None:
+            guess = self._guess if self._guess is not None else self.hover_guess(x0)
+            guess = guess.copy()
+            guess[: self.nx_phys] = x0
+        return self._solve(x0, pv, guess)
+
+
+class LeaderOCP(_StageNLP):
+    """Problem 2 for the leader (boat): track its own reference; no inter-agent constraints."""
+
+    def __init__(self, cfg: Config):
+        self.cfg = cfg
+        sc, lc = cfg.scenario, cfg.leader
+        self.N = N = sc.horizon
+        self.nx, self.nu_phys = models.B_NX, models.B_NU
+        self.nx_phys, self.nu = self.nx, self.nu_phys
+        F = models.boat_casadi(models.BoatParams(), sc.dt)
+        P_x0 = ca.SX.sym("x0", self.nx)
+        P_ref = ca.SX.sym("xref", self.nx, N + 1)
+        p = ca.vertcat(P_x0, ca.vec(P_ref))
+        Q = ca.diag(ca.DM(lc.q))
+        X = [ca.SX.sym(f"X{k}", self.nx) for k in range(N + 1)]
+        U = [ca.SX.sym(f"U{k}", self.nu) for k in range(N)]
+        w, g, lbg, ubg, eq = [], [], [], [], []
+        cost = 0
+        for k in range(N):
+            w += [X[k], U[k]]
+            if k == 0:
+                g.append(X[0] - P_x0)
+                lbg.append(np.zeros(self.nx))
+                ubg.append(np.zeros(self.nx))
+                eq += [True] * self.nx
+            g.append(X[k + 1] - F(X[k], U[k]))
+            lbg.append(np.zeros(self.nx))
+            ubg.append(np.zeros(self.nx))
+            eq += [True] * self.nx
+            e = X[k] - P_ref[:, k]
+            e[2] = ca.atan2(ca.sin(e[2]), ca.cos(e[2]))
+            cost += ca.dot(e, Q @ e)
+        w.append(X[N])
+        e = X[N] - P_ref[:, N]
+        e[2] = ca.atan2(ca.sin(e[2]), ca.cos(e[2]))
+        cost += ca.dot(e, Q @ e)
+        xlo = np.array([-np.inf, -np.inf, -np.inf, -3.0, -1.0, -0.35])
+        xhi = -xlo
+        xhi[:3] = np.inf
+        ulo = np.array([-lc.tau_x_max, -lc.tau_n_max])
+        lbx = [np.concatenate([xlo, ulo])] * N + [xlo]
+        ubx = [np.concatenate([xhi, -ulo])] * N + [xhi]
+        lbx[0] = lbx[0].copy()
+        ubx[0] = ubx[0].copy()
+        lbx[0][: self.nx] = -np.inf
+        ubx[0][: self.nx] = np.inf
+        self.lbx = np.concatenate(lbx)
+        self.ubx = np.concatenate(ubx)
+        self.ulo, self.uhi = ulo, -ulo
+        self._finish(cfg, w, g, lbg, ubg, eq, cost, p)
+
+    def solve(self, x0: np.ndarray, xref: np.ndarray) -> Solution:
+        """x0: (6,) boat state; xref: (N+1, 6) reference."""
+        pv = np.concatenate([x0, xref.ravel()])
+        if self._guess is None:
+            states = np.repeat(x0[None, :], self.N + 1, 0)
+            guess = self._pack(states, np.zeros((self.N, self.nu)))
+        else:
+            guess = self._guess.copy()
+        guess[: self.nx] = x0
+        return self._solve(x0, pv, guess)
+
+
+def leader_reference(cfg: Config, t: float, x0_pose: np.ndarray | None = None) -> np.ndarray:
+    """The boat's reference over the horizon from time t: (N+1, 6) [x, y, psi, u, v, r].
+
+    A straight line at `leader.speed` along `leader.heading` from the origin, or a gentle arc
+    when `leader.turn_rate` != 0 ([choice]; the paper leaves the leader's reference open).
+    """
+    lc, sc = cfg.leader, cfg.scenario
+    ts = t + sc.dt * np.arange(sc.horizon + 1)
+    ref = np.zeros((sc.horizon + 1, models.B_NX))
+    if lc.turn_rate == 0.0:
+        ref[:, 0] = lc.speed * ts * np.cos(lc.heading)
+        ref[:, 1] = lc.speed * ts * np.sin(lc.heading)
+        ref[:, 2] = lc.heading
+    else:
+        rad = lc.speed / lc.turn_rate
+        psi = lc.heading + lc.turn_rate * ts
+        ref[:, 0] = rad * (np.sin(psi) - np.sin(lc.heading))
+        ref[:, 1] = -rad * (np.cos(psi) - np.cos(lc.heading))
+        ref[:, 2] = psi
+        ref[:, 5] = lc.turn_rate
+    ref[:, 3] = lc.speed
+    return ref

@@ -1,0 +1,538 @@
+"""EKF N-step predictors of other agents' trajectories (paper Sec. III-C, REFERENCE §4).
+
+Followers cannot hear the leader (and lose links to one another), so they estimate each
+neighbour from their own measurements and roll the filter forward open loop over the MPC
+horizon. The predicted covariance sizes the collision-constraint tightening
+``R + sqrt(s * lambda_max(P_j(k)))`` and the Theorem-2 landing check.
+
+Two models share one interface (``update`` / ``predict`` / ``state`` / ``cov``):
+
+* :class:`BoatPredictor` -- Fossen 3-DoF kinematics, state ``[x, y, psi, u, v, r]`` (ENU world
+  pose, body surge/sway/yaw rate), ``nu_dot = w``: the unknown body-frame input is held at its
+  equilibrium, so the boat keeps its body velocity. (Setting ``nu_dot = -D nu`` or the input
+  to zero makes the predicted boat stop within ~1 s, a poor predictor.)
+* :class:`QuadPredictor` -- 3-D constant velocity with white-acceleration noise.
+
+Filtering uses :class:`filterpy.kalman.ExtendedKalmanFilter` with the state propagation
+overridden and ``F`` / ``Q`` set from the model before each ``predict``. The N-step prediction
+runs the *same* model functions on local copies (``P <- F P F^T + Q`` per step, as filterpy does),
+so it never touches the filter and avoids copying filter objects in the control loop.
+
+Pure computation: no I/O, no clocks, no global random state.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+
+__all__ = [
+    "BOAT_NU",
+    "BOAT_POS",
+    "BOAT_PSI",
+    "BOAT_R",
+    "BOAT_U",
+    "BOAT_V",
+    "BOAT_X",
+    "BOAT_Y",
+    "QUAD_POS",
+    "QUAD_VEL",
+    "BoatPredictor",
+    "Prediction",
+    "QuadPredictor",
+    "boat_jacobian",
+    "boat_process_noise",
+    "boat_step",
+    "boat_world_velocity",
+    "cv_matrices",
+    "lam_max_full",
+    "lam_max_xy",
+    "wrap_angle",
+]
+
+# --- named state slices ---------------------------------------------------------------------
+# Boat state [x, y, psi, u, v, r].
+BOAT_X, BOAT_Y, BOAT_PSI, BOAT_U, BOAT_V, BOAT_R = range(6)
+BOAT_POS = slice(BOAT_X, BOAT_Y + 1)  # world (x, y), m
+BOAT_ETA = slice(BOAT_X, BOAT_PSI + 1)  # measured pose (x, y, psi)
+BOAT_NU = slice(BOAT_U, BOAT_R + 1)  # body velocity (u, v, r)
+# Quadrotor CV state [p(3), v(3)].
+QUAD_POS = slice(0, 3)
+QUAD_VEL = slice(3, 6)
+
+_BOAT_DIM = 6
+_QUAD_DIM = 6
+# Longest single propagation step when catching up over a gap; longer gaps are split evenly.
+_MAX_SUBSTEP = 0.25  # s
+# Times closer than this are treated as equal (float noise from t = k * dt arithmetic).
+_TIME_TOL = 1e-9  # s
+# Bound on the per-dt caches (irregular measurement spacing must not grow them without limit).
+_CACHE_SIZE = 64
+
+
+def wrap_angle(a: float | np.ndarray) -> float | np.ndarray:
+    """Wrap an angle (rad) to (-pi, pi]; heading residuals must not jump by 2 pi at the seam."""
+    return math.pi - np.mod(math.pi - a, 2.0 * math.pi)
+
+
+def lam_max_xy(cov: np.ndarray) -> np.ndarray:
+    """Largest eigenvalue of the horizontal (x, y) block, m^2.
+
+    ``cov``: (..., k, k) with k >= 2 (position covariances, m^2). Closed form for 2x2
+    symmetric blocks, vectorised over leading axes; the boat's height is known, so only the
+    horizontal spread matters for its landing-platform bound.
+    """
+    a = cov[..., 0, 0]
+    c = cov[..., 1, 1]
+    b = 0.5 * (cov[..., 0, 1] + cov[..., 1, 0])
+    return 0.5 * (a + c) + np.sqrt((0.5 * (a - c)) ** 2 + b * b)
+
+
+def lam_max_full(cov: np.ndarray) -> np.ndarray:
+    """Largest eigenvalue of each (..., 3, 3) covariance, m^2 (quadrotor: all axes uncertain)."""
+    return np.linalg.eigvalsh(cov)[..., -1]
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """An N-step open-loop EKF prediction of one agent, at ``t_now + k*dt``, k = 0..N.
+
+    ``pos``: (N+1, 3) ENU position, m. ``vel``: (N+1, 3) ENU velocity, m/s.
+    ``pos_cov``: (N+1, 3, 3) position covariance, m^2.
+    ``lam``: (N+1,) lambda_max used for constraint tightening, m^2. The predictors fill it
+    from the relevant block: the xy block for the boat (its z variance is 0, deck height known),
+    the full 3x3 block for a quadrotor. Left as None it is computed from the full 3x3 block,
+    which equals the xy value whenever the z row/column is zero.
+    Arrays are made read-only so a prediction shared between consumers cannot be altered.
+    """
+
+    pos: np.ndarray
+    vel: np.ndarray
+    pos_cov: np.ndarray
+    lam: np.ndarray | None = field(default=None)
+
+    def __post_init__(self) -> None:
+        pos = np.asarray(self.pos, dtype=float)
+        n1 = pos.shape[0] if pos.ndim == 2 else -1
+        if n1 < 1 or pos.shape != (n1, 3):
+            raise ValueError(f"Prediction.pos must be (N+1, 3), got {pos.shape}")
+        vel = np.asarray(self.vel, dtype=float)
+        cov = np.asarray(self.pos_cov, dtype=float)
+        if vel.shape != (n1, 3):
+            raise ValueError(f"Prediction.vel must be {(n1, 3)}, got {vel.shape}")
+        if cov.shape != (n1, 3, 3):
+            raise ValueError(f"Prediction.pos_cov must be {(n1, 3, 3)}, got {cov.shape}")
+        lam = lam_max_full(cov) if self.lam is None else np.asarray(self.lam, dtype=float)
+        if lam.shape != (n1,):
+            raise ValueError(f"Prediction.lam must be {(n1,)}, got {lam.shape}")
+        for name, arr in (("pos", pos), ("vel", vel), ("pos_cov", cov), ("lam", lam)):
+            if arr is getattr(self, name):
+                arr = arr.copy()  # never freeze the caller's own buffer
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+
+    @property
+    def n_steps(self) -> int:
+        """Number of prediction steps (the horizon length)."""
+        return self.pos.shape[0] - 1
+
+    @property
+    def lam_max(self) -> np.ndarray:
+        """(N+1,) lambda_max of the position covariance, m^2 (xy block: boat; 3x3: quad)."""
+        assert self.lam is not None  # set in __post_init__
+        return self.lam
+
+
+# --- boat model -----------------------------------------------------------------------------
+
+
+def boat_world_velocity(psi: float | np.ndarray, u: float | np.ndarray,
+                        v: float | np.ndarray) -> np.ndarray:
+    """World-frame horizontal velocity R(psi) [u, v], m/s; shape (..., 2)."""
+    c, s = np.cos(psi), np.sin(psi)
+    return np.stack([c * u - s * v, s * u + c * v], axis=-1)
+
+
+def _stage_angles(psi: float, r: float, dt: float) -> tuple[float, float, float]:
+    """Heading at the RK4 stages; psi_dot = r is constant over the step, so k2 and k3 coincide."""
+    return psi, psi + 0.5 * dt * r, psi + dt * r
+
+
+def boat_step(x: np.ndarray, dt: float) -> np.ndarray:
+    """One RK4 step of eta_dot = R(psi) nu, nu_dot = 0 (the noise-free mean); (6,) -> (6,).
+
+    Because nu is constant over the step, the four RK4 stages depend only on the stage heading
+    psi + c*dt*r (c = 0, 1/2, 1/2, 1), so RK4 reduces exactly to Simpson's rule on R(psi) nu.
+    The returned heading is wrapped to (-pi, pi].
+    """
+    psi, u, v, r = float(x[BOAT_PSI]), float(x[BOAT_U]), float(x[BOAT_V]), float(x[BOAT_R])
+    a1, a2, a3 = _stage_angles(psi, r, dt)
+    c1, s1, c2, s2, c3, s3 = (math.cos(a1), math.sin(a1), math.cos(a2), math.sin(a2),
+                              math.cos(a3), math.sin(a3))
+    w = dt / 6.0
+    out = np.array(x, dtype=float)
+    out[BOAT_X] += w * ((c1 + 4.0 * c2 + c3) * u - (s1 + 4.0 * s2 + s3) * v)
+    out[BOAT_Y] += w * ((s1 + 4.0 * s2 + s3) * u + (c1 + 4.0 * c2 + c3) * v)
+    out[BOAT_PSI] = float(wrap_angle(psi + dt * r))
+    return out
+
+
+def boat_jacobian(x: np.ndarray, dt: float) -> np.ndarray:
+    """Exact Jacobian d boat_step / dx, (6, 6), evaluated at the start-of-step state x."""
+    psi, u, v, r = float(x[BOAT_PSI]), float(x[BOAT_U]), float(x[BOAT_V]), float(x[BOAT_R])
+    a1, a2, a3 = _stage_angles(psi, r, dt)
+    c1, s1, c2, s2, c3, s3 = (math.cos(a1), math.sin(a1), math.cos(a2), math.sin(a2),
+                              math.cos(a3), math.sin(a3))
+    w = dt / 6.0
+    # d/d(angle) of R(a)[u, v] is [-(s u + c v), c u - s v].
+    dx1, dy1 = -(s1 * u + c1 * v), c1 * u - s1 * v
+    dx2, dy2 = -(s2 * u + c2 * v), c2 * u - s2 * v
+    dx3, dy3 = -(s3 * u + c3 * v), c3 * u - s3 * v
+    csum, ssum = c1 + 4.0 * c2 + c3, s1 + 4.0 * s2 + s3
+    F = np.eye(_BOAT_DIM)
+    F[BOAT_X, BOAT_PSI] = w * (dx1 + 4.0 * dx2 + dx3)
+    F[BOAT_Y, BOAT_PSI] = w * (dy1 + 4.0 * dy2 + dy3)
+    F[BOAT_X, BOAT_U] = w * csum
+    F[BOAT_Y, BOAT_U] = w * ssum
+    F[BOAT_X, BOAT_V] = -w * ssum
+    F[BOAT_Y, BOAT_V] = w * csum
+    F[BOAT_X, BOAT_R] = w * dt * (2.0 * dx2 + dx3)  # stage angles depend on r via 0.5*dt, dt
+    F[BOAT_Y, BOAT_R] = w * dt * (2.0 * dy2 + dy3)
+    F[BOAT_PSI, BOAT_R] = dt
+    return F
+
+
+_noise_weight_cache: dict[tuple[float, float, float, float], np.ndarray] = {}
+
+
+def _noise_weights(dt: float, qc: tuple[float, float, float]) -> np.ndarray:
+    """(9, 9) weights W with Q = B W B^T, B = [G, A G, A^2 G / 2] (6, 9); cached per (dt, qc).
+
+    W[m, n] block = diag(qc) * dt^(m+n+1) / (m+n+1): the integral of s^(m+n) over the step.
+    """
+    key = (dt, *qc)
+    W = _noise_weight_cache.get(key)
+    if W is None:
+        m = np.arange(3)
+        expo = m[:, None] + m[None, :] + 1
+        W = np.kron(dt**expo / expo, np.diag(qc))
+        if len(_noise_weight_cache) >= _CACHE_SIZE:
+            _noise_weight_cache.clear()
+        _noise_weight_cache[key] = W
+    return W
+
+
+def boat_process_noise(x: np.ndarray, dt: float, qc: tuple[float, float, float]) -> np.ndarray:
+    """Discrete process noise Q, (6, 6), from the continuous densities qc = (q_u, q_v, q_r).
+
+    Q = int_0^dt Phi(s) G Qc G^T Phi(s)^T ds with the dynamics linearised at x (A = df/dx) and
+    G = [0; I3] (noise enters nu_dot). A is nilpotent (A^3 = 0: position <- heading <- yaw
+    rate), so Phi(s) = I + A s + A^2 s^2 / 2 exactly and the integral has a closed form: this is
+    the Van Loan result for the frozen linearisation, including the position/heading coupling
+    terms (dt^3/3, dt^4/8, dt^5/20) that a first-order G Qc G^T dt drops.
+    """
+    psi, u, v = float(x[BOAT_PSI]), float(x[BOAT_U]), float(x[BOAT_V])
+    c, s = math.cos(psi), math.sin(psi)
+    B = np.zeros((_BOAT_DIM, 9))
+    # B0 = G: identity on the nu rows.
+    B[BOAT_U, 0] = B[BOAT_V, 1] = B[BOAT_R, 2] = 1.0
+    # B1 = A G: nu feeds position through R(psi), r feeds heading.
+    B[BOAT_X, 3], B[BOAT_X, 4] = c, -s
+    B[BOAT_Y, 3], B[BOAT_Y, 4] = s, c
+    B[BOAT_PSI, 5] = 1.0
+    # B2 = A^2 G / 2: r -> heading -> position.
+    B[BOAT_X, 8] = -0.5 * (s * u + c * v)
+    B[BOAT_Y, 8] = 0.5 * (c * u - s * v)
+    Q = B @ _noise_weights(dt, qc) @ B.T
+    return 0.5 * (Q + Q.T)
+
+
+def cv_matrices(dt: float, q_acc: float) -> tuple[np.ndarray, np.ndarray]:
+    """Constant-velocity F and Q, (6, 6) each, for state [p(3), v(3)] and step dt (s).
+
+    Exact discretisation of white acceleration with spectral density q_acc (m^2/s^3) per axis:
+    Q = q_acc [[dt^3/3, dt^2/2], [dt^2/2, dt]] (x) I3.
+    """
+    I3 = np.eye(3)
+    F = np.block([[I3, dt * I3], [np.zeros((3, 3)), I3]])
+    Q = q_acc * np.kron(np.array([[dt**3 / 3.0, dt**2 / 2.0], [dt**2 / 2.0, dt]]), I3)
+    return F, Q
+
+
+# --- filters --------------------------------------------------------------------------------
+
+
+class _ModelEKF(ExtendedKalmanFilter):
+    """filterpy EKF whose state propagation is a model callback with an explicit step dt."""
+
+    def __init__(self, dim_x: int, dim_z: int, fx) -> None:
+        super().__init__(dim_x, dim_z)
+        self._fx = fx  # (x (n,), dt) -> x_next (n,)
+        self._dt = 0.0
+
+    def predict_x(self, u=0) -> None:  # filterpy signature; no control input
+        self.x = self._fx(self.x[:, 0], self._dt).reshape(-1, 1)
+
+    def propagate(self, dt: float, F: np.ndarray, Q: np.ndarray) -> None:
+        """One prediction step: F must be the Jacobian at the current (pre-step) state."""
+        self.F, self.Q, self._dt = F, Q, dt
+        self.predict()
+
+
+def _check_time(t: float, what: str) -> float:
+    t = float(t)
+    if not math.isfinite(t):
+        raise ValueError(f"{what} must be finite, got {t}")
+    return t
+
+
+def _substeps(total: float) -> tuple[int, float]:
+    """Split a catch-up interval (s) into equal steps of at most _MAX_SUBSTEP."""
+    n = max(1, math.ceil(total / _MAX_SUBSTEP - 1e-12))
+    return n, total / n
+
+
+class _PredictorBase:
+    """Time bookkeeping, validation and the N-step loop shared by both models."""
+
+    _dim_x: int
+    _dim_z: int
+
+    def __init__(self) -> None:
+        self._ekf = _ModelEKF(self._dim_x, self._dim_z, self._fx)
+        self._ekf.H = np.eye(self._dim_z, self._dim_x)
+        self._t: float | None = None
+
+    # model hooks -------------------------------------------------------------------------
+    def _fx(self, x: np.ndarray, dt: float) -> np.ndarray:
+        raise NotImplementedError
+
+    def _jac_noise(self, x: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError
+
+    def _initial(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError
+
+    def _residual(self, z: np.ndarray, hx: np.ndarray) -> np.ndarray:
+        return z - hx
+
+    def _post_update(self) -> None:
+        """Hook to renormalise the state after a measurement update."""
+
+    def _build(self, xs: np.ndarray, Ps: np.ndarray) -> Prediction:
+        raise NotImplementedError
+
+    # public interface --------------------------------------------------------------------
+    @property
+    def initialised(self) -> bool:
+        """True once the first measurement has initialised the filter."""
+        return self._t is not None
+
+    @property
+    def time(self) -> float | None:
+        """Time of the filtered estimate, s (None before the first update)."""
+        return self._t
+
+    @property
+    def state(self) -> np.ndarray:
+        """Copy of the filtered state, (n,)."""
+        return self._ekf.x[:, 0].copy()
+
+    @property
+    def cov(self) -> np.ndarray:
+        """Copy of the filtered covariance, (n, n)."""
+        return self._ekf.P.copy()
+
+    def update(self, t: float, z: np.ndarray) -> None:
+        """Fuse a measurement z taken at time t (s); the first one initialises the filter.
+
+        Times must be non-decreasing (a measurement older than the estimate cannot be fused by
+        a forward filter); non-finite measurements are rejected rather than poisoning the state.
+        """
+        t = _check_time(t, "measurement time")
+        z = np.asarray(z, dtype=float).reshape(-1)
+        if z.shape != (self._dim_z,):
+            raise ValueError(f"measurement must have {self._dim_z} entries, got {z.shape}")
+        if not np.all(np.isfinite(z)):
+            raise ValueError(f"non-finite measurement at t={t}: {z}")
+        if self._t is None:
+            x0, P0 = self._initial(z)
+            self._ekf.x = x0.reshape(-1, 1)
+            self._ekf.P = P0
+            self._t = t
+            return
+        if t < self._t - _TIME_TOL:
+            raise ValueError(f"measurement time t={t} is before the filter time {self._t}")
+        self._propagate_filter(t)
+        H = self._ekf.H
+        self._ekf.update(z.reshape(-1, 1), HJacobian=lambda _x: H, Hx=lambda x: H @ x,
+                         residual=self._residual)
+        self._post_update()
+
+    def predict(self, t_now: float, dt: float, N: int) -> Prediction:
+        """Open-loop prediction at t_now + k*dt, k = 0..N, from a copy of the filtered state.
+
+        The filter itself is left untouched (prediction is queried once per control step,
+        between measurements).
+        """
+        if self._t is None:
+            raise RuntimeError("predict() called before any update(): filter not initialised")
+        t_now = _check_time(t_now, "t_now")
+        dt = float(dt)
+        if not (math.isfinite(dt) and dt > 0.0):
+            raise ValueError(f"dt must be positive and finite, got {dt}")
+        if int(N) != N or N < 0:
+            raise ValueError(f"N must be a non-negative integer, got {N}")
+        N = int(N)
+        if t_now < self._t - _TIME_TOL:
+            raise ValueError(f"t_now={t_now} is before the filter time {self._t}")
+        x = self._ekf.x[:, 0].copy()
+        P = self._ekf.P.copy()
+        gap = t_now - self._t
+        if gap > _TIME_TOL:
+            n, h = _substeps(gap)
+            for _ in range(n):
+                x, P = self._step(x, P, h)
+        xs = np.empty((N + 1, self._dim_x))
+        Ps = np.empty((N + 1, self._dim_x, self._dim_x))
+        xs[0], Ps[0] = x, P
+        for k in range(1, N + 1):
+            x, P = self._step(x, P, dt)
+            xs[k], Ps[k] = x, P
+        return self._build(xs, Ps)
+
+    # internals ---------------------------------------------------------------------------
+    def _step(self, x: np.ndarray, P: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """The filterpy prediction step (x <- f(x), P <- F P F^T + Q) on local arrays."""
+        F, Q = self._jac_noise(x, dt)
+        return self._fx(x, dt), F @ P @ F.T + Q
+
+    def _propagate_filter(self, t: float) -> None:
+        assert self._t is not None
+        gap = t - self._t
+        if gap > _TIME_TOL:
+            n, h = _substeps(gap)
+            for _ in range(n):
+                F, Q = self._jac_noise(self._ekf.x[:, 0], h)
+                self._ekf.propagate(h, F, Q)
+        self._t = max(t, self._t)
+
+
+class BoatPredictor(_PredictorBase):
+    """EKF predictor of the boat (leader) from pose measurements z = [x, y, psi].
+
+    State [x, y, psi, u, v, r] (m, m, rad, m/s, m/s, rad/s); constant body velocity with white
+    noise densities q_u, q_v (m^2/s^3) and q_r (rad^2/s^3); RK4 mean (exact Jacobian) and the
+    closed-form Van Loan Q of :func:`boat_process_noise`. Predicted positions sit at
+    ``deck_height`` with zero z variance: the platform height is known.
+    """
+
+    _dim_x = _BOAT_DIM
+    _dim_z = 3
+
+    def __init__(self, sigma_p: float = 0.1, sigma_psi: float = 0.05, q_u: float = 5e-4,
+                 q_v: float = 5e-4, q_r: float = 5e-5, deck_height: float = 0.0,
+                 p0_var: float = 1.0) -> None:
+        for name, val in (("sigma_p", sigma_p), ("sigma_psi", sigma_psi), ("p0_var", p0_var)):
+            if not (math.isfinite(val) and val > 0.0):
+                raise ValueError(f"{name} must be positive, got {val}")
+        for name, val in (("q_u", q_u), ("q_v", q_v), ("q_r", q_r)):
+            if not (math.isfinite(val) and val >= 0.0):
+                raise ValueError(f"{name} must be non-negative, got {val}")
+        self.sigma_p = float(sigma_p)
+        self.sigma_psi = float(sigma_psi)
+        self.qc = (float(q_u), float(q_v), float(q_r))
+        self.deck_height = float(deck_height)
+        self.p0_var = float(p0_var)
+        super().__init__()
+        self._ekf.R = np.diag([sigma_p**2, sigma_p**2, sigma_psi**2])
+
+    def _fx(self, x: np.ndarray, dt: float) -> np.ndarray:
+        return boat_step(x, dt)
+
+    def _jac_noise(self, x: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        return boat_jacobian(x, dt), boat_process_noise(x, dt, self.qc)
+
+    def _initial(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x0 = np.zeros(_BOAT_DIM)
+        x0[BOAT_ETA] = z
+        x0[BOAT_PSI] = wrap_angle(z[2])
+        sp2, sh2, pv = self.sigma_p**2, self.sigma_psi**2, self.p0_var
+        return x0, np.diag([sp2, sp2, sh2, pv, pv, pv / 10.0])
+
+    def _residual(self, z: np.ndarray, hx: np.ndarray) -> np.ndarray:
+        y = z - hx
+        y[2] = wrap_angle(y[2])  # a measurement at -pi + e vs estimate pi - e differs by 2e
+        return y
+
+    def _post_update(self) -> None:
+        self._ekf.x[BOAT_PSI, 0] = wrap_angle(self._ekf.x[BOAT_PSI, 0])
+        self._ekf.x_post = self._ekf.x.copy()
+
+    def _build(self, xs: np.ndarray, Ps: np.ndarray) -> Prediction:
+        n1 = xs.shape[0]
+        pos = np.empty((n1, 3))
+        pos[:, :2] = xs[:, BOAT_POS]
+        pos[:, 2] = self.deck_height
+        vel = np.zeros((n1, 3))
+        vel[:, :2] = boat_world_velocity(xs[:, BOAT_PSI], xs[:, BOAT_U], xs[:, BOAT_V])
+        cov = np.zeros((n1, 3, 3))
+        cov[:, :2, :2] = Ps[:, BOAT_POS, BOAT_POS]
+        return Prediction(pos=pos, vel=vel, pos_cov=cov, lam=lam_max_xy(cov))
+
+
+class QuadPredictor(_PredictorBase):
+    """Constant-velocity EKF predictor of a quadrotor from position measurements (m).
+
+    Linear model, so the filter's F and Q are constant per dt; they are cached per dt.
+    lambda_max uses the full 3x3 position block (a quadrotor's height is uncertain too).
+    """
+
+    _dim_x = _QUAD_DIM
+    _dim_z = 3
+
+    def __init__(self, sigma_p: float = 0.1, q_acc: float = 0.5, p0_var: float = 1.0) -> None:
+        for name, val in (("sigma_p", sigma_p), ("p0_var", p0_var)):
+            if not (math.isfinite(val) and val > 0.0):
+                raise ValueError(f"{name} must be positive, got {val}")
+        if not (math.isfinite(q_acc) and q_acc >= 0.0):
+            raise ValueError(f"q_acc must be non-negative, got {q_acc}")
+        self.sigma_p = float(sigma_p)
+        self.q_acc = float(q_acc)
+        self.p0_var = float(p0_var)
+        self._cv_cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        super().__init__()
+        self._ekf.R = sigma_p**2 * np.eye(3)
+
+    def _matrices(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        FQ = self._cv_cache.get(dt)
+        if FQ is None:
+            FQ = cv_matrices(dt, self.q_acc)
+            if len(self._cv_cache) >= _CACHE_SIZE:
+                self._cv_cache.clear()
+            self._cv_cache[dt] = FQ
+        return FQ
+
+    def _fx(self, x: np.ndarray, dt: float) -> np.ndarray:
+        return self._matrices(dt)[0] @ x
+
+    def _jac_noise(self, x: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        return self._matrices(dt)
+
+    def _step(self, x: np.ndarray, P: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        F, Q = self._matrices(dt)
+        return F @ x, F @ P @ F.T + Q
+
+    def _initial(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x0 = np.zeros(_QUAD_DIM)
+        x0[QUAD_POS] = z
+        sp2, pv = self.sigma_p**2, self.p0_var
+        return x0, np.diag([sp2, sp2, sp2, pv, pv, pv])
+
+    def _build(self, xs: np.ndarray, Ps: np.ndarray) -> Prediction:
+        cov = Ps[:, QUAD_POS, QUAD_POS]
+        return Prediction(pos=xs[:, QUAD_POS], vel=xs[:, QUAD_VEL], pos_cov=cov,
+                          lam=lam_max_full(cov))

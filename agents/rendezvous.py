@@ -1,0 +1,88 @@
+"""Algorithm 1 (multiple-follower rendezvous) and Theorem 2, as pure functions.
+
+The loop that calls them lives in the runner (one process) or the daemons; here are the
+pieces every caller must agree on: landing spots, references, the landing test, the order
+of the sequential first iteration, and the probabilistic landing condition.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from agents import models
+from agents.config import Config
+from agents.constraints import chi2_scale, theorem2_bound
+
+
+def follower_names(m: int) -> list[str]:
+    return [f"f{i}" for i in range(1, m + 1)]
+
+
+def start_positions(cfg: Config) -> np.ndarray:
+    """Paper Sec. VI: p_i = [R0 cos(2 i pi / M), R0 sin(2 i pi / M), h0], i = 1..M. (M, 3)."""
+    m, fc = cfg.scenario.followers, cfg.follower
+    ang = 2 * np.pi * np.arange(1, m + 1) / m
+    return np.stack([fc.start_radius * np.cos(ang), fc.start_radius * np.sin(ang),
+                     np.full(m, fc.start_height)], -1)
+
+
+def landing_spots(cfg: Config) -> np.ndarray:
+    """Offsets c_i from the platform centre (M, 3), equally spaced on the spot circle.
+
+    `opposite` (paper): follower i gets the spot diagonally opposite its start, angle
+    2 i pi / M + pi. `nearest`: the spot at its own start angle (no crossing).
+    """
+    m, pc = cfg.scenario.followers, cfg.platform
+    ang = 2 * np.pi * np.arange(1, m + 1) / m
+    if pc.assignment == "opposite":
+        ang = ang + np.pi
+    spots = np.zeros((m, 3))
+    if m > 1 or pc.assignment == "opposite":
+        spots[:, 0] = pc.spot_radius * np.cos(ang)
+        spots[:, 1] = pc.spot_radius * np.sin(ang)
+    if m == 1:
+        spots[:] = 0.0  # a single follower lands on the centre (Theorem 1's setting)
+    return spots
+
+
+def follower_reference(leader_pos: np.ndarray, leader_vel: np.ndarray, spot: np.ndarray,
+                       use_leader_velocity: bool) -> np.ndarray:
+    """x_r,i(k) = [p_l(k) + c_i, v, 0]: (N+1, 9) from the leader track (N+1, 3) each.
+
+    The paper's reference has zero velocity; `use_leader_velocity` ([choice]) asks the
+    follower to match the deck's velocity instead, so a moving deck does not drag it behind.
+    """
+    ref = np.zeros((leader_pos.shape[0], models.Q_NX))
+    ref[:, models.QPOS] = leader_pos + spot
+    if use_leader_velocity:
+        ref[:, models.QVEL] = leader_vel
+    return ref
+
+
+def landing_error(p: np.ndarray, leader_pos0: np.ndarray, spot: np.ndarray) -> float:
+    """||p_i - (z_l + c_i)||, m (Algorithm 1 line 4, with the sign slip fixed)."""
+    return float(np.linalg.norm(np.asarray(p)[:3] - (np.asarray(leader_pos0)[:3] + spot)))
+
+
+def has_landed(p: np.ndarray, leader_pos0: np.ndarray, spot: np.ndarray, eps: float) -> bool:
+    return landing_error(p, leader_pos0, spot) <= eps
+
+
+def sequential_order(names: list[str]) -> list[str]:
+    """Order of the sequential first iteration: by follower index."""
+    return sorted(names, key=lambda n: int(n[1:]))
+
+
+def theorem2(cfg: Config, lam_max: float) -> tuple[bool, float, float]:
+    """Theorem 2 with the paper's rim form: (holds, bound on lambda_max, worst-case offset d).
+
+    d = sqrt(s lambda_max) is the worst-case error of the estimated platform position at
+    confidence p; the landing is p-safe when the spot plus d stays inside the platform.
+    """
+    pc = cfg.platform
+    bound = theorem2_bound(pc.radius, pc.spot_radius if cfg.scenario.followers > 1 else 0.0,
+                           pc.r_safe, cfg.safety.p)
+    d = math.sqrt(chi2_scale(cfg.safety.p) * max(lam_max, 0.0))
+    return bool(lam_max < bound), bound, d

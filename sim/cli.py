@@ -1,0 +1,132 @@
+"""The `rdv` command line: `rdv run`, `rdv bench` (more roles come with the runtime)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from agents.config import ConfigError, load_config
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "config" / "paper.toml"
+
+log = logging.getLogger("rdv")
+
+
+def _config_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("config", nargs="?", default=None,
+                   help=f"scenario TOML (default: {DEFAULT_CONFIG.name})")
+    p.add_argument("--seed", type=int, default=None, help="seed of every random draw")
+    p.add_argument("--set", dest="overrides", action="append", default=[],
+                   metavar="KEY=VALUE", help="override a config value, e.g. safety.R=1.2")
+
+
+def _load(args) -> object:
+    path = args.config or (DEFAULT_CONFIG if DEFAULT_CONFIG.exists() else None)
+    return load_config(path, args.overrides, args.seed)
+
+
+def write_results(result, out: Path, wall_s: float, plots: bool = True) -> dict:
+    """Write metrics.json, config.json, record.npz and the plots of a run into `out`."""
+    from sim.metrics import compute_metrics
+
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = result.config
+    links = {f"{s}->{d}": vars(v) for (s, d), v in sorted(result.comm.stats.items())}
+    metrics = compute_metrics(result.record, cfg.to_dict(), result.comm.totals(), links)
+    metrics["config_digest"] = cfg.digest()
+    metrics["wall_s"] = wall_s
+    metrics["realtime_factor"] = metrics["steps"] * metrics["dt"] / max(wall_s, 1e-9)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    (out / "config.json").write_text(json.dumps(
+        {"digest": cfg.digest(), "config": cfg.to_dict()}, indent=2))
+    np.savez_compressed(out / "record.npz", **result.record)
+    if plots:
+        from sim.plots import plot_all
+
+        plot_all(result.record, out)
+    return metrics
+
+
+def summary(m: dict) -> str:
+    """A few lines a reader checks first."""
+    lines = [f"scenario {m['scenario']} seed {m['seed']}: {m['followers']} followers, "
+             f"{m['steps']} steps of {m['dt']} s"]
+    for n, a in m["agents"].items():
+        state = (f"landed at step {a['landing_step']:>3} (error {a['landing_error_m']:.3f} m)"
+                 if a["landed"] else "NOT landed")
+        lines.append(f"  {n:>4}: {state}, min h_C {a['min_hc']:+.3f} m, "
+                     f"fallbacks {a['fallbacks']}")
+    lines.append(f"  all landed: {m['all_landed']}   min pair distance "
+                 f"{m['min_pair_distance_m']:.3f} m (R = {m['R']})   min h_C {m['min_hc']:+.3f} m")
+    lines.append(f"  Theorem 2: lambda_max(P) = {m['lambda_max_P']:.4f} < "
+                 f"{m['theorem2_bound']:.3f}: {m['theorem2_holds']}")
+    s = m["solve_ms"]
+    if s["count"]:
+        lines.append(f"  follower solves: median {s['median']:.1f} ms, p95 {s['p95']:.1f}, "
+                     f"p99 {s['p99']:.1f}, max {s['max']:.1f}; fallbacks {m['solver_failures']}")
+    msg = m["messages"]
+    lines.append(f"  messages: sent {msg['sent']}, delivered {msg['delivered']}, "
+                 f"dropped {msg['dropped']}   wall {m['wall_s']:.1f} s")
+    return "\n".join(lines)
+
+
+def cmd_run(args) -> int:
+    from sim.runner import run_inproc
+
+    cfg = _load(args)
+    out = Path(args.out)
+    t0 = time.perf_counter()
+
+    def progress(k: int, total: int) -> None:
+        if not args.quiet:
+            print(f"\r  step {k}/{total}", end="", file=sys.stderr, flush=True)
+
+    result = run_inproc(cfg, progress)
+    if not args.quiet:
+        print(file=sys.stderr)
+    metrics = write_results(result, out, time.perf_counter() - t0, plots=not args.no_plots)
+    print(summary(metrics))
+    print(f"results in {out}/ (metrics.json, record.npz, plots)")
+    return 0 if metrics["all_landed"] else 3
+
+
+def cmd_bench(args) -> int:
+    from sim.bench import main as bench_main
+
+    return bench_main(args)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="rdv", description=__doc__)
+    parser.add_argument("-v", "--verbose", action="store_true")
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    p = sub.add_parser("run", help="run a scenario and write its results")
+    _config_arg(p)
+    p.add_argument("--out", default="runs/latest", help="results directory")
+    p.add_argument("--inproc", action="store_true", help="all agents in this process (default)")
+    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("-q", "--quiet", action="store_true")
+    p.set_defaults(func=cmd_run)
+    b = sub.add_parser("bench", help="solve-time benchmark: default solver vs ipopt")
+    _config_arg(b)
+    b.add_argument("--out", default="bench/solve_times.json")
+    b.add_argument("--seeds", type=int, default=3)
+    b.set_defaults(func=cmd_bench)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        return args.func(args)
+    except ConfigError as exc:
+        print(f"rdv: config error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,108 @@
+"""Metrics of a run from its record: landing, true separation and funnel margins between the
+control steps (every plant substep), Theorem 2, solve times, messages. Pure."""
+
+from __future__ import annotations
+
+from itertools import combinations
+from typing import Any
+
+import numpy as np
+
+from agents.constraints import h_c, scaled_distance
+from agents.follower import MODE_ACCEPTABLE, MODE_BRAKE, MODE_OPTIMAL, MODE_SHIFTED
+
+
+def _pct(values: np.ndarray) -> dict[str, float | None]:
+    v = values[np.isfinite(values)]
+    if v.size == 0:
+        return {"median": None, "p95": None, "p99": None, "max": None, "count": 0}
+    return {"median": float(np.median(v)), "p95": float(np.percentile(v, 95)),
+            "p99": float(np.percentile(v, 99)), "max": float(v.max()), "count": int(v.size)}
+
+
+def pair_distance_series(rec: dict[str, np.ndarray]) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    """||C (p_i - p_j)|| at every fine sample: (K, pairs) and the pair list."""
+    fp = rec["fine_p"]
+    pairs = list(combinations(range(fp.shape[1]), 2))
+    cz = float(rec.get("c_z", 1.0))
+    if not pairs:
+        return np.zeros((fp.shape[0], 0)), pairs
+    d = np.stack([scaled_distance(fp[:, i], fp[:, j], cz) for i, j in pairs], -1)
+    return d, pairs
+
+
+def hc_series(rec: dict[str, np.ndarray]) -> np.ndarray:
+    """True h_C of every follower at every fine sample: (K, M)."""
+    fp, pl = rec["fine_p"], rec["fine_pl"]
+    return h_c(fp, pl[:, None, :2], float(rec["h_s"]), float(rec["beta"]),
+               float(rec["r_platform"]))
+
+
+def compute_metrics(rec: dict[str, np.ndarray], cfg_dict: dict[str, Any],
+                    messages: dict[str, int], links: dict[str, dict[str, int]] | None = None
+                    ) -> dict[str, Any]:
+    """The run's metrics.json content."""
+    names = [str(n) for n in rec["names"]]
+    M = len(names)
+    steps = int(rec["solve_ms"].shape[0])
+    landed = rec["landed"]
+    spots = rec["spots"]
+    d, pairs = pair_distance_series(rec)
+    hc = hc_series(rec)
+    fine_t = rec["fine_t"]
+    agents = {}
+    for i, n in enumerate(names):
+        hit = np.flatnonzero(landed[:, i])
+        step = int(hit[0]) if hit.size else None
+        err = None
+        if step is not None:
+            p, pl = rec["x"][step, i, :3], rec["xl"][step, :2]
+            err = float(np.linalg.norm(p - (np.array([pl[0], pl[1], 0.0]) + spots[i])))
+        modes = rec["modes"][:, i]
+        agents[n] = {
+            "landed": step is not None, "landing_step": step,
+            "landing_time_s": None if step is None else step * float(rec["dt"]),
+            "landing_error_m": err, "min_hc": float(np.min(hc[:, i])),
+            "min_distance_m": float(np.min(d[:, [k for k, pr in enumerate(pairs) if i in pr]]))
+            if M > 1 else None,
+            "solve_ms": _pct(rec["solve_ms"][:, i]),
+            "fallbacks": int(np.isin(modes, [MODE_SHIFTED, MODE_BRAKE]).sum()),
+            "softened_steps": int((rec["max_slack"][:, i] > 1e-4).sum()),
+        }
+    k_min = int(np.argmin(d.min(axis=1))) if d.size else None
+    pair_min = None
+    if k_min is not None:
+        pi, pj = pairs[int(np.argmin(d[k_min]))]
+        pair_min = [names[pi], names[pj]]
+    lam = rec["lam_P"]
+    bound = float(rec["theorem2_bound"])
+    lam_step = np.nanmax(np.where(landed[:-1], np.nan, lam), axis=1) if lam.size else lam
+    held = np.where(np.isfinite(lam_step), lam_step < bound, True)
+    all_modes = rec["modes"]
+    flying = all_modes != "landed"
+    return {
+        "scenario": cfg_dict["scenario"]["name"], "seed": cfg_dict["scenario"]["seed"],
+        "followers": M, "dt": float(rec["dt"]), "horizon": int(rec["horizon"]), "steps": steps,
+        "all_landed": bool(all(a["landed"] for a in agents.values())),
+        "last_landing_step": max((a["landing_step"] for a in agents.values()
+                                  if a["landing_step"] is not None), default=None),
+        "agents": agents,
+        "R": float(rec["R"]),
+        "min_pair_distance_m": float(d.min()) if d.size else None,
+        "min_pair_distance_at_s": float(fine_t[k_min]) if k_min is not None else None,
+        "min_pair": pair_min,
+        "min_hc": float(hc.min()),
+        "lambda_max_P": float(np.nanmax(lam)) if np.isfinite(lam).any() else None,
+        "theorem2_bound": bound,
+        "theorem2_holds": bool(held.all()),
+        "theorem2_first_step": int(np.argmax(held)) if held.any() else None,
+        "theorem2_failed_steps": int((~held).sum()),
+        "solve_ms": _pct(rec["solve_ms"]),
+        "leader_solve_ms": _pct(rec["leader_solve_ms"]),
+        "solver_failures": int(np.isin(all_modes, [MODE_SHIFTED, MODE_BRAKE]).sum()),
+        "modes": {m: int((all_modes == m).sum())
+                  for m in (MODE_OPTIMAL, MODE_ACCEPTABLE, MODE_SHIFTED, MODE_BRAKE, "landed")},
+        "softened_solves": int(((rec["max_slack"] > 1e-4) & flying).sum()),
+        "messages": messages,
+        "links": links or {},
+    }
