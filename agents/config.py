@@ -57,6 +57,8 @@ class FollowerCfg:
     q: list = _f([10.0, 10.0, 5.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0], doc="diagonal of Q_f (9)")
     input_rate_weight: float = _f(0.0, lo=0.0, doc="[choice] weight of ||u_k - u_{k-1}||^2, off")
     eps: float = _f(0.1, lo=1e-3, hi=1.0, doc="landing tolerance epsilon, m")
+    eps_sigmas: float = _f(2.5, lo=0.0, hi=5.0,
+                           doc="[choice] std devs of the platform estimate kept inside eps")
     thrust_min_g: float = _f(0.5, lo=0.0, hi=1.0, doc="minimum thrust, multiples of g")
     thrust_max_g: float = _f(1.5, lo=1.0, hi=4.0, doc="maximum thrust, multiples of g")
     tilt_max: float = _f(0.5, lo=0.05, hi=1.2, doc="|phi|,|theta| and their references, rad")
@@ -97,9 +99,11 @@ class SafetyCfg:
 
 @dataclass(frozen=True)
 class SolverCfg:
-    name: str = _f("fatrop", choices=("fatrop", "ipopt"), doc="NLP solver")
+    name: str = _f("fatrop", choices=("fatrop", "ipopt"),
+                   doc="NLP solver: fatrop (structure-exploiting) or ipopt (reference)")
     max_iter: int = _f(60, lo=1, hi=10000, doc="iteration limit per solve")
     tol: float = _f(1e-4, lo=1e-10, hi=1e-1, doc="solver tolerance")
+    mu_init: float = _f(1e-1, lo=1e-9, hi=10.0, doc="initial barrier parameter (warm starts)")
     accept_violation: float = _f(1e-3, lo=0.0, hi=1.0,
                                  doc="largest constraint violation of an accepted iterate")
 

@@ -21,6 +21,8 @@ from agents.predictor import BoatPredictor, Prediction, QuadPredictor
 from agents.rendezvous import follower_reference, landing_error
 
 LEADER = "leader"
+DECK_HEIGHT_MAX = 0.15  # m above the deck: a neighbour this low over the platform has landed
+DECK_SPEED_MAX = 0.3  # m/s relative to the deck
 
 MODE_OPTIMAL = "optimal"
 MODE_ACCEPTABLE = "acceptable"
@@ -78,6 +80,7 @@ class FollowerAgent:
         self.landed_step: int | None = None
         self.deck_offset: np.ndarray | None = None
         self.fallback_count = 0
+        self._lead_cache: tuple[int, Prediction] | None = None
 
     # -- inputs -------------------------------------------------------------------------
     def observe_leader(self, t_s: float, z: np.ndarray) -> None:
@@ -113,19 +116,45 @@ class FollowerAgent:
         return self._constant_track(self.last_meas[name])
 
     def leader_prediction(self, t: int) -> Prediction:
-        return self.boat.predict(t * self.dt, self.dt, self.N)
+        """The boat's N-step prediction at step t (computed once per step)."""
+        if self._lead_cache is None or self._lead_cache[0] != t:
+            self._lead_cache = (t, self.boat.predict(t * self.dt, self.dt, self.N))
+        return self._lead_cache[1]
 
     def track(self, name: str, t: int) -> tuple[Track, str]:
         """Neighbour (or leader) track and where it came from: plan / shift / ekf / naive."""
         if not self.cfg.predictor.use_ekf:
             return self._naive_track(name, t), "naive"
-        pred = None
+        pred, src_pred = None, "ekf"
         if self.collection.needs_prediction(name, t):
-            pred = (self.leader_prediction(t) if name == LEADER
-                    else self.quads[name].predict(t * self.dt, self.dt, self.N))
+            if name == LEADER:
+                pred = self.leader_prediction(t)
+            else:
+                pred = self.quads[name].predict(t * self.dt, self.dt, self.N)
+                deck = self._on_deck(pred, self.leader_prediction(t))
+                if deck is not None:
+                    pred, src_pred = deck, "deck"
         tr = self.collection.track(name, t, pred)
-        src = "ekf" if tr.age is None else ("plan" if tr.age == 0 else "shift")
+        src = src_pred if tr.age is None else ("plan" if tr.age == 0 else "shift")
         return tr, src
+
+    def _on_deck(self, pred: Prediction, lead: Prediction) -> Prediction | None:
+        """A neighbour seen resting on the deck rides with it: predict it so.
+
+        A silent follower that has landed keeps its place on the platform; predicting it
+        with a free constant-velocity model would inflate its uncertainty over the horizon
+        and keep the followers beside it from settling on their spots.
+        """
+        rel = pred.pos[0] - lead.pos[0]
+        on_deck = (rel[2] <= DECK_HEIGHT_MAX
+                   and np.hypot(rel[0], rel[1]) <= self.cfg.platform.radius
+                   and np.linalg.norm(pred.vel[0] - lead.vel[0]) <= DECK_SPEED_MAX)
+        if not on_deck:
+            return None
+        n = pred.pos.shape[0]
+        return Prediction(pos=lead.pos + rel, vel=lead.vel.copy(),
+                          pos_cov=np.repeat(pred.pos_cov[:1], n, 0),
+                          lam=np.full(n, float(pred.lam_max[0])))
 
     # -- the step -----------------------------------------------------------------------
     def step(self, t: int, x: np.ndarray) -> StepOutput:
@@ -135,10 +164,13 @@ class FollowerAgent:
         lam_pred = self.leader_prediction(t).lam_max if cfg.predictor.use_ekf else np.zeros(N + 1)
         out_common = {"lam_leader": float(np.max(lam_pred)), "lam_leader0": float(lam_pred[0])}
         err = landing_error(x, lead.pos[0], self.spot)
-        # The test is on the estimated platform position: keep one standard deviation of the
-        # estimate inside epsilon so that the true error is within epsilon too.
-        est = float(np.sqrt(lam_pred[0])) if cfg.predictor.use_ekf else 0.0  # one sigma
-        if self.landed_step is not None or err + est <= cfg.follower.eps:
+        # The test is on the estimated platform position, whose error is horizontal only (the
+        # deck height is known): keep eps_sigmas standard deviations of the estimate inside
+        # epsilon so that the true error is within epsilon too.
+        sigma = float(np.sqrt(lam_pred[0])) if cfg.predictor.use_ekf else 0.0
+        d = x[:3] - (lead.pos[0] + self.spot)
+        err_conf = float(np.hypot(np.hypot(d[0], d[1]) + cfg.follower.eps_sigmas * sigma, d[2]))
+        if self.landed_step is not None or err_conf <= cfg.follower.eps:
             if self.landed_step is None:
                 self.landed_step = t
                 self.deck_offset = x[:3] - lead.pos[0]

@@ -59,7 +59,7 @@ def _solver_options(cfg: Config, equality: list[bool]) -> tuple[str, dict]:
             "equality": equality,
             "print_time": False,
             "fatrop": {"print_level": 0, "max_iter": s.max_iter, "tol": s.tol,
-                       "mu_init": 1e-1, "bound_push": 1e-7},
+                       "mu_init": s.mu_init, "bound_push": 1e-7},
         }
     return "ipopt", {
         "expand": True,
@@ -109,29 +109,32 @@ class _StageNLP:
 
     def _solve(self, x0: np.ndarray, pv: np.ndarray, guess: np.ndarray) -> Solution:
         t0 = time.perf_counter()
-        args = {"x0": guess, "p": pv, "lbx": self.lbx, "ubx": self.ubx,
+        lbx, ubx = self.lbx, self.ubx
+        args = {"x0": guess, "p": pv, "lbx": lbx, "ubx": ubx,
                 "lbg": self.lbg, "ubg": self.ubg}
         if self._lam_g is not None:
             args["lam_g0"] = self._lam_g
+        raised = False
         try:
             res = self.solver(**args)
-            stats = self.solver.stats()
             wv = np.asarray(res["x"]).ravel()
             lam_g = np.asarray(res["lam_g"]).ravel()
-            solver_status = str(stats.get("return_status", stats.get("success")))
-            success = bool(stats.get("success", False))
-            iters = int(stats.get("iter_count", -1))
         except RuntimeError as exc:  # casadi raises on evaluation errors; never into the loop
-            wv, lam_g, solver_status, success, iters = guess, None, f"error: {exc}", False, -1
+            wv, lam_g, raised = guess, None, True
+            solver_status, success, iters = f"error: {exc}", False, -1
+        if not raised:
+            solver_status, success, iters = self._stats()
         solve_s = time.perf_counter() - t0
         states, inputs = self._unpack(wv)
         gv = np.asarray(self._gfun(wv, pv)).ravel()
         viol = float(max(np.max(self.lbg - gv, initial=0.0), np.max(gv - self.ubg, initial=0.0),
-                         np.max(self.lbx - wv, initial=0.0), np.max(wv - self.ubx, initial=0.0)))
+                         np.max(lbx - wv, initial=0.0), np.max(wv - ubx, initial=0.0)))
         finite = bool(np.all(np.isfinite(wv)))
         if not finite:
             viol = float("inf")
-        if success and finite and viol <= self.accept_violation:
+        if raised:
+            status = STATUS_FAILED
+        elif success and finite and viol <= self.accept_violation:
             status = STATUS_OPTIMAL
         elif finite and viol <= self.accept_violation:
             status = STATUS_ACCEPTABLE
@@ -148,6 +151,15 @@ class _StageNLP:
             states=states[:, : self.nx_phys].copy(),
             inputs=inputs[:, : self.nu_phys].copy(), solve_s=solve_s, iterations=iters,
             violation=viol, max_slack=float(slack.max(initial=0.0)), solver_status=solver_status)
+
+    def _stats(self) -> tuple[str, bool, int]:
+        """(return status, success, iterations) of the last solve."""
+        try:
+            stats = self.solver.stats()
+        except RuntimeError:  # some plugins fail to report a null status string
+            return "unknown", False, -1
+        return (str(stats.get("return_status", stats.get("success"))),
+                bool(stats.get("success", False)), int(stats.get("iter_count", -1)))
 
     def reset_warm_start(self) -> None:
         self._guess, self._lam_g = None, None

@@ -76,8 +76,10 @@ def compute_metrics(rec: dict[str, np.ndarray], cfg_dict: dict[str, Any],
         pair_min = [names[pi], names[pj]]
     lam = rec["lam_P"]
     bound = float(rec["theorem2_bound"])
-    lam_step = np.nanmax(np.where(landed[:-1], np.nan, lam), axis=1) if lam.size else lam
-    held = np.where(np.isfinite(lam_step), lam_step < bound, True)
+    # Theorem 2 per step, over the followers still flying (a landed one needs no prediction).
+    flying_lam = np.where(landed[:-1], -np.inf, np.nan_to_num(lam, nan=-np.inf))
+    lam_step = flying_lam.max(axis=1) if lam.size else np.zeros(0)
+    held = lam_step < bound
     all_modes = rec["modes"]
     flying = all_modes != "landed"
     return {
