@@ -6,6 +6,7 @@ key and what was allowed. Values marked [choice] in the docs are ours, not the p
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 import json
@@ -24,7 +25,7 @@ def _f(default, *, lo=None, hi=None, choices=None, doc=""):
     """A config field with its validation rule kept beside its default."""
     meta = {"lo": lo, "hi": hi, "choices": choices, "doc": doc}
     if isinstance(default, list | dict):
-        return field(default_factory=lambda: type(default)(default), metadata=meta)
+        return field(default_factory=lambda: copy.deepcopy(default), metadata=meta)
     return field(default=default, metadata=meta)
 
 
@@ -111,7 +112,7 @@ class SolverCfg:
 @dataclass(frozen=True)
 class PredictorCfg:
     use_ekf: bool = _f(True, doc="false: naive baseline, last received plan used unshifted")
-    meas_rate: float = _f(20.0, lo=1.0, hi=1000.0, doc="measurement rate, Hz")
+    meas_rate: float = _f(25.0, lo=1.0, hi=1000.0, doc="measurement rate, Hz")
     sigma_p: float = _f(0.1, lo=0.0, hi=10.0, doc="position measurement noise, m")
     sigma_psi: float = _f(0.05, lo=0.0, hi=3.0, doc="heading measurement noise, rad")
     q_u: float = _f(5e-4, lo=0.0, doc="boat surge process noise, m^2/s^3")
@@ -188,8 +189,12 @@ def _check_value(key: str, f: dataclasses.Field, value: Any) -> Any:
     elif ftype in ("str", str):
         if not isinstance(value, str):
             raise ConfigError(f"{key}: expected a string, got {value!r}")
-    elif ftype in ("list", list) and not isinstance(value, list):
-        raise ConfigError(f"{key}: expected a list, got {value!r}")
+    elif ftype in ("list", list):
+        if not isinstance(value, list):
+            raise ConfigError(f"{key}: expected a list, got {value!r}")
+        # numbers as floats, so that equal configs hash equally (10 == 10.0)
+        value = [float(v) if isinstance(v, int) and not isinstance(v, bool) else v
+                 for v in value]
     lo, hi, choices = meta.get("lo"), meta.get("hi"), meta.get("choices")
     if choices is not None and value not in choices:
         raise ConfigError(f"{key}: {value!r} is not one of {', '.join(map(repr, choices))}")
@@ -287,6 +292,13 @@ def validate(cfg: Config) -> None:
     if cfg.predictor.max_age > cfg.scenario.horizon:
         raise ConfigError(f"predictor.max_age: {cfg.predictor.max_age} is outside the allowed "
                           f"range [0, scenario.horizon={cfg.scenario.horizon}]")
+    per_step = cfg.scenario.dt * cfg.predictor.meas_rate
+    if abs(per_step - round(per_step)) > 1e-9 or round(per_step) < 1 \
+            or cfg.plant.substeps % round(per_step):
+        raise ConfigError(
+            f"predictor.meas_rate: {cfg.predictor.meas_rate} Hz must give a whole number of "
+            f"measurements per step (dt = {cfg.scenario.dt} s) that divides plant.substeps "
+            f"= {cfg.plant.substeps}")
     names = {f"f{i}" for i in range(1, cfg.scenario.followers + 1)} | {"leader"}
     for i, item in enumerate(cfg.comm.silent):
         key = f"comm.silent[{i}]"

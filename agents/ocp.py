@@ -109,6 +109,13 @@ class _StageNLP:
 
     def _solve(self, x0: np.ndarray, pv: np.ndarray, guess: np.ndarray) -> Solution:
         t0 = time.perf_counter()
+        if not (np.all(np.isfinite(pv)) and np.all(np.isfinite(guess))):
+            # Never hand non-finite numbers to a solver (fatrop spins on NaN): fail at once.
+            self._guess, self._lam_g = None, None
+            states, inputs = self._unpack(np.zeros_like(guess))
+            return Solution(STATUS_FAILED, np.zeros(self.nu_phys),
+                            states[:, : self.nx_phys], inputs[:, : self.nu_phys],
+                            time.perf_counter() - t0, 0, float("inf"), 0.0, "non-finite input")
         lbx, ubx = self.lbx, self.ubx
         args = {"x0": guess, "p": pv, "lbx": lbx, "ubx": ubx,
                 "lbg": self.lbg, "ubg": self.ubg}

@@ -22,25 +22,6 @@ class OUProcess:
         self.value = np.zeros(dim)
         self.sigma, self.tau, self.bound, self.rng = sigma, tau, bound, rng
 
-    def warmup_measurements(self, observers: list[str]) -> Measurements:
-        """Measurements the sensors streamed before t = 0 (predictor.warmup seconds).
-
-        The fleet hovers at its start and the boat keeps its initial velocity, so the
-        filters start the run with a converged estimate rather than a 1 m/s velocity prior.
-        """
-        pr = self.cfg.predictor
-        n = round(pr.warmup * pr.meas_rate)
-        x0, xl0, t0 = self.x.copy(), self.xl.copy(), self.t
-        vw = models.boat_world_velocity(self.xl)
-        meas = Measurements()
-        for k in range(n, 0, -1):
-            self.t = t0 - k / pr.meas_rate
-            self.xl = xl0.copy()
-            self.xl[0:2] = xl0[0:2] + vw * (self.t - t0)
-            meas.extend(self.measure(observers))
-        self.x, self.xl, self.t = x0, xl0, t0
-        return meas
-
     def advance(self, h: float) -> np.ndarray:
         a = np.exp(-h / self.tau)
         sd = self.sigma * np.sqrt(self.tau / 2.0 * (1.0 - a * a))
