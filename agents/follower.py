@@ -21,6 +21,7 @@ from agents.predictor import BoatPredictor, Prediction, QuadPredictor
 from agents.rendezvous import follower_reference, landing_error
 
 LEADER = "leader"
+DECK_HEIGHT = 0.0  # m: the platform is at sea level (paper: heave neglected)
 DECK_HEIGHT_MAX = 0.15  # m above the deck: a neighbour this low over the platform has landed
 DECK_SPEED_MAX = 0.3  # m/s relative to the deck
 
@@ -86,7 +87,7 @@ class FollowerAgent:
     def observe_leader(self, t_s: float, z: np.ndarray) -> None:
         """Boat pose measurement [x, y, psi] taken at time t_s (s)."""
         self.boat.update(t_s, z)
-        self.last_meas[LEADER] = np.array([z[0], z[1], self.cfg_deck()])
+        self.last_meas[LEADER] = np.array([z[0], z[1], DECK_HEIGHT])
 
     def observe(self, name: str, t_s: float, z: np.ndarray) -> None:
         """Position measurement (3,) of follower `name` at time t_s (s)."""
@@ -95,10 +96,6 @@ class FollowerAgent:
 
     def receive(self, plan: ReceivedPlan) -> bool:
         return self.collection.receive(plan)
-
-    @staticmethod
-    def cfg_deck() -> float:
-        return 0.0
 
     # -- what the follower believes -----------------------------------------------------
     def _constant_track(self, pos: np.ndarray) -> Track:

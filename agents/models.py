@@ -127,6 +127,13 @@ def quad_casadi(p: QuadParams, dt: float,
             for i, fr in enumerate(fractions)]
 
 
+def quad_rhs_casadi(p: QuadParams) -> ca.Function:
+    """Continuous quadrotor dynamics x_dot = f(x, u) as a CasADi function."""
+    x = ca.SX.sym("x", Q_NX)
+    u = ca.SX.sym("u", Q_NU)
+    return ca.Function("quad_rhs", [x, u], [ca.vertcat(*_quad_rhs(x, u, p, ca))])
+
+
 def boat_casadi(p: BoatParams, dt: float) -> ca.Function:
     """One RK4 step of length dt of the boat as a CasADi function."""
     x = ca.SX.sym("x", B_NX)

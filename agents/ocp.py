@@ -107,7 +107,7 @@ class _StageNLP:
         ui = np.vstack([inputs[1:], inputs[-1:]])
         return self._pack(st, ui)
 
-    def _solve(self, x0: np.ndarray, pv: np.ndarray, guess: np.ndarray) -> Solution:
+    def _solve(self, pv: np.ndarray, guess: np.ndarray) -> Solution:
         t0 = time.perf_counter()
         if not (np.all(np.isfinite(pv)) and np.all(np.isfinite(guess))):
             # Never hand non-finite numbers to a solver (fatrop spins on NaN): fail at once.
@@ -199,8 +199,7 @@ class FollowerOCP(_StageNLP):
         qp = models.QuadParams()
         self.quad = qp
         F = models.quad_casadi(qp, sc.dt)[0]
-        xs, us = ca.SX.sym("x", nq), ca.SX.sym("u", models.Q_NU)
-        acc = ca.Function("acc", [xs, us], [ca.vertcat(*models._quad_rhs(xs, us, qp, ca))[3:6]])
+        rhs = models.quad_rhs_casadi(qp)
 
         P_x0 = ca.SX.sym("x0", nq)
         P_ref = ca.SX.sym("xref", nq, N + 1)
@@ -253,7 +252,7 @@ class FollowerOCP(_StageNLP):
             add(X[k + 1] - ca.vertcat(F(xk, uk), U[k][self.nu_phys:]), 0.0, 0.0, True)
             if k > 0:  # node k is the end point of step k-1
                 safety(xk[0:3], (k - 1) * nf + nf - 1, s_col, s_hc)
-            a = acc(xk, uk)
+            a = rhs(xk, uk)[models.QVEL]
             for fi, fr in enumerate(self.fractions[:-1]):
                 h = fr * dt
                 safety(xk[0:3] + h * xk[3:6] + 0.5 * h * h * a, k * nf + fi, s_col, s_hc)
@@ -315,7 +314,7 @@ class FollowerOCP(_StageNLP):
             guess = self._guess if self._guess is not None else self.hover_guess(x0)
             guess = guess.copy()
             guess[: self.nx_phys] = x0
-        return self._solve(x0, pv, guess)
+        return self._solve(pv, guess)
 
 
 class LeaderOCP(_StageNLP):
@@ -378,10 +377,10 @@ class LeaderOCP(_StageNLP):
         else:
             guess = self._guess.copy()
         guess[: self.nx] = x0
-        return self._solve(x0, pv, guess)
+        return self._solve(pv, guess)
 
 
-def leader_reference(cfg: Config, t: float, x0_pose: np.ndarray | None = None) -> np.ndarray:
+def leader_reference(cfg: Config, t: float) -> np.ndarray:
     """The boat's reference over the horizon from time t: (N+1, 6) [x, y, psi, u, v, r].
 
     A straight line at `leader.speed` along `leader.heading` from the origin, or a gentle arc

@@ -46,19 +46,15 @@ def bench_solvers(cfg: Config, seeds: list[int]) -> dict:
 
     twin_cfg = dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver, name="ipopt"))
     log: list = []
-    orig = runner.FollowerAgent.__init__
 
-    def init(self, c, name, spot, neighbours):
-        orig(self, c, name, spot, neighbours)
-        self.ocp = _Shadowed(self.ocp, FollowerOCP(twin_cfg, len(neighbours)), log)
+    def make_follower(c, name, spot, neighbours):
+        agent = runner.FollowerAgent(c, name, spot, neighbours)
+        agent.ocp = _Shadowed(agent.ocp, FollowerOCP(twin_cfg, len(neighbours)), log)
+        return agent
 
-    runner.FollowerAgent.__init__ = init
-    try:
-        for seed in seeds:
-            c = dataclasses.replace(cfg, scenario=dataclasses.replace(cfg.scenario, seed=seed))
-            runner.run_inproc(c)
-    finally:
-        runner.FollowerAgent.__init__ = orig
+    for seed in seeds:
+        c = dataclasses.replace(cfg, scenario=dataclasses.replace(cfg.scenario, seed=seed))
+        runner.run_inproc(c, make_follower=make_follower)
     a = np.array([(r[0], r[2], r[3], r[5]) for r in log])
     ok_main = np.mean([r[1] != "failed" for r in log])
     ok_ref = np.mean([r[4] != "failed" for r in log])

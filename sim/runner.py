@@ -47,8 +47,13 @@ def _feed(followers: dict[str, FollowerAgent], meas: Measurements) -> None:
             followers[obs].observe(target, t, z)
 
 
-def run_inproc(cfg: Config, progress: Callable[[int, int], None] | None = None) -> RunResult:
-    """Run the scenario to the end (all landed or max_steps); returns the full record."""
+def run_inproc(cfg: Config, progress: Callable[[int, int], None] | None = None,
+               make_follower: Callable[..., FollowerAgent] = FollowerAgent) -> RunResult:
+    """Run the scenario to the end (all landed or max_steps); returns the full record.
+
+    `make_follower(cfg, name, spot, neighbours)` builds each follower (the benchmark wraps
+    the OCP of each one with a reference solver).
+    """
     sc = cfg.scenario
     N, M, S = sc.horizon, sc.followers, sc.max_steps
     names = follower_names(M)
@@ -57,7 +62,7 @@ def run_inproc(cfg: Config, progress: Callable[[int, int], None] | None = None) 
     world = World(cfg, rng_world)
     comm = CommModel(cfg.comm, rng_comm)
     leader = LeaderAgent(cfg)
-    followers = {n: FollowerAgent(cfg, n, spots[i], [m for m in names if m != n])
+    followers = {n: make_follower(cfg, n, spots[i], [m for m in names if m != n])
                  for i, n in enumerate(names)}
     _feed(followers, world.warmup_measurements(names))
     _feed(followers, world.measure(names))

@@ -259,24 +259,17 @@ def test_fatrop_nan_x0_returns_failed(focp):
     assert value[0] == STATUS_FAILED and value[2] == STATUS_OPTIMAL
 
 
-def test_ipopt_leader_nan_returns_failed(locp_ipopt):
+@pytest.mark.parametrize("fixture,timeout", [("locp_ipopt", 20.0), ("locp", 3.0)])
+def test_leader_nan_returns_failed(fixture, timeout, request):
+    ocp = request.getfixturevalue(fixture)
+
     def run():
-        locp_ipopt.reset_warm_start()
+        ocp.reset_warm_start()
         x0 = np.zeros(6)
         x0[0] = np.nan
-        return locp_ipopt.solve(x0, np.zeros((locp_ipopt.N + 1, 6))).status
+        return ocp.solve(x0, np.zeros((ocp.N + 1, 6))).status
 
-    assert _run_in_child(run, timeout=20.0) == ("ok", STATUS_FAILED)
-
-
-def test_fatrop_leader_nan_returns_failed(locp):
-    def run():
-        locp.reset_warm_start()
-        x0 = np.zeros(6)
-        x0[0] = np.nan
-        return locp.solve(x0, np.zeros((locp.N + 1, 6))).status
-
-    assert _run_in_child(run, timeout=3.0) == ("ok", STATUS_FAILED)
+    assert _run_in_child(run, timeout=timeout) == ("ok", STATUS_FAILED)
 
 
 # --- (f) the leader ----------------------------------------------------------------------------
