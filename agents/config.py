@@ -94,6 +94,8 @@ class SafetyCfg:
     predicted_steps: int = _f(4, lo=1, hi=100,
                               doc="[choice] horizon steps over which EKF-predicted neighbour "
                                   "points are constrained (paper's remark: the sets grow)")
+    intersample_order: int = _f(1, lo=1, hi=2,
+                                doc="Taylor order of the intermediate points (1: p + h v)")
     tighten: bool = _f(True, doc="tighten by sqrt(s lambda_max(P)) against EKF predictions")
     soft_penalty: float = _f(1e4, lo=0.0, doc="L1 exact-penalty weight of constraint slacks")
 
@@ -103,7 +105,9 @@ class SolverCfg:
     name: str = _f("fatrop", choices=("fatrop", "ipopt"),
                    doc="NLP solver: fatrop (structure-exploiting) or ipopt (reference)")
     max_iter: int = _f(60, lo=1, hi=10000, doc="iteration limit per solve")
-    tol: float = _f(1e-4, lo=1e-10, hi=1e-1, doc="solver tolerance")
+    tol: float = _f(1e-3, lo=1e-10, hi=1e-1, doc="solver tolerance")
+    codegen: bool = _f(False, doc="compile the NLP functions to C (cached on disk; "
+                                 "the first build of a problem takes ~20 s)")
     mu_init: float = _f(1e-1, lo=1e-9, hi=10.0, doc="initial barrier parameter (warm starts)")
     accept_violation: float = _f(1e-3, lo=0.0, hi=1.0,
                                  doc="largest constraint violation of an accepted iterate")

@@ -9,7 +9,7 @@ from agents.config import FollowerCfg
 
 
 def brake_input(x: np.ndarray, qp: models.QuadParams, fc: FollowerCfg,
-                gain: float = 1.5) -> np.ndarray:
+                gain: float = 1.0) -> np.ndarray:
     """Input that brakes a quadrotor towards hover where it is: (4,) within the input bounds.
 
     Desired acceleration a = -gain * v (all axes), mapped through the yaw to attitude

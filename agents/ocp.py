@@ -16,11 +16,13 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
 from agents import models
+from agents.codegen import compiled_library
 from agents.config import Config
 from agents.constraints import h_c
 
@@ -85,8 +87,14 @@ class _StageNLP:
         self.ubg = np.concatenate(ubg)
         plugin, opts = _solver_options(cfg, eq)
         nlp = {"x": self._w, "p": p, "f": cost, "g": self._g}
-        self.solver = ca.nlpsol(f"{type(self).__name__}_{plugin}", plugin, nlp, opts)
-        self._gfun = ca.Function("g", [self._w, p], [self._g])
+        name = f"{type(self).__name__}_{plugin}"
+        self.solver = ca.nlpsol(name, plugin, nlp, opts)
+        self.compiled: Path | None = None
+        if cfg.solver.codegen:
+            self.compiled = compiled_library(self.solver)
+            if self.compiled is not None:
+                opts = {k: v for k, v in opts.items() if k != "expand"}
+                self.solver = ca.nlpsol(name, plugin, str(self.compiled), opts)
         self.accept_violation = cfg.solver.accept_violation
         self._guess: np.ndarray | None = None
         self._lam_g: np.ndarray | None = None
@@ -125,15 +133,15 @@ class _StageNLP:
         try:
             res = self.solver(**args)
             wv = np.asarray(res["x"]).ravel()
+            gv = np.asarray(res["g"]).ravel()
             lam_g = np.asarray(res["lam_g"]).ravel()
         except RuntimeError as exc:  # casadi raises on evaluation errors; never into the loop
-            wv, lam_g, raised = guess, None, True
+            wv, gv, lam_g, raised = guess, np.full(self.lbg.shape, np.nan), None, True
             solver_status, success, iters = f"error: {exc}", False, -1
         if not raised:
             solver_status, success, iters = self._stats()
         solve_s = time.perf_counter() - t0
         states, inputs = self._unpack(wv)
-        gv = np.asarray(self._gfun(wv, pv)).ravel()
         viol = float(max(np.max(self.lbg - gv, initial=0.0), np.max(gv - self.ubg, initial=0.0),
                          np.max(lbx - wv, initial=0.0), np.max(wv - ubx, initial=0.0)))
         finite = bool(np.all(np.isfinite(wv)))
@@ -150,6 +158,10 @@ class _StageNLP:
         if status != STATUS_FAILED:
             self._guess = self.shifted_guess(states, inputs)
             self._lam_g = lam_g if lam_g is not None and np.all(np.isfinite(lam_g)) else None
+        elif finite:
+            # A failed solve still ends near a good plan: warm-start the next one from its
+            # last iterate rather than from a cold hover guess.
+            self._guess, self._lam_g = self.shifted_guess(states, inputs), None
         else:
             self._guess, self._lam_g = None, None
         slack = states[:, self.nx_phys:]
@@ -252,7 +264,7 @@ class FollowerOCP(_StageNLP):
             add(X[k + 1] - ca.vertcat(F(xk, uk), U[k][self.nu_phys:]), 0.0, 0.0, True)
             if k > 0:  # node k is the end point of step k-1
                 safety(xk[0:3], (k - 1) * nf + nf - 1, s_col, s_hc)
-            a = rhs(xk, uk)[models.QVEL]
+            a = rhs(xk, uk)[models.QVEL] if sf.intersample_order == 2 else 0
             for fi, fr in enumerate(self.fractions[:-1]):
                 h = fr * dt
                 safety(xk[0:3] + h * xk[3:6] + 0.5 * h * h * a, k * nf + fi, s_col, s_hc)

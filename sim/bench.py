@@ -24,6 +24,7 @@ class _Shadowed:
 
     def __init__(self, main: FollowerOCP, twin: FollowerOCP, log: list):
         self._main, self._twin, self._log = main, twin, log
+        self.cold = True  # the first solve of a follower starts from nothing
 
     def __getattr__(self, name):
         return getattr(self._main, name)
@@ -32,7 +33,8 @@ class _Shadowed:
         sol = self._main.solve(*args, **kwargs)
         ref = self._twin.solve(*args, **kwargs)
         self._log.append((sol.solve_s * 1e3, sol.status, sol.iterations,
-                          ref.solve_s * 1e3, ref.status, ref.iterations))
+                          ref.solve_s * 1e3, ref.status, ref.iterations, self.cold))
+        self.cold = False
         return sol
 
 
@@ -59,11 +61,14 @@ def bench_solvers(cfg: Config, seeds: list[int]) -> dict:
     ok_main = np.mean([r[1] != "failed" for r in log])
     ok_ref = np.mean([r[4] != "failed" for r in log])
     main, ref = _stats(a[:, 0]), _stats(a[:, 2])
+    warm = np.array([not r[6] for r in log])
+    main_w, ref_w = _stats(a[warm, 0]), _stats(a[warm, 2])
     return {
         "scenario": cfg.scenario.name, "seeds": seeds, "solves": len(log),
         "neighbours": cfg.scenario.followers - 1, "horizon": cfg.scenario.horizon,
         "solver": cfg.solver.name, "reference": "ipopt",
         "solve_ms": {cfg.solver.name: main, "ipopt": ref},
+        "solve_ms_warm": {cfg.solver.name: main_w, "ipopt": ref_w},
         "iterations_median": {cfg.solver.name: float(np.median(a[:, 1])),
                               "ipopt": float(np.median(a[:, 3]))},
         "success_rate": {cfg.solver.name: float(ok_main), "ipopt": float(ok_ref)},
@@ -80,11 +85,13 @@ def markdown(res: dict) -> str:
     s, r = res["solver"], res["reference"]
     rows = ["| solver | median ms | p95 | p99 | max | median iters | success |",
             "|---|---|---|---|---|---|---|"]
-    for name in (s, r):
-        v = res["solve_ms"][name]
-        rows.append(f"| {name} | {v['median']:.2f} | {v['p95']:.2f} | {v['p99']:.2f} | "
-                    f"{v['max']:.2f} | {res['iterations_median'][name]:.0f} | "
-                    f"{100 * res['success_rate'][name]:.1f}% |")
+    for key, label in (("solve_ms", "all"), ("solve_ms_warm", "warm (not the first)")):
+        for name in (s, r):
+            v = res[key][name]
+            rows.append(f"| {name}, {label} | {v['median']:.2f} | {v['p95']:.2f} | "
+                        f"{v['p99']:.2f} | {v['max']:.2f} | "
+                        f"{res['iterations_median'][name]:.0f} | "
+                        f"{100 * res['success_rate'][name]:.1f}% |")
     rows.append(f"\n{res['solves']} follower solves ({res['neighbours']} neighbours, "
                 f"N = {res['horizon']}), seeds {res['seeds']}; ipopt / {s}: "
                 f"median x{res['ratio_median']:.2f}, p99 x{res['ratio_p99']:.2f}.")

@@ -70,6 +70,10 @@ def summary(m: dict) -> str:
     if s["count"]:
         lines.append(f"  follower solves: median {s['median']:.1f} ms, p95 {s['p95']:.1f}, "
                      f"p99 {s['p99']:.1f}, max {s['max']:.1f}; fallbacks {m['solver_failures']}")
+        w = m["solve_ms_steady"]
+        if w["count"]:
+            lines.append(f"    after the cold first step: median {w['median']:.1f} ms, "
+                         f"p99 {w['p99']:.1f}, max {w['max']:.1f}")
     msg = m["messages"]
     lines.append(f"  messages: sent {msg['sent']}, delivered {msg['delivered']}, "
                  f"dropped {msg['dropped']}   wall {m['wall_s']:.1f} s")

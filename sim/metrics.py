@@ -100,6 +100,8 @@ def compute_metrics(rec: dict[str, np.ndarray], cfg_dict: dict[str, Any],
         "theorem2_first_step": int(np.argmax(held)) if held.any() else None,
         "theorem2_failed_steps": int((~held).sum()),
         "solve_ms": _pct(rec["solve_ms"]),
+        # without step 0, the cold sequential initialisation (the paper's remark)
+        "solve_ms_steady": _pct(rec["solve_ms"][1:]),
         "leader_solve_ms": _pct(rec["leader_solve_ms"]),
         "solver_failures": int(np.isin(all_modes, [MODE_SHIFTED, MODE_BRAKE]).sum()),
         "modes": {m: int((all_modes == m).sum())

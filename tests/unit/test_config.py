@@ -34,7 +34,9 @@ def test_defaults_load_with_the_papers_numbers(default_cfg):
 
 def test_paper_toml_loads_and_equals_the_defaults(default_cfg):
     cfg = load_config(PAPER)
-    assert cfg.to_dict() == default_cfg.to_dict()
+    expected = default_cfg.to_dict()
+    expected["solver"]["codegen"] = True  # the one setting the paper file adds
+    assert cfg.to_dict() == expected
     assert cfg.scenario.name == "paper"
 
 
@@ -217,7 +219,7 @@ def test_digest_stable_and_sensitive(default_cfg):
 
 
 def test_digest_of_equal_configs_is_equal(default_cfg):
-    cfg = load_config(PAPER)
+    cfg = load_config(PAPER, ["solver.codegen=false"])  # q = [10, ...] in the file, ints
     assert cfg.to_dict() == default_cfg.to_dict()
     assert cfg.digest() == default_cfg.digest()
 

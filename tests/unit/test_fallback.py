@@ -93,10 +93,6 @@ def test_brake_plan_brings_a_2mps_follower_to_rest_within_bounds(psi):
             atol=1e-12)
 
 
-@pytest.mark.xfail(strict=True, reason="fallback.py brake_input/brake_plan: the braking law "
-                   "(default gain 1.5 through the 0.2 s attitude lag, held 0.2 s per step) is "
-                   "under-damped: from 2 m/s the speed drops to ~0.01 m/s at step 7, reverses "
-                   "and rebounds to ~0.05 m/s at step 9 instead of decreasing monotonically")
 def test_brake_plan_speed_decreases_monotonically():
     v0 = 2.0 * np.array([math.cos(0.3), math.sin(0.3), 0.0])
     states, _ = brake_plan(_moving(v0), N, DT, QP, FC)

@@ -29,13 +29,19 @@ R_EFF = 1.1
 
 # --- fixtures: every OCP is built once per module ----------------------------------------
 @pytest.fixture(scope="module")
-def focp(default_cfg):
-    return FollowerOCP(default_cfg, 1)
+def ref_cfg():
+    """Defaults solved to 1e-4 (the run default, 1e-3, is looser than these known answers)."""
+    return load_config(overrides=["solver.tol=1e-4"])
 
 
 @pytest.fixture(scope="module")
-def focp0(default_cfg):
-    return FollowerOCP(default_cfg, 0)
+def focp(ref_cfg):
+    return FollowerOCP(ref_cfg, 1)
+
+
+@pytest.fixture(scope="module")
+def focp0(ref_cfg):
+    return FollowerOCP(ref_cfg, 0)
 
 
 @pytest.fixture(scope="module")

@@ -49,7 +49,7 @@ def test_undisturbed_boat_and_hovering_followers_stay_put():
 
 
 def test_advance_returns_fine_positions_ending_at_the_state():
-    w = _world(OFF, "leader.speed=1.0", "plant.substeps=10")
+    w = _world(OFF, "leader.speed=1.0", "plant.substeps=10", "predictor.meas_rate=25")
     for i in range(6):
         w.x[i, 3] = 1.0  # drifting along +x at 1 m/s, hover thrust
     x0 = w.x.copy()
