@@ -80,7 +80,6 @@ class FollowerAgent:
         self.prev: tuple[int, np.ndarray, np.ndarray] | None = None  # (step, states, inputs)
         self.landed_step: int | None = None
         self.deck_offset: np.ndarray | None = None
-        self.fallback_count = 0
         self._lead_cache: tuple[int, Prediction] | None = None
 
     # -- inputs -------------------------------------------------------------------------
@@ -188,14 +187,12 @@ class FollowerAgent:
             tr, src = self.track(name, t)
             sources[name] = src
             nb_pos[j] = hermite_points(tr.pos, tr.vel, fr, self.dt)
-            lam = np.maximum(tr.lam[:-1], tr.lam[1:])
-            lam = np.where(np.logical_or(tr.predicted[:-1], tr.predicted[1:]), lam, 0.0)
-            if not sf.tighten:
-                lam = np.zeros_like(lam)
+            # a step is predicted when either of its end points comes from the EKF
+            pred = np.logical_or(tr.predicted[:-1], tr.predicted[1:])
+            lam = np.where(pred & sf.tighten, np.maximum(tr.lam[:-1], tr.lam[1:]), 0.0)
             rad = tightened_radius(sf.R, lam, sf.p, sf.margin)
             # Beyond predicted_steps an EKF prediction is too uncertain to constrain against
             # (its tightened set would swallow the platform); the receding horizon replans.
-            pred = np.logical_or(tr.predicted[:-1], tr.predicted[1:])
             far = pred & (np.arange(N) >= sf.predicted_steps)
             nb_rad[j] = np.where(far, 0.0, rad)[:, None]
         xref = follower_reference(lead.pos, lead.vel, self.spot,
@@ -212,9 +209,7 @@ class FollowerAgent:
                  "landing_error": err, "sources": sources, **common}
         if sol.ok and np.all(np.isfinite(sol.u0)):
             self.prev = (t, sol.states, sol.inputs)
-            self.fallback_count = 0
             return StepOutput(sol.status, self._clip(sol.u0), sol.states, **stats)
-        self.fallback_count += 1
         if self.prev is not None:
             shifted = shifted_plan(self.prev[1], self.prev[2], t - self.prev[0])
             if shifted is not None:

@@ -124,44 +124,35 @@ class _StageNLP:
             return Solution(STATUS_FAILED, np.zeros(self.nu_phys),
                             states[:, : self.nx_phys], inputs[:, : self.nu_phys],
                             time.perf_counter() - t0, 0, float("inf"), 0.0, "non-finite input")
-        lbx, ubx = self.lbx, self.ubx
-        args = {"x0": guess, "p": pv, "lbx": lbx, "ubx": ubx,
+        args = {"x0": guess, "p": pv, "lbx": self.lbx, "ubx": self.ubx,
                 "lbg": self.lbg, "ubg": self.ubg}
         if self._lam_g is not None:
             args["lam_g0"] = self._lam_g
-        raised = False
         try:
             res = self.solver(**args)
-            wv = np.asarray(res["x"]).ravel()
-            gv = np.asarray(res["g"]).ravel()
-            lam_g = np.asarray(res["lam_g"]).ravel()
         except RuntimeError as exc:  # casadi raises on evaluation errors; never into the loop
-            wv, gv, lam_g, raised = guess, np.full(self.lbg.shape, np.nan), None, True
-            solver_status, success, iters = f"error: {exc}", False, -1
-        if not raised:
+            res, solver_status, success, iters = None, f"error: {exc}", False, -1
+        else:
             solver_status, success, iters = self._stats()
         solve_s = time.perf_counter() - t0
+        wv = guess if res is None else np.asarray(res["x"]).ravel()
         states, inputs = self._unpack(wv)
-        viol = float(max(np.max(self.lbg - gv, initial=0.0), np.max(gv - self.ubg, initial=0.0),
-                         np.max(lbx - wv, initial=0.0), np.max(wv - ubx, initial=0.0)))
-        finite = bool(np.all(np.isfinite(wv)))
-        if not finite:
-            viol = float("inf")
-        if raised:
-            status = STATUS_FAILED
-        elif success and finite and viol <= self.accept_violation:
-            status = STATUS_OPTIMAL
-        elif finite and viol <= self.accept_violation:
-            status = STATUS_ACCEPTABLE
-        else:
-            status = STATUS_FAILED
-        if status != STATUS_FAILED:
+        viol = float("inf")
+        if res is not None and np.all(np.isfinite(wv)):
+            gv = np.asarray(res["g"]).ravel()
+            viol = float(max(np.max(self.lbg - gv, initial=0.0),
+                             np.max(gv - self.ubg, initial=0.0),
+                             np.max(self.lbx - wv, initial=0.0),
+                             np.max(wv - self.ubx, initial=0.0)))
+        feasible = viol <= self.accept_violation
+        status = (STATUS_FAILED if not feasible else
+                  STATUS_OPTIMAL if success else STATUS_ACCEPTABLE)
+        if feasible or viol < float("inf"):
+            # A failed but finite solve still ends near a good plan: warm-start the next one
+            # from its last iterate rather than from a cold hover guess.
             self._guess = self.shifted_guess(states, inputs)
-            self._lam_g = lam_g if lam_g is not None and np.all(np.isfinite(lam_g)) else None
-        elif finite:
-            # A failed solve still ends near a good plan: warm-start the next one from its
-            # last iterate rather than from a cold hover guess.
-            self._guess, self._lam_g = self.shifted_guess(states, inputs), None
+            lam_g = np.asarray(res["lam_g"]).ravel()
+            self._lam_g = lam_g if feasible and np.all(np.isfinite(lam_g)) else None
         else:
             self._guess, self._lam_g = None, None
         slack = states[:, self.nx_phys:]
@@ -194,8 +185,9 @@ class FollowerOCP(_StageNLP):
     Stage layout (fatrop-friendly, every constraint local to its stage):
     x_k = [quadrotor state (9), slack_col, slack_hc], u_k = [T, phi_ref, theta_ref,
     psi_rate_ref, next slack_col, next slack_hc]. Node k's constraints use the slacks of x_k;
-    the intermediate points inside step k (fractions < 1) are second-order Taylor expansions
-    from x_k (error ~ jerk h^3 / 6, a few mm at h = 0.1 s, covered by the margin).
+    the intermediate points inside step k (fractions < 1) are Taylor expansions from x_k of
+    order `safety.intersample_order` (1: p + h v, error ~ a h^2 / 2, a few cm at h = 0.1 s;
+    2: adds the acceleration, error ~ jerk h^3 / 6), covered by the margin.
     """
 
     def __init__(self, cfg: Config, n_neighbours: int):
