@@ -11,6 +11,8 @@ import numpy as np
 from agents.constraints import h_c, scaled_distance
 from agents.follower import MODE_ACCEPTABLE, MODE_BRAKE, MODE_OPTIMAL, MODE_SHIFTED
 
+HOLD_SPEED = 0.5  # m/s: a follower slower than this at the end, above the funnel, is holding
+
 
 def _pct(values: np.ndarray) -> dict[str, float | None]:
     v = values[np.isfinite(values)]
@@ -81,11 +83,17 @@ def compute_metrics(rec: dict[str, np.ndarray], cfg_dict: dict[str, Any],
     lam_step = flying_lam.max(axis=1) if lam.size else np.zeros(0)
     held = lam_step < bound
     all_modes = rec["modes"]
+    # how the run ended: all landed, or the others hovering clear of everything (a safe hold)
+    flying_end = ~landed[-1]
+    speeds = np.linalg.norm(rec["x"][-1, :, 3:6], axis=1)
+    holding = bool(np.all(speeds[flying_end] < HOLD_SPEED) and np.all(hc[-1, flying_end] > 0.0))
+    outcome = "landed" if not flying_end.any() else ("safe_hold" if holding else "in_flight")
     flying = all_modes != "landed"
     return {
         "scenario": cfg_dict["scenario"]["name"], "seed": cfg_dict["scenario"]["seed"],
         "followers": M, "dt": float(rec["dt"]), "horizon": int(rec["horizon"]), "steps": steps,
         "all_landed": bool(all(a["landed"] for a in agents.values())),
+        "outcome": outcome,
         "last_landing_step": max((a["landing_step"] for a in agents.values()
                                   if a["landing_step"] is not None), default=None),
         "agents": agents,
