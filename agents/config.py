@@ -106,6 +106,9 @@ class SolverCfg:
                    doc="NLP solver: fatrop (structure-exploiting) or ipopt (reference)")
     max_iter: int = _f(60, lo=1, hi=10000, doc="iteration limit per solve")
     tol: float = _f(1e-3, lo=1e-10, hi=1e-1, doc="solver tolerance")
+    max_shift_steps: int = _f(20, lo=0, hi=1000,
+                              doc="failed solves in a row flown on the shifted previous plan "
+                                  "before braking to a hover")
     codegen: bool = _f(False, doc="compile the NLP functions to C (cached on disk; "
                                  "the first build of a problem takes ~20 s)")
     mu_init: float = _f(1e-1, lo=1e-9, hi=10.0, doc="initial barrier parameter (warm starts)")
@@ -145,6 +148,9 @@ class CommCfg:
     silent: list = _f([{"agent": "f1", "from_step": 10}],
                       doc="agents that lose every link: [{agent, from_step, until_step?}]")
     loss: float = _f(0.0, lo=0.0, hi=1.0, doc="Bernoulli loss probability on every link")
+    network: dict = _f({}, doc="link model of the shaper: {default, links, blackouts} "
+                               "(docs/NETWORK.md)")
+    network_changes: list = _f([], doc="[{at_step, network}]: model changes during the run")
     sequential_first: bool = _f(True, doc="first iteration solved sequentially (paper's remark)")
 
 
@@ -193,6 +199,9 @@ def _check_value(key: str, f: dataclasses.Field, value: Any) -> Any:
     elif ftype in ("str", str):
         if not isinstance(value, str):
             raise ConfigError(f"{key}: expected a string, got {value!r}")
+    elif ftype in ("dict", dict):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key}: expected a table, got {value!r}")
     elif ftype in ("list", list):
         if not isinstance(value, list):
             raise ConfigError(f"{key}: expected a list, got {value!r}")
@@ -296,6 +305,7 @@ def validate(cfg: Config) -> None:
     if cfg.predictor.max_age > cfg.scenario.horizon:
         raise ConfigError(f"predictor.max_age: {cfg.predictor.max_age} is outside the allowed "
                           f"range [0, scenario.horizon={cfg.scenario.horizon}]")
+    _validate_network(cfg)
     per_step = cfg.scenario.dt * cfg.predictor.meas_rate
     if abs(per_step - round(per_step)) > 1e-9 or round(per_step) < 1 \
             or cfg.plant.substeps % round(per_step):
@@ -318,6 +328,26 @@ def validate(cfg: Config) -> None:
             v = item.get(k, 0)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ConfigError(f"{key}.{k}: expected an integer >= 0, got {v!r}")
+
+
+def _validate_network(cfg: Config) -> None:
+    from agents.shaper import ShaperModel  # the shaper's own checks, named by our key
+
+    try:
+        model = ShaperModel.from_dict(cfg.comm.network)
+    except ValueError as exc:
+        raise ConfigError(f"comm.network: {exc}") from exc
+    for i, item in enumerate(cfg.comm.network_changes):
+        key = f"comm.network_changes[{i}]"
+        if not isinstance(item, dict) or set(item) != {"at_step", "network"}:
+            raise ConfigError(f"{key}: expected a table with at_step and network")
+        if isinstance(item["at_step"], bool) or not isinstance(item["at_step"], int) \
+                or item["at_step"] < 0:
+            raise ConfigError(f"{key}.at_step: expected an integer >= 0")
+        try:
+            model = model.updated(item["network"])
+        except (ValueError, TypeError, AttributeError) as exc:
+            raise ConfigError(f"{key}.network: {exc}") from exc
 
 
 def iter_fields(cls: type = Config, prefix: str = ""):

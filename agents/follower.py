@@ -210,7 +210,7 @@ class FollowerAgent:
         if sol.ok and np.all(np.isfinite(sol.u0)):
             self.prev = (t, sol.states, sol.inputs)
             return StepOutput(sol.status, self._clip(sol.u0), sol.states, **stats)
-        if self.prev is not None:
+        if self.prev is not None and t - self.prev[0] <= self.cfg.solver.max_shift_steps:
             shifted = shifted_plan(self.prev[1], self.prev[2], t - self.prev[0])
             if shifted is not None:
                 states, inputs = shifted

@@ -37,8 +37,8 @@ def write_results(result, out: Path, wall_s: float, plots: bool = True) -> dict:
 
     out.mkdir(parents=True, exist_ok=True)
     cfg = result.config
-    links = {f"{s}->{d}": vars(v) for (s, d), v in sorted(result.comm.stats.items())}
-    metrics = compute_metrics(result.record, cfg.to_dict(), result.comm.totals(), links)
+    metrics = compute_metrics(result.record, cfg.to_dict(), result.comm.totals(),
+                              result.comm.link_report())
     metrics["config_digest"] = cfg.digest()
     metrics["wall_s"] = wall_s
     metrics["realtime_factor"] = metrics["steps"] * metrics["dt"] / max(wall_s, 1e-9)

@@ -18,7 +18,7 @@ from agents.collection import ReceivedPlan
 from agents.config import Config
 from agents.follower import LEADER, MODE_LANDED, FollowerAgent, StepOutput
 from agents.leader import LeaderAgent
-from agents.links import CommModel
+from agents.links import CommModel, arrival_step
 from agents.rendezvous import follower_names, landing_spots, sequential_order, theorem2
 from sim.world import Measurements, World
 
@@ -60,7 +60,7 @@ def run_inproc(cfg: Config, progress: Callable[[int, int], None] | None = None,
     spots = landing_spots(cfg)
     rng_world, rng_comm = _streams(sc.seed)
     world = World(cfg, rng_world)
-    comm = CommModel(cfg.comm, rng_comm)
+    comm = CommModel(cfg.comm, rng_comm, sc.dt)
     leader = LeaderAgent(cfg)
     followers = {n: make_follower(cfg, n, spots[i], [m for m in names if m != n])
                  for i, n in enumerate(names)}
@@ -86,16 +86,37 @@ def run_inproc(cfg: Config, progress: Callable[[int, int], None] | None = None,
     }
     rec["x"][0], rec["xl"][0] = world.x, world.xl
     rec["fine_p"][0], rec["fine_pl"][0] = world.x[:, :3], world.platform_centre()
-    outbox: list[ReceivedPlan] = []
+    inflight: dict[int, list[tuple[str, ReceivedPlan]]] = {}  # arrival step -> deliveries
+
+    def send(plan: ReceivedPlan, handshake: bool) -> None:
+        """One broadcast through the network model, copy by copy and link by link.
+
+        The sequential first iteration is a handshake before the fleet moves: each follower
+        waits for the plans of those before it, so delay and random loss do not apply (a lost
+        copy is sent again); only links that are down (blackouts) stay silent.
+        """
+        for dst in names:
+            if dst == plan.sender:
+                continue
+            if handshake:
+                if comm.handshake(plan.sender, dst, plan.step):
+                    inflight.setdefault(plan.step, []).append((dst, plan))
+                continue
+            for delay in comm.delays(plan.sender, dst, plan.step):
+                at = arrival_step(plan.step, delay, sc.dt, same_step=False)
+                inflight.setdefault(at, []).append((dst, plan))
+
+    def deliver_due(t: int) -> None:
+        for at in sorted(k for k in inflight if k <= t):
+            for dst, plan in inflight.pop(at):
+                followers[dst].receive(plan)  # older or duplicate plans are counted, not used
+
     steps = 0
     for t in range(S):
-        for plan in outbox:  # broadcast at t-1, delivered per directed link
-            for dst in names:
-                if dst != plan.sender and comm.deliver(plan.sender, dst, plan.step):
-                    followers[dst].receive(plan)
-        outbox = []
+        comm.at_step(t)
+        deliver_due(t)
         lout = leader.step(t, world.xl.copy())
-        outbox.append(ReceivedPlan(LEADER, t, "leader", lout.plan))
+        send(ReceivedPlan(LEADER, t, "leader", lout.plan), handshake=False)
         rec["leader_plans"][t], rec["ul"][t], rec["leader_solve_ms"][t] = (
             lout.plan, lout.u, lout.solve_ms)
         outs: dict[str, StepOutput] = {}
@@ -104,13 +125,9 @@ def run_inproc(cfg: Config, progress: Callable[[int, int], None] | None = None,
             i = names.index(name)
             out = followers[name].step(t, world.x[i].copy())
             outs[name] = out
-            plan = ReceivedPlan(name, t, "follower", out.plan)
+            send(ReceivedPlan(name, t, "follower", out.plan), handshake=sequential)
             if sequential:  # the later ones solve on this plan at once
-                for dst in names:
-                    if dst != name and comm.deliver(name, dst, t):
-                        followers[dst].receive(plan)
-            else:
-                outbox.append(plan)
+                deliver_due(t)
         for i, name in enumerate(names):
             out = outs[name]
             rec["modes"][t, i] = out.mode
