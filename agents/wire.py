@@ -588,12 +588,13 @@ _KEY_FORMS: dict[str, tuple[int, str | None, int | None]] = {
     "traj": (2, "traj", 1),
     "link": (4, "traj", 2),
     "setpoint": (2, "setpoint", 1),
-    "meas": (3, "meas", 1),
-    "truth": (2, "truth", 1),
+    "meas": (3, "meas", None),
+    "truth": (2, "truth", None),
     "ack": (2, "ack", 1),
     "alive": (2, None, 1),
     "clock": (1, "clock", None),
 }
+WORLD = "sim"  # the process that owns the world publishes truth, measurements and the clock
 
 
 def _split_key(key: str) -> tuple[str, list[str]]:
@@ -611,14 +612,12 @@ def _split_key(key: str) -> tuple[str, list[str]]:
 
 
 def agent_of_key(key: str) -> str:
-    """The sender a key implies: last segment for traj/setpoint/truth/ack/alive, src for link,
-    observer for meas. The clock key names no sender: WireError("malformed"), as for foreign
-    keys (check the clock's sender against the configured clock process instead)."""
+    """The sender a key implies: the last segment for traj/setpoint/ack/alive, src for link
+    keys, and the world process (`WORLD`) for truth, meas and clock keys, whose segments name
+    the subject (the agent measured, the observer), not the publisher."""
     ktype, rest = _split_key(key)
     idx = _KEY_FORMS[ktype][2]
-    if idx is None:
-        raise WireError("malformed", f"key {key!r} implies no sender")
-    return rest[idx]
+    return WORLD if idx is None else rest[idx]
 
 
 def kind_of_key(key: str) -> str | None:
@@ -631,5 +630,4 @@ def decode_for_key(key: str, data: bytes, *, limits: Limits | None = None) -> Me
     kind = kind_of_key(key)
     if kind is None:
         raise WireError("kind", f"key {key!r} carries no message")
-    sender = agent_of_key(key) if kind != "clock" else None
-    return decode(data, expect_kind=kind, expect_sender=sender, limits=limits)
+    return decode(data, expect_kind=kind, expect_sender=agent_of_key(key), limits=limits)

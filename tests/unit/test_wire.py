@@ -32,10 +32,10 @@ def samples() -> list[w.Message]:
         w.Trajectory(hdr(), "follower", follower_states()),
         w.Trajectory(hdr("boat"), "leader", rng.normal(size=(21, 6))),
         w.Setpoint(hdr(), [1.0, 2.0, -3.0], [0.5, 0.0, 0.1], [0.0, 0.0, 9.81], 0.3),
-        w.Measurement(hdr("f2"), "boat", [10.0, -4.0, 1.2]),
-        w.Truth(hdr("f3"), "follower", rng.normal(size=9)),
-        w.Truth(hdr("boat"), "leader", rng.normal(size=6)),
-        w.Clock(hdr("clock"), 0.1),
+        w.Measurement(hdr(w.WORLD), "boat", [10.0, -4.0, 1.2]),
+        w.Truth(hdr(w.WORLD), "follower", rng.normal(size=9)),
+        w.Truth(hdr(w.WORLD), "leader", rng.normal(size=6)),
+        w.Clock(hdr(w.WORLD), 0.1),
         w.StepAck(hdr("f1"), 5),
     ]
 
@@ -360,15 +360,16 @@ def test_keys_and_agent_of_key():
     assert w.agent_of_key(w.key_traj("r1", "f1")) == "f1"
     assert w.agent_of_key(w.key_link("r1", "f2", "f1")) == "f1"
     assert w.agent_of_key(w.key_setpoint("r1", "f4")) == "f4"
-    assert w.agent_of_key(w.key_truth("r1", "boat")) == "boat"
+    assert w.agent_of_key(w.key_truth("r1", "boat")) == w.WORLD
     assert w.agent_of_key(w.key_ack("r1", "f3")) == "f3"
-    assert w.agent_of_key(w.key_meas("r1", "f1", "boat")) == "f1"
+    assert w.agent_of_key(w.key_meas("r1", "f1", "boat")) == w.WORLD
+    assert w.agent_of_key(w.key_clock("r1")) == w.WORLD
     assert w.kind_of_key(w.key_link("r1", "f2", "f1")) == "traj"
 
 
 @pytest.mark.parametrize("key", [
     "other/r1/traj/f1", "rdv/r1/traj", "rdv/r1/traj/f1/x", "rdv/r1/link/f2/f1/plan",
-    "rdv/r1/bogus/f1", "rdv/r1/traj/*", "rdv/r1/clock", "rdv//traj/f1", "",
+    "rdv/r1/bogus/f1", "rdv/r1/traj/*", "rdv/r1/clock/x", "rdv//traj/f1", "",
 ])
 def test_agent_of_key_rejects_foreign(key):
     with pytest.raises(w.WireError) as exc:
@@ -394,6 +395,12 @@ def test_decode_for_key():
     assert exc.value.reason == "kind"
     clock = samples()[6]
     assert_same(clock, w.decode_for_key(w.key_clock("r1"), w.encode(clock)))
+    truth = samples()[4]
+    assert_same(truth, w.decode_for_key(w.key_truth("r1", "f3"), w.encode(truth)))
+    with pytest.raises(w.WireError) as exc:  # an agent cannot pose as the world
+        w.decode_for_key(w.key_truth("r1", "f3"),
+                         w.encode(w.Truth(hdr("f3"), "follower", np.zeros(9))))
+    assert exc.value.reason == "sender"
 
 
 def test_huge_finite_values_rejected_without_overflow():
