@@ -37,7 +37,7 @@ import logging
 import socket
 import threading
 import weakref
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
 
@@ -61,6 +61,8 @@ class Bus(Protocol):
     """What the agents need from a message bus."""
 
     def put(self, key: str, payload: bytes) -> None: ...
+
+    def prepare(self, keys: Iterable[str]) -> None: ...
 
     def subscribe(self, key_expr: str, callback: DataCallback) -> Subscription: ...
 
@@ -306,7 +308,7 @@ class ZenohBus:
             log.exception("undeclare failed")
 
     # -- Bus API
-    def put(self, key: str, payload: bytes) -> None:
+    def _publisher(self, key: str) -> Any:
         z = self._z
         with self._lock:
             self._check()
@@ -318,6 +320,17 @@ class ZenohBus:
                     reliability=z.Reliability.RELIABLE,
                 )
                 self._publishers[key] = pub
+        return pub
+
+    def prepare(self, keys: Iterable[str]) -> None:
+        """Declare the publishers of `keys` now. A publisher's first samples can be overtaken
+        by those of older publishers while its routes are set up, so a process that relies on
+        the order of its messages across keys declares them all before it starts."""
+        for key in keys:
+            self._publisher(key)
+
+    def put(self, key: str, payload: bytes) -> None:
+        pub = self._publisher(key)
         try:
             pub.put(bytes(payload))
         except Exception as e:
@@ -411,6 +424,11 @@ class MemoryBus:
     def _check(self) -> None:
         if self._closed:
             raise BusClosedError("bus is closed")
+
+    def prepare(self, keys: Iterable[str]) -> None:
+        """Nothing to declare in memory (delivery is synchronous and ordered)."""
+        for key in keys:
+            validate_key(key)
 
     def put(self, key: str, payload: bytes) -> None:
         self._check()

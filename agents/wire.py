@@ -217,7 +217,39 @@ class StepAck:
     ack_step: int
 
 
-Message = Trajectory | Setpoint | Measurement | Truth | Clock | StepAck
+@dataclass(frozen=True, eq=False)
+class Input:
+    """The input an agent applies over step ``header.step`` in the direct plant: follower
+    u (4,) = [T m/s^2, phi_ref rad, theta_ref rad, psi_rate_ref rad/s], leader u (2,) =
+    [tau_X N, tau_N N m]; ``landed`` 1 once a follower rides on the deck (u ignored)."""
+
+    header: Header
+    agent_kind: str
+    u: np.ndarray
+    landed: int
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "u", _f64(self.u, 1))
+
+
+INPUT_DIMS = {"follower": 4, "leader": 2}
+
+
+@dataclass(frozen=True, eq=False)
+class Manifest:
+    """The shaper's account of what it delivered, so receivers need no ordering across keys:
+    ``totals[i]`` is the number of plan copies sent to follower i so far. ``handshake`` is -1
+    for "everything due at step ``header.step`` is sent", else the index of the follower
+    whose first-iteration handshake is done."""
+
+    header: Header
+    handshake: int
+    totals: np.ndarray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "totals", _f64(self.totals, 1))
+
+Message = Trajectory | Setpoint | Measurement | Truth | Clock | StepAck | Input | Manifest
 
 # kind tag -> (class, {field: type code}); type codes: "a1"/"a2" array ndim, "f" float,
 # "i" int, "s" name string, "ak" agent kind.
@@ -228,6 +260,8 @@ _SPECS: dict[str, tuple[type, dict[str, str]]] = {
     "truth": (Truth, {"agent_kind": "ak", "state": "a1"}),
     "clock": (Clock, {"dt_s": "f"}),
     "ack": (StepAck, {"ack_step": "i"}),
+    "input": (Input, {"agent_kind": "ak", "u": "a1", "landed": "i"}),
+    "manifest": (Manifest, {"handshake": "i", "totals": "a1"}),
 }
 KIND_TAGS: dict[type, str] = {cls: tag for tag, (cls, _) in _SPECS.items()}
 
@@ -464,6 +498,25 @@ def validate(msg: Message, limits: Limits | None = None) -> None:
         _finite(msg.dt_s, "dt_s")
         if not 0.0 < msg.dt_s <= lim.max_dt_s:
             raise WireError("range", f"dt_s {msg.dt_s} outside (0, {lim.max_dt_s}]")
+    elif isinstance(msg, Input):
+        if msg.agent_kind not in AGENT_KINDS:
+            raise WireError("malformed", f"agent_kind {msg.agent_kind!r}")
+        n = INPUT_DIMS[msg.agent_kind]
+        if msg.u.shape != (n,):
+            raise WireError("shape", f"{msg.agent_kind} u shape {msg.u.shape}, expected ({n},)")
+        _finite(msg.u, "u")
+        _norm_le(msg.u, 1e4, "u: norm > 1e4")
+        if msg.landed not in (0, 1):
+            raise WireError("range", f"landed {msg.landed!r} not 0 or 1")
+    elif isinstance(msg, Manifest):
+        if not _is_int(msg.handshake) or msg.handshake < -1:
+            raise WireError("range", f"handshake {msg.handshake!r} < -1")
+        if not 1 <= msg.totals.shape[0] <= 1024:
+            raise WireError("shape", f"totals shape {msg.totals.shape}")
+        _finite(msg.totals, "totals")
+        if np.any(msg.totals < 0) or np.any(msg.totals >= _INT_MAX) \
+                or np.any(msg.totals != np.round(msg.totals)):
+            raise WireError("range", "totals must be whole numbers >= 0")
     elif isinstance(msg, StepAck):
         if not _is_int(msg.ack_step):
             raise WireError("malformed", "ack_step must be an int")
@@ -567,6 +620,14 @@ def key_truth(run: str, agent: str) -> str:
     return f"rdv/{_run(run)}/truth/{_n(agent)}"
 
 
+def key_input(run: str, agent: str) -> str:
+    return f"rdv/{_run(run)}/input/{_n(agent)}"
+
+
+def key_manifest(run: str, process: str) -> str:
+    return f"rdv/{_run(run)}/manifest/{_n(process)}"
+
+
 def key_clock(run: str) -> str:
     return f"rdv/{_run(run)}/clock"
 
@@ -591,6 +652,8 @@ _KEY_FORMS: dict[str, tuple[int, str | None, int | None]] = {
     "meas": (3, "meas", None),
     "truth": (2, "truth", None),
     "ack": (2, "ack", 1),
+    "input": (2, "input", 1),
+    "manifest": (2, "manifest", 1),
     "alive": (2, None, 1),
     "clock": (1, "clock", None),
 }

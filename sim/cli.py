@@ -80,9 +80,17 @@ def summary(m: dict) -> str:
     return "\n".join(lines)
 
 
-def cmd_run(args) -> int:
-    from sim.runner import run_inproc
+def _config_argv(args) -> list[str]:
+    """The arguments that make another process load exactly this configuration."""
+    argv = [str(args.config or DEFAULT_CONFIG)]
+    if args.seed is not None:
+        argv += ["--seed", str(args.seed)]
+    for item in args.overrides:
+        argv += ["--set", item]
+    return argv
 
+
+def cmd_run(args) -> int:
     cfg = _load(args)
     out = Path(args.out)
     t0 = time.perf_counter()
@@ -91,13 +99,64 @@ def cmd_run(args) -> int:
         if not args.quiet:
             print(f"\r  step {k}/{total}", end="", file=sys.stderr, flush=True)
 
-    result = run_inproc(cfg, progress)
+    if args.inproc:
+        from sim.runner import run_inproc
+
+        result = run_inproc(cfg, progress)
+    else:
+        from sim.launch import LaunchError, launch
+
+        try:
+            result = launch(cfg, _config_argv(args), out)
+        except LaunchError as exc:
+            print(f"rdv: run failed: {exc}", file=sys.stderr)
+            return 1
     if not args.quiet:
         print(file=sys.stderr)
     metrics = write_results(result, out, time.perf_counter() - t0, plots=not args.no_plots)
     print(summary(metrics))
     print(f"results in {out}/ (metrics.json, record.npz, plots)")
     return 0 if metrics["all_landed"] else 3
+
+
+def _bus_config(args):
+    from agents.bus import BusConfig
+
+    ep = f"tcp/127.0.0.1:{args.router_port}"
+    if args.cmd == "sim":
+        return BusConfig(mode="router", listen=(ep,))
+    return BusConfig(mode="client", connect=(ep,))
+
+
+def cmd_role(args) -> int:
+    """A daemon: open the bus, serve the role, close the bus on every exit path."""
+    import signal
+
+    from agents.bus import ZenohBus
+
+    cfg = _load(args)
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    signal.signal(signal.SIGTERM, stop)
+    work = Path(args.work)
+    with ZenohBus(_bus_config(args)) as bus:
+        try:
+            if args.cmd == "sim":
+                from sim.simd import run_sim
+
+                return run_sim(cfg, bus, args.run_id, work, args.step_timeout)
+            if args.cmd == "shaper":
+                from sim.shaperd import run_shaper
+
+                return run_shaper(cfg, bus, args.run_id, work, args.step_timeout)
+            from agents.daemon import run_agent
+
+            return run_agent(cfg, args.name, bus, args.run_id, work, args.step_timeout)
+        except KeyboardInterrupt:
+            log.warning("%s stopped by a signal", args.cmd)
+            return 130
 
 
 def cmd_bench(args) -> int:
@@ -113,17 +172,34 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("run", help="run a scenario and write its results")
     _config_arg(p)
     p.add_argument("--out", default="runs/latest", help="results directory")
-    p.add_argument("--inproc", action="store_true", help="all agents in this process (default)")
+    p.add_argument("--inproc", action="store_true",
+                   help="all agents in this process (default: one process per role)")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("-q", "--quiet", action="store_true")
     p.set_defaults(func=cmd_run)
+    for role, helptext in (("sim", "the world and the lockstep clock (a daemon)"),
+                           ("shaper", "the network between the agents (a daemon)"),
+                           ("agent", "one agent: leader or fN (a daemon)")):
+        r = sub.add_parser(role, help=helptext)
+        if role == "agent":
+            r.add_argument("name", help="leader, f1, f2, ...")
+        _config_arg(r)
+        r.add_argument("--run-id", required=True, help="the run's key prefix rdv/<run>/...")
+        r.add_argument("--router-port", type=int, required=True,
+                       help="the Zenoh router on 127.0.0.1 (the sim listens on it)")
+        r.add_argument("--work", required=True, help="directory for this process's record")
+        r.add_argument("--step-timeout", type=float, default=60.0,
+                       help="seconds to wait for a step's data before failing")
+        r.set_defaults(func=cmd_role)
     b = sub.add_parser("bench", help="solve-time benchmark: default solver vs ipopt")
     _config_arg(b)
     b.add_argument("--out", default="bench/solve_times.json")
     b.add_argument("--seeds", type=int, default=3)
     b.set_defaults(func=cmd_bench)
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
+    daemon = args.cmd in ("sim", "shaper", "agent")
+    logging.basicConfig(level=logging.DEBUG if args.verbose else
+                        logging.INFO if daemon else logging.WARNING,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
         return args.func(args)

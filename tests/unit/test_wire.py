@@ -37,6 +37,8 @@ def samples() -> list[w.Message]:
         w.Truth(hdr(w.WORLD), "leader", rng.normal(size=6)),
         w.Clock(hdr(w.WORLD), 0.1),
         w.StepAck(hdr("f1"), 5),
+        w.Input(hdr("f2"), "follower", [9.81, 0.1, -0.2, 0.0], 0),
+        w.Manifest(hdr("shaper"), -1, [3.0, 0.0, 12.0]),
     ]
 
 
@@ -412,3 +414,22 @@ def test_huge_finite_values_rejected_without_overflow():
     d = raw(samples()[2])
     d["acc_mps2"]["data"] = np.array([1e300, 1e300, 0.0]).tobytes()
     assert reason(pack(d)) == "range"
+
+
+def test_input_and_manifest_checks():
+    bad_u = w.Input(hdr("f2"), "follower", [9.81, 0.0], 0)
+    with pytest.raises(w.WireError) as exc:
+        w.encode(bad_u)
+    assert exc.value.reason == "shape"
+    with pytest.raises(w.WireError) as exc:
+        w.encode(w.Input(hdr("f2"), "leader", [1.0, 2.0], 2))
+    assert exc.value.reason == "range"
+    with pytest.raises(w.WireError) as exc:
+        w.encode(w.Manifest(hdr("shaper"), -1, [1.0, -2.0]))
+    assert exc.value.reason == "range"
+    with pytest.raises(w.WireError) as exc:
+        w.encode(w.Manifest(hdr("shaper"), -1, [1.5]))
+    assert exc.value.reason == "range"
+    m = w.Manifest(hdr("shaper"), 2, [4.0, 5.0])
+    got = w.decode_for_key(w.key_manifest("r1", "shaper"), w.encode(m))
+    assert got.handshake == 2 and list(got.totals) == [4.0, 5.0]

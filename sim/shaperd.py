@@ -1,0 +1,117 @@
+"""The shaper process (`rdv shaper`): the network as the agents experience it.
+
+It takes every published trajectory and delivers one copy per receiver on that directed
+link's own key, as the scenario's link model decides (agents/links.py over agents/shaper.py,
+seeded exactly as in the one-process runner). In lockstep, once it has every agent's plan of
+step t it sends what is due at t+1, then the marker "step t+1 delivered" (same FIFO stream).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+from pathlib import Path
+
+import numpy as np
+
+from agents import wire
+from agents.bus import Bus
+from agents.config import Config
+from agents.daemon import SHAPER, AgentTimeoutError, Inbox, wait_for
+from agents.follower import LEADER
+from agents.links import CommModel, arrival_step
+from agents.rendezvous import follower_names
+
+
+def _comm_rng(seed: int) -> np.random.Generator:
+    """The network's stream, spawned from the run's seed as in sim.runner."""
+    _, comm = np.random.SeedSequence(seed).spawn(2)
+    return np.random.default_rng(comm)
+
+
+log = logging.getLogger(__name__)
+
+
+def run_shaper(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 60.0) -> int:
+    sc = cfg.scenario
+    names = follower_names(sc.followers)
+    agents = [LEADER, *names]
+    comm = CommModel(cfg.comm, _comm_rng(sc.seed), sc.dt)
+    inbox = Inbox()
+    subs = [bus.subscribe(f"rdv/{run}/traj/*", inbox),
+            bus.subscribe(wire.key_ack(run, wire.WORLD), inbox)]
+    token = bus.declare_token(wire.key_alive(run, SHAPER))
+    seq = {"n": 0}
+    sent = np.zeros(len(names))  # plan copies sent to each follower so far
+
+    def forward(dst: str, src: str, data: bytes) -> None:
+        bus.put(wire.key_link(run, dst, src), data)
+        sent[names.index(dst)] += 1
+
+    def marker(step: int, handshake: int) -> None:
+        bus.put(wire.key_manifest(run, SHAPER), wire.encode(wire.Manifest(
+            wire.Header(SHAPER, seq["n"], step, step * sc.dt), handshake, sent.copy())))
+        seq["n"] += 1
+
+    inflight: dict[int, list[tuple[str, str, bytes]]] = {}
+    got: dict[int, set[str]] = {}
+    applied = -1
+    bus.prepare([wire.key_link(run, d, s) for s in agents for d in names if d != s]
+                + [wire.key_manifest(run, SHAPER)])
+    alive: set[str] = set()
+
+    def on_alive(key: str, up: bool) -> None:
+        (alive.add if up else alive.discard)(key.rsplit("/", 1)[-1])
+
+    subs.append(bus.watch_liveliness(f"rdv/{run}/alive/*", on_alive))
+    try:
+        wait_for(lambda: set(agents) <= alive, timeout_s, "every agent to come up")
+    except AgentTimeoutError:
+        for s in subs:
+            s.undeclare()
+        token.undeclare()
+        raise
+    marker(0, -1)  # nothing is due at step 0 but the handshake
+    try:
+        while True:
+            try:
+                _key, msg = inbox.q.get(timeout=timeout_s)
+            except queue.Empty as exc:
+                raise AgentTimeoutError(f"shaper: no plans for {timeout_s} s") from exc
+            if isinstance(msg, wire.StepAck):
+                break  # the sim ended the run
+            src, t = msg.header.sender, msg.header.step
+            while applied < t:  # network changes of every step up to t, once, in order
+                applied += 1
+                comm.at_step(applied)
+            data = wire.encode(msg)
+            handshake = t == 0 and cfg.comm.sequential_first and src != LEADER
+            for dst in names:
+                if dst == src:
+                    continue
+                if handshake:
+                    if comm.handshake(src, dst, t):
+                        forward(dst, src, data)
+                    continue
+                for delay in comm.delays(src, dst, t):
+                    at = arrival_step(t, delay, sc.dt, same_step=False)
+                    inflight.setdefault(at, []).append((dst, src, data))
+            if handshake:
+                marker(0, names.index(src))
+            got.setdefault(t, set()).add(src)
+            if got[t] >= set(agents):
+                for at in sorted(k for k in inflight if k <= t + 1):
+                    for dst, s, d in inflight.pop(at):
+                        forward(dst, s, d)
+                marker(t + 1, -1)
+                del got[t]
+    finally:
+        for s in subs:
+            s.undeclare()
+        token.undeclare()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "shaper.json").write_text(json.dumps({
+        "totals": comm.totals(), "links": comm.link_report(),
+        "rejects": inbox.rejects.as_dict()}))
+    return 0
