@@ -57,12 +57,16 @@ def _cmd(role: list[str], config_args: list[str], run: str, port: int, out: Path
 
 
 def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 600.0,
-           step_timeout_s: float = 60.0) -> LaunchResult:
-    """Run the scenario with every role in its own process; raise LaunchError on failure."""
+           step_timeout_s: float = 60.0, run: str | None = None,
+           port: int | None = None) -> LaunchResult:
+    """Run the scenario with every role in its own process; raise LaunchError on failure.
+
+    `run` (the key prefix) and `port` (the router's, on 127.0.0.1) default to fresh ones.
+    """
     work = out / "procs"
     work.mkdir(parents=True, exist_ok=True)
-    run = f"r{os.getpid()}"
-    port = free_port()
+    run = run or f"r{os.getpid()}"
+    port = port or free_port()
     roles = [["sim"], ["shaper"], ["agent", LEADER]] + \
         [["agent", n] for n in follower_names(cfg.scenario.followers)]
     procs: dict[str, subprocess.Popen] = {}

@@ -42,3 +42,66 @@ def test_a_missing_process_fails_the_run_with_a_message(tmp_path, capsys):
     rc = main(["run", str(PAPER), "--out", str(out), "-q", "--no-plots",
                "--set", "scenario.max_steps=3", "--set", "comm.network={default={loss=1.5}}"])
     assert rc == 2 and "comm.network" in capsys.readouterr().err
+
+
+def test_bad_messages_on_every_key_are_dropped_and_counted(tmp_path):
+    """Malformed, wrongly versioned, non-finite and spoofed messages published on the keys the
+    daemons read, during a run: all dropped and counted, the outcome bit for bit unchanged."""
+    import threading
+    import time
+
+    import msgpack
+
+    from agents import wire
+    from agents.bus import BusConfig, ZenohBus, free_port
+    from sim.launch import launch
+
+    cfg = load_config(PAPER, ["scenario.max_steps=8"], seed=1)
+    args = [str(PAPER), "--seed", "1", "--set", "scenario.max_steps=8"]
+    port, run = free_port(), "inject"
+    box: dict = {}
+
+    def target():
+        try:
+            box["res"] = launch(cfg, args, tmp_path / "run", run=run, port=port,
+                                timeout_s=240, step_timeout_s=60)
+        except Exception as exc:  # reported by the assertion below
+            box["err"] = exc
+
+    th = threading.Thread(target=target)
+    th.start()
+    good = wire.encode(wire.Trajectory(wire.Header("f1", 0, 0, 0.0), "follower",
+                                       np.zeros((21, 9))))
+    nan = msgpack.unpackb(good, raw=False)
+    nan["states"]["data"] = np.full((21, 9), np.nan).tobytes()
+    bad_version = msgpack.unpackb(good, raw=False)
+    bad_version["h"][0] = 99
+    payloads = [b"\x00garbage", good[:-7], good + b"\x01", msgpack.packb(nan),
+                msgpack.packb(bad_version)]
+    keys = [wire.key_link(run, "f2", "f3"),  # f1's plan on f3's link: a spoofed sender
+            wire.key_link(run, "f4", "f1"), wire.key_truth(run, "f2"),
+            wire.key_meas(run, "f3", "leader"), wire.key_manifest(run, wire.WORLD),
+            wire.key_manifest(run, "shaper"), wire.key_input(run, "f5"),
+            wire.key_traj(run, "f6")]
+    sent = 0
+    time.sleep(1.0)  # the router (inside the sim process) is up
+    with ZenohBus(BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))) as bus:
+        end = time.monotonic() + 240
+        while th.is_alive() and time.monotonic() < end:
+            for key in keys:
+                bus.put(key, payloads[sent % len(payloads)])
+                sent += 1
+            time.sleep(0.01)
+    th.join(timeout=30)
+    assert "err" not in box, box.get("err")
+    res = box["res"]
+    ref = run_inproc(cfg).record
+    np.testing.assert_allclose(res.record["x"], ref["x"], rtol=0, atol=1e-9)
+    rejected = {}
+    for counts in res.rejects.values():
+        for reason, n in counts.items():
+            rejected[reason] = rejected.get(reason, 0) + n
+    assert sent > 500
+    print(f"sent {sent} bad messages; rejected {rejected}")
+    assert rejected["malformed"] > 0 and rejected["version"] > 0
+    assert rejected["nonfinite"] > 0 and rejected["sender"] > 0
