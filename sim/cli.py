@@ -40,6 +40,8 @@ def write_results(result, out: Path, wall_s: float, plots: bool = True) -> dict:
     metrics = compute_metrics(result.record, cfg.to_dict(), result.comm.totals(),
                               result.comm.link_report())
     metrics["config_digest"] = cfg.digest()
+    metrics["dead_processes"] = getattr(result, "dead", {})
+    metrics["rejected_messages"] = getattr(result, "rejects", {})
     metrics["wall_s"] = wall_s
     metrics["realtime_factor"] = metrics["steps"] * metrics["dt"] / max(wall_s, 1e-9)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))

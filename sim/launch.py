@@ -49,6 +49,7 @@ class LaunchResult:
     comm: _Totals
     config: Config
     rejects: dict[str, dict[str, int]]
+    dead: dict[str, int]  # follower -> step its process was seen gone
 
 
 def _cmd(role: list[str], config_args: list[str], run: str, port: int, out: Path) -> list[str]:
@@ -82,18 +83,25 @@ def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 60
                 stderr=subprocess.STDOUT, start_new_session=True)
             if label == "sim":
                 time.sleep(0.3)  # the router listens before its clients connect
+        (work / "pids.json").write_text(json.dumps({k: p.pid for k, p in procs.items()}))
         end = time.monotonic() + timeout_s
+        followers = set(follower_names(cfg.scenario.followers))
         while any(p.poll() is None for p in procs.values()):
             failed = {k: p.returncode for k, p in procs.items()
                       if p.poll() is not None and p.returncode != 0}
-            if failed:
+            # a follower that dies is the fleet's problem, not the run's: the others treat
+            # it as silent; the sim, the shaper or the leader dying ends the run
+            if set(failed) - followers:
                 raise LaunchError(f"process failed: {failed}; logs in {work}")
             if time.monotonic() > end:
                 raise LaunchError(f"run did not finish within {timeout_s} s; logs in {work}")
             time.sleep(0.05)
         failed = {k: p.returncode for k, p in procs.items() if p.returncode != 0}
-        if failed:
+        if set(failed) - followers:
             raise LaunchError(f"process failed: {failed}; logs in {work}")
+        for k, rc in failed.items():
+            log.warning("follower %s exited with %s during the run", k, rc)
+            print(f"rdv: follower {k} exited with code {rc} during the run", file=sys.stderr)
     finally:
         for p in procs.values():
             if p.poll() is None:
@@ -127,7 +135,11 @@ def _merge(cfg: Config, work: Path) -> LaunchResult:
         "sources": np.full((steps, M, M + 1), "", dtype="<U6"),
     }
     rejects = {"sim": _rejects(sim["rejects"])}
+    dead = {s.split(":")[0]: int(s.split(":")[1]) for s in sim["dead"]}
     for i, n in enumerate(names):
+        if not (work / f"agent_{n}.npz").exists():  # the process died: no record of its own
+            rec["modes"][:, i] = "dead"
+            continue
         a = dict(np.load(work / f"agent_{n}.npz"))
         rejects[n] = _rejects(a["rejects"])
         k = a["step"][a["step"] < steps]
@@ -156,7 +168,7 @@ def _merge(cfg: Config, work: Path) -> LaunchResult:
         "names": np.array(names), "spots": landing_spots(cfg),
         "t": sc.dt * np.arange(steps + 1), "fine_t": sc.dt / sub * np.arange(steps * sub + 1),
     })
-    return LaunchResult(rec, _Totals(shaper), cfg, rejects)
+    return LaunchResult(rec, _Totals(shaper), cfg, rejects, dead)
 
 
 def _rejects(counts: np.ndarray) -> dict[str, int]:

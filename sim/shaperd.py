@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import logging
 import queue
+import time
 from pathlib import Path
 
 import numpy as np
@@ -56,6 +57,18 @@ def run_shaper(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float 
 
     inflight: dict[int, list[tuple[str, str, bytes]]] = {}
     got: dict[int, set[str]] = {}
+    gone: set[str] = set()
+
+    def complete(t: int) -> None:
+        """Once every live agent's plan of step t is in, deliver what is due at t+1."""
+        if t not in got or not got[t] | gone >= set(agents):
+            return
+        for at in sorted(k for k in inflight if k <= t + 1):
+            for dst, s, d in inflight.pop(at):
+                if dst not in gone:
+                    forward(dst, s, d)
+        marker(t + 1, -1)
+        del got[t]
     applied = -1
     bus.prepare([wire.key_link(run, d, s) for s in agents for d in names if d != s]
                 + [wire.key_manifest(run, SHAPER)])
@@ -74,13 +87,22 @@ def run_shaper(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float 
         raise
     marker(0, -1)  # nothing is due at step 0 but the handshake
     try:
+        last_heard = time.monotonic()
         while True:
             try:
-                _key, msg = inbox.q.get(timeout=timeout_s)
+                _key, msg = inbox.q.get(timeout=0.05)
+                last_heard = time.monotonic()
             except queue.Empty as exc:
-                raise AgentTimeoutError(f"shaper: no plans for {timeout_s} s") from exc
+                if time.monotonic() - last_heard > timeout_s:
+                    raise AgentTimeoutError(f"shaper: no plans for {timeout_s} s") from exc
+                msg = None
+            gone |= {a for a in names if a not in alive}  # dead followers send no more plans
             if isinstance(msg, wire.StepAck):
                 break  # the sim ended the run
+            for t_open in sorted(got):
+                complete(t_open)
+            if msg is None:
+                continue
             src, t = msg.header.sender, msg.header.step
             while applied < t:  # network changes of every step up to t, once, in order
                 applied += 1
@@ -100,12 +122,7 @@ def run_shaper(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float 
             if handshake:
                 marker(0, names.index(src))
             got.setdefault(t, set()).add(src)
-            if got[t] >= set(agents):
-                for at in sorted(k for k in inflight if k <= t + 1):
-                    for dst, s, d in inflight.pop(at):
-                        forward(dst, s, d)
-                marker(t + 1, -1)
-                del got[t]
+            complete(t)
     finally:
         for s in subs:
             s.undeclare()

@@ -20,6 +20,7 @@ from agents import wire
 from agents.bus import Bus
 from agents.config import Config
 from agents.daemon import SHAPER, AgentTimeoutError, Inbox, wait_for
+from agents.fallback import brake_input
 from agents.follower import LEADER
 from agents.rendezvous import follower_names
 from sim.world import Measurements, World
@@ -90,24 +91,38 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
         first.extend(world.measure(names))
         publish(0, first)
         landed = np.zeros(len(names), bool)
+        dead: dict[str, int] = {}  # follower -> step its process was seen gone
         for t in range(S):
             inputs: dict[str, wire.Input] = {}
             end = time.monotonic() + timeout_s
-            while len(inputs) < len(agents):
+            while True:
+                for n in names:  # a follower whose liveliness is gone is dead for good
+                    if n not in alive and n not in dead and n not in inputs:
+                        dead[n] = t
+                        log.warning("sim: %s is gone at step %d; its vehicle holds", n, t)
+                if set(agents) - set(dead) <= set(inputs):
+                    break
+                if LEADER not in alive:
+                    raise AgentTimeoutError(f"sim: step {t}: the leader is gone")
                 try:
-                    _, msg = inbox.q.get(timeout=max(end - time.monotonic(), 1e-3))
+                    _, msg = inbox.q.get(timeout=0.05)
                 except queue.Empty as exc:
-                    missing = sorted(set(agents) - set(inputs))
+                    if time.monotonic() < end:
+                        continue
+                    missing = sorted(set(agents) - set(inputs) - set(dead))
                     raise AgentTimeoutError(f"sim: step {t}: no input from {', '.join(missing)} "
-                                       f"within {timeout_s} s") from exc
+                                            f"within {timeout_s} s") from exc
                 if msg.header.step == t:
                     inputs[msg.header.sender] = msg
             for i, n in enumerate(names):
-                if inputs[n].landed:
+                if n in inputs and inputs[n].landed:
                     world.land(i)
                     landed[i] = True
             landed_rec.append(landed.copy())
-            u_f = {i: inputs[n].u for i, n in enumerate(names) if not landed[i]}
+            # a dead follower's vehicle brakes to a hover where it is (its autopilot's failsafe)
+            u_f = {i: inputs[n].u if n in inputs else
+                   brake_input(world.x[i], world.qp, cfg.follower)
+                   for i, n in enumerate(names) if not landed[i]}
             fine_p, fine_pl, meas = world.advance(inputs[LEADER].u, u_f, names)
             xs.append(world.x.copy())
             xls.append(world.xl.copy())
@@ -131,6 +146,8 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
     landed_rec.append(landed_rec[-1] if landed_rec else np.zeros(len(names), bool))
     np.savez(out_dir / "sim.npz", x=np.array(xs), xl=np.array(xls), fine_p=np.array(fps),
              fine_pl=np.array(fpls), landed=np.array(landed_rec), steps=np.array(steps),
-             substeps=np.array(sub), rejects=np.array(
+             substeps=np.array(sub),
+             dead=np.array([f"{k}:{v}" for k, v in sorted(dead.items())], dtype=str),
+             rejects=np.array(
                  [inbox.rejects.count(r) for r in wire.REASONS]))
     return 0

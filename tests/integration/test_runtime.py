@@ -105,3 +105,46 @@ def test_bad_messages_on_every_key_are_dropped_and_counted(tmp_path):
     print(f"sent {sent} bad messages; rejected {rejected}")
     assert rejected["malformed"] > 0 and rejected["version"] > 0
     assert rejected["nonfinite"] > 0 and rejected["sender"] > 0
+
+
+def test_a_killed_follower_is_treated_as_silent_and_the_run_goes_on(tmp_path):
+    """SIGKILL f3 mid-run: its liveliness loss is seen, the sim holds its vehicle, the others
+    predict it (EKF) and keep their distance, and the launcher reports it."""
+    import os
+    import signal
+    import threading
+    import time
+
+    from agents import wire
+    from agents.bus import BusConfig, ZenohBus, free_port
+    from sim.launch import launch
+    from sim.metrics import compute_metrics
+
+    cfg = load_config(PAPER, ["scenario.max_steps=45"], seed=2)
+    args = [str(PAPER), "--seed", "2", "--set", "scenario.max_steps=45"]
+    port, run = free_port(), "kill"
+    box: dict = {}
+    th = threading.Thread(target=lambda: box.update(res=launch(
+        cfg, args, tmp_path / "run", run=run, port=port, timeout_s=240)))
+    th.start()
+    steps: list[int] = []
+    time.sleep(1.0)
+    with ZenohBus(BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))) as bus:
+        bus.subscribe(wire.key_clock(run), lambda k, p: steps.append(wire.decode(p).header.step))
+        end = time.monotonic() + 120
+        while (not steps or steps[-1] < 8) and time.monotonic() < end and th.is_alive():
+            time.sleep(0.02)
+        pids = json.loads((tmp_path / "run" / "procs" / "pids.json").read_text())
+        os.kill(pids["f3"], signal.SIGKILL)
+        killed_at = steps[-1]
+        th.join(timeout=240)
+    assert "res" in box
+    res = box["res"]
+    assert set(res.dead) == {"f3"} and killed_at <= res.dead["f3"] <= killed_at + 2
+    m = compute_metrics(res.record, cfg.to_dict(), res.comm.totals())
+    assert m["min_pair_distance_m"] >= 0.95 * m["R"]
+    assert m["min_hc"] >= -0.05
+    others = [a for n, a in m["agents"].items() if n != "f3"]
+    assert all(a["landed"] for a in others)
+    assert not m["agents"]["f3"]["landed"]
+    assert m["outcome"] == "safe_hold"  # f3's vehicle holds where its controller died
