@@ -161,6 +161,29 @@ def cmd_role(args) -> int:
             return 130
 
 
+def cmd_router(args) -> int:
+    """A Zenoh router on the given endpoints, so agents on other machines meet through it."""
+    import signal
+    import threading
+
+    from agents.bus import BusConfig, ZenohBus
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    with ZenohBus(BusConfig(mode="router", listen=tuple(args.listen))):
+        log.warning("router listening on %s", ", ".join(args.listen))
+        while not stop.wait(0.5):
+            pass
+    return 0
+
+
+def cmd_bench_runtime(args) -> int:
+    from sim.bench_runtime import main as bench_main
+
+    return bench_main(args)
+
+
 def cmd_bench(args) -> int:
     from sim.bench import main as bench_main
 
@@ -193,6 +216,14 @@ def main(argv: list[str] | None = None) -> int:
         r.add_argument("--step-timeout", type=float, default=60.0,
                        help="seconds to wait for a step's data before failing")
         r.set_defaults(func=cmd_role)
+    rt = sub.add_parser("router", help="a Zenoh router (agents on several machines)")
+    rt.add_argument("--listen", action="append", default=[], required=True,
+                    metavar="ENDPOINT", help="e.g. tcp/0.0.0.0:7447 (repeatable)")
+    rt.set_defaults(func=cmd_router)
+    br = sub.add_parser("bench-runtime", help="runtime benchmark: codec, multi vs one process")
+    _config_arg(br)
+    br.add_argument("--out", default="bench/runtime.json")
+    br.set_defaults(func=cmd_bench_runtime)
     b = sub.add_parser("bench", help="solve-time benchmark: default solver vs ipopt")
     _config_arg(b)
     b.add_argument("--out", default="bench/solve_times.json")

@@ -148,3 +148,36 @@ def test_a_killed_follower_is_treated_as_silent_and_the_run_goes_on(tmp_path):
     assert all(a["landed"] for a in others)
     assert not m["agents"]["f3"]["landed"]
     assert m["outcome"] == "safe_hold"  # f3's vehicle holds where its controller died
+
+
+def test_rdv_router_serves_two_clients_and_stops_on_sigterm():
+    import signal
+    import subprocess
+    import sys
+    import threading
+    import time
+
+    from agents.bus import BusConfig, ZenohBus, free_port
+
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    proc = subprocess.Popen([sys.executable, "-m", "sim.cli", "router", "--listen", ep],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        time.sleep(1.0)
+        got = threading.Event()
+        with ZenohBus(BusConfig(mode="client", connect=(ep,))) as a, \
+                ZenohBus(BusConfig(mode="client", connect=(ep,))) as b:
+            b.subscribe("rdv/rt/**", lambda k, p: got.set() if p == b"hello" else None)
+            end = time.monotonic() + 10
+            while not got.is_set() and time.monotonic() < end:
+                a.put("rdv/rt/x", b"hello")  # early puts are dropped until routes exist
+                got.wait(0.05)
+        assert got.is_set()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stderr.close()
