@@ -15,6 +15,7 @@ Key space (Zenoh key expressions; ``run`` and agent names must match :data:`NAME
     rdv/<run>/traj/<agent>              Trajectory published by <agent>
     rdv/<run>/link/<dst>/<src>/traj     Trajectory from <src> delivered to <dst> by the shaper
     rdv/<run>/setpoint/<agent>          Setpoint for the bridge of <agent> (sent by <agent>)
+    rdv/<run>/telemetry/<agent>         Telemetry of <agent>'s vehicle (sent by the bridge)
     rdv/<run>/meas/<observer>/<target>  Measurement of <target> made by <observer>
     rdv/<run>/truth/<agent>             Truth (simulator state) of <agent>
     rdv/<run>/clock                     Clock (the step master)
@@ -51,6 +52,7 @@ __all__ = [
     "SeqGuard",
     "Setpoint",
     "StepAck",
+    "Telemetry",
     "Trajectory",
     "Truth",
     "WireError",
@@ -66,6 +68,7 @@ __all__ = [
     "key_meas",
     "key_setpoint",
     "key_shaper_config",
+    "key_telemetry",
     "key_traj",
     "key_truth",
     "kind_of_key",
@@ -249,7 +252,26 @@ class Manifest:
     def __post_init__(self) -> None:
         object.__setattr__(self, "totals", _f64(self.totals, 1))
 
-Message = Trajectory | Setpoint | Measurement | Truth | Clock | StepAck | Input | Manifest
+@dataclass(frozen=True, eq=False)
+class Telemetry:
+    """A vehicle's own estimate as its autopilot reports it over MAVLink, converted to ENU by
+    the bridge: state (9,) = [p m, v m/s, phi, theta, psi rad] (one follower row of
+    :class:`Trajectory`); ``armed`` 0/1; ``mode`` the autopilot's mode name; ``vehicle_time_s``
+    the autopilot's boot time of the sample."""
+
+    header: Header
+    state: np.ndarray
+    armed: int
+    mode: str
+    vehicle_time_s: float
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "state", _f64(self.state, 1))
+        object.__setattr__(self, "vehicle_time_s", float(self.vehicle_time_s))
+
+
+Message = (Trajectory | Setpoint | Measurement | Truth | Clock | StepAck | Input | Manifest
+           | Telemetry)
 
 # kind tag -> (class, {field: type code}); type codes: "a1"/"a2" array ndim, "f" float,
 # "i" int, "s" name string, "ak" agent kind.
@@ -262,6 +284,8 @@ _SPECS: dict[str, tuple[type, dict[str, str]]] = {
     "ack": (StepAck, {"ack_step": "i"}),
     "input": (Input, {"agent_kind": "ak", "u": "a1", "landed": "i"}),
     "manifest": (Manifest, {"handshake": "i", "totals": "a1"}),
+    "telemetry": (Telemetry, {"state": "a1", "armed": "i", "mode": "s",
+                              "vehicle_time_s": "f"}),
 }
 KIND_TAGS: dict[type, str] = {cls: tag for tag, (cls, _) in _SPECS.items()}
 
@@ -517,6 +541,18 @@ def validate(msg: Message, limits: Limits | None = None) -> None:
         if np.any(msg.totals < 0) or np.any(msg.totals >= _INT_MAX) \
                 or np.any(msg.totals != np.round(msg.totals)):
             raise WireError("range", "totals must be whole numbers >= 0")
+    elif isinstance(msg, Telemetry):
+        if msg.state.shape != (PLAN_DIMS["follower"],):
+            raise WireError("shape", f"telemetry state shape {msg.state.shape}, "
+                            f"expected ({PLAN_DIMS['follower']},)")
+        _finite(msg.state, "state")
+        _state_rows(msg.state, "follower", "state", lim)
+        if msg.armed not in (0, 1):
+            raise WireError("range", f"armed {msg.armed!r} not 0 or 1")
+        _check_name(msg.mode, "mode")
+        _finite(msg.vehicle_time_s, "vehicle_time_s")
+        if msg.vehicle_time_s < 0:
+            raise WireError("range", f"vehicle_time_s {msg.vehicle_time_s} < 0")
     elif isinstance(msg, StepAck):
         if not _is_int(msg.ack_step):
             raise WireError("malformed", "ack_step must be an int")
@@ -624,6 +660,10 @@ def key_input(run: str, agent: str) -> str:
     return f"rdv/{_run(run)}/input/{_n(agent)}"
 
 
+def key_telemetry(run: str, agent: str) -> str:
+    return f"rdv/{_run(run)}/telemetry/{_n(agent)}"
+
+
 def key_manifest(run: str, process: str) -> str:
     return f"rdv/{_run(run)}/manifest/{_n(process)}"
 
@@ -656,8 +696,10 @@ _KEY_FORMS: dict[str, tuple[int, str | None, int | None]] = {
     "manifest": (2, "manifest", 1),
     "alive": (2, None, 1),
     "clock": (1, "clock", None),
+    "telemetry": (2, "telemetry", None),
 }
 WORLD = "sim"  # the process that owns the world publishes truth, measurements and the clock
+BRIDGE = "bridge"  # the MAVLink bridge publishes every vehicle's telemetry
 
 
 def _split_key(key: str) -> tuple[str, list[str]]:
@@ -680,6 +722,8 @@ def agent_of_key(key: str) -> str:
     the subject (the agent measured, the observer), not the publisher."""
     ktype, rest = _split_key(key)
     idx = _KEY_FORMS[ktype][2]
+    if ktype == "telemetry":
+        return BRIDGE
     return WORLD if idx is None else rest[idx]
 
 
