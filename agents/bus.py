@@ -45,6 +45,7 @@ log = logging.getLogger(__name__)
 
 DataCallback = Callable[[str, bytes], None]
 LivelinessCallback = Callable[[str, bool], None]
+QueryHandler = Callable[[str, bytes | None], bytes]
 
 
 class BusClosedError(RuntimeError):
@@ -69,6 +70,11 @@ class Bus(Protocol):
     def declare_token(self, key: str) -> Subscription: ...
 
     def watch_liveliness(self, key_expr: str, callback: LivelinessCallback) -> Subscription: ...
+
+    def declare_queryable(self, key: str, handler: QueryHandler) -> Subscription: ...
+
+    def get(self, key: str, payload: bytes | None = None, timeout_s: float = 2.0) -> list[bytes]:
+        ...
 
     def close(self) -> None: ...
 
@@ -361,6 +367,29 @@ class ZenohBus:
         sub = self._session.liveliness().declare_subscriber(key_expr, on_sample, history=True)
         return self._add(sub)
 
+    def declare_queryable(self, key: str, handler: QueryHandler) -> Subscription:
+        """Answer gets on `key` with ``handler(key, payload or None) -> reply bytes``."""
+        self._check()
+        validate_key(key)
+
+        def on_query(query: Any) -> None:
+            payload = query.payload.to_bytes() if query.payload is not None else None
+            try:
+                reply = handler(str(query.key_expr), payload)
+            except Exception:
+                log.exception("queryable %s failed", key)
+                return
+            with contextlib.suppress(Exception):
+                query.reply(key, reply)
+
+        return self._add(self._session.declare_queryable(key, on_query))
+
+    def get(self, key: str, payload: bytes | None = None, timeout_s: float = 2.0) -> list[bytes]:
+        """Every reply to a query on `key` (with `payload`), waiting at most `timeout_s`."""
+        self._check()
+        replies = self._session.get(validate_key(key), payload=payload, timeout=timeout_s)
+        return [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
+
     def close(self) -> None:
         with self._lock:
             if self._closed:
@@ -402,6 +431,7 @@ class MemoryHub:
         self.subs: list[tuple[MemoryBus, str, DataCallback, _Handle]] = []
         self.tokens: list[tuple[str, _Handle]] = []
         self.watchers: list[tuple[str, LivelinessCallback, _Handle]] = []
+        self.queryables: list[tuple[str, QueryHandler, _Handle]] = []
 
     def alive_keys(self) -> list[str]:
         with self.lock:
@@ -476,7 +506,28 @@ class MemoryBus:
             _safe_call(callback, k, True)
         return h
 
+    def declare_queryable(self, key: str, handler: QueryHandler) -> Subscription:
+        self._check()
+        validate_key(key)
+        h = _Handle(self._release_queryable, None)
+        with self.hub.lock:
+            self.hub.queryables.append((key, handler, h))
+            self._handles.append(h)
+        return h
+
+    def get(self, key: str, payload: bytes | None = None, timeout_s: float = 2.0) -> list[bytes]:
+        self._check()
+        validate_key(key)
+        with self.hub.lock:
+            handlers = [hd for k, hd, _ in self.hub.queryables if key_matches(k, key)]
+        return [hd(key, payload) for hd in handlers]
+
     # -- release
+    def _release_queryable(self, h: _Handle) -> None:
+        with self.hub.lock:
+            self.hub.queryables = [q for q in self.hub.queryables if q[2] is not h]
+            self._forget(h)
+
     def _forget(self, h: _Handle) -> None:
         with contextlib.suppress(ValueError):
             self._handles.remove(h)

@@ -160,6 +160,18 @@ class PlantCfg:
 
 
 @dataclass(frozen=True)
+class RuntimeCfg:
+    clock: str = _f("lockstep", choices=("lockstep", "realtime"),
+                    doc="lockstep: the sim steps when every agent is done (deterministic); "
+                        "realtime: wall clock, deadlines counted")
+    deadline_frac: float = _f(0.9, lo=0.1, hi=1.0,
+                              doc="realtime: an input is due this fraction of dt after its tick")
+    stop_when_landed: bool = _f(True, doc="end the run once every follower has landed")
+    shaper: bool = _f(True, doc="false: no shaper process; agents hear each other's published "
+                                "plans directly and comm.* link models are not applied")
+
+
+@dataclass(frozen=True)
 class Config:
     scenario: ScenarioCfg = field(default_factory=ScenarioCfg)
     platform: PlatformCfg = field(default_factory=PlatformCfg)
@@ -171,6 +183,7 @@ class Config:
     disturbance: DisturbanceCfg = field(default_factory=DisturbanceCfg)
     comm: CommCfg = field(default_factory=CommCfg)
     plant: PlantCfg = field(default_factory=PlantCfg)
+    runtime: RuntimeCfg = field(default_factory=RuntimeCfg)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

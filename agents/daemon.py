@@ -22,6 +22,7 @@ from agents.bus import Bus
 from agents.config import Config
 from agents.follower import LEADER, MODE_LANDED, FollowerAgent
 from agents.leader import LeaderAgent
+from agents.models import QPOS, QVEL, QuadParams, quad_rhs_np
 from agents.rendezvous import follower_names, landing_spots
 
 log = logging.getLogger(__name__)
@@ -67,10 +68,24 @@ class _Publisher:
         return self
 
 
+def setpoint_of(plan: np.ndarray, u_plan: np.ndarray, qp: QuadParams) -> tuple:
+    """x̂*(1|t) for the bridge: position, velocity, the model's acceleration there, yaw."""
+    x1 = plan[1]
+    u1 = u_plan[min(1, len(u_plan) - 1)]
+    acc = quad_rhs_np(x1, u1, qp)[QVEL]
+    return x1[QPOS].copy(), x1[QVEL].copy(), acc, float(x1[8])
+
+
 def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
               timeout_s: float = 60.0) -> int:
-    """Serve one agent until the sim says stop; write its record to out_dir/agent_<name>.npz."""
-    sc = cfg.scenario
+    """Serve one agent until the sim says stop; write its record to out_dir/agent_<name>.npz.
+
+    Lockstep: step t waits for everything the sim and the shaper say they sent for t (or,
+    without a shaper, for every live agent's plan of t-1). Realtime: step on the newest tick
+    with whatever has arrived; a process that was frozen skips the ticks it slept through.
+    """
+    sc, rt = cfg.scenario, cfg.runtime
+    realtime = rt.clock == "realtime"
     names = follower_names(sc.followers)
     is_leader = name == LEADER
     if not is_leader and name not in names:
@@ -79,69 +94,127 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
     subs = [bus.subscribe(wire.key_manifest(run, wire.WORLD), inbox),
             bus.subscribe(wire.key_truth(run, name), inbox),
             bus.subscribe(wire.key_ack(run, wire.WORLD), inbox)]
+    alive: set[str] = set()
     if not is_leader:
-        subs += [bus.subscribe(f"rdv/{run}/meas/{name}/*", inbox),
-                 bus.subscribe(f"rdv/{run}/link/{name}/*/traj", inbox),
-                 bus.subscribe(wire.key_manifest(run, SHAPER), inbox)]
-    bus.prepare([wire.key_traj(run, name), wire.key_input(run, name)])
-    token = bus.declare_token(wire.key_alive(run, name))
+        subs.append(bus.subscribe(f"rdv/{run}/meas/{name}/*", inbox))
+        if rt.shaper:
+            subs += [bus.subscribe(f"rdv/{run}/link/{name}/*/traj", inbox),
+                     bus.subscribe(wire.key_manifest(run, SHAPER), inbox)]
+        else:  # the published plans themselves (no shaper in between)
+            subs.append(bus.subscribe(f"rdv/{run}/traj/*", inbox))
+
+            def on_alive(key: str, up: bool) -> None:
+                (alive.add if up else alive.discard)(key.rsplit("/", 1)[-1])
+
+            subs.append(bus.watch_liveliness(f"rdv/{run}/alive/*", on_alive))
+    bus.prepare([wire.key_traj(run, name), wire.key_input(run, name)]
+                + ([] if is_leader else [wire.key_setpoint(run, name)]))
     pub = _Publisher(bus, name)
     if is_leader:
         agent: LeaderAgent | FollowerAgent = LeaderAgent(cfg)
     else:
         i = names.index(name)
         agent = FollowerAgent(cfg, name, landing_spots(cfg)[i], [m for m in names if m != name])
+    # alive once it can plan: the sim starts the clock when every agent is
+    token = bus.declare_token(wire.key_alive(run, name))
     rec: dict[str, list] = {k: [] for k in ("step", "plan", "u", "mode", "solve_ms",
                                             "iterations", "max_slack", "lam_P", "lam_P0",
-                                            "landing_error_est", "sources")}
+                                            "landing_error_est", "sources", "busy_ms")}
     truth: dict[int, np.ndarray] = {}
     meas: list[wire.Measurement] = []
     plans: list[wire.Trajectory] = []
+    heard: dict[str, int] = {}  # shaper off: the newest plan step heard from each agent
     # the shaper's manifests: step -> copies sent to me by then; handshake j -> the same
     ready: dict[int, int] = {}
     hs_done: dict[int, int] = {}
     received = 0
     n_meas, tick_meas = 0, 0
     tick: int | None = None
+    tick_seen = 0.0
+    last_step, skipped = -1, 0
     order = names.index(name) if not is_leader else -1
+    others = [a for a in [LEADER, *names] if a != name]
+
+    def lockstep_ready(t: int) -> bool:
+        if rt.shaper:  # everything the shaper says it sent for this step has arrived
+            if t not in ready or received < ready[t]:
+                return False
+            return not (t == 0 and cfg.comm.sequential_first) or (
+                all(j in hs_done for j in range(order))
+                and received >= max((hs_done[j] for j in range(order)), default=0))
+        if t == 0:  # the sequential first iteration: the followers before me
+            return not cfg.comm.sequential_first or all(
+                heard.get(n, -1) >= 0 for n in names[:order])
+        return all(heard.get(a, -1) >= t - 1 for a in others if a in alive)
+
+    def ready_now() -> bool:
+        if tick is None or tick not in truth:
+            return False
+        if realtime:  # the measurements counted by the tick, or a quarter period for them
+            return n_meas >= tick_meas or time.monotonic() - tick_seen > 0.25 * sc.dt
+        if n_meas < tick_meas:
+            return False
+        return is_leader or lockstep_ready(tick)
+
     try:
         while True:
             try:
-                _key, msg = inbox.q.get(timeout=timeout_s)
+                batch = [inbox.q.get(timeout=0.01 if realtime and tick is not None
+                                     else timeout_s)]
             except queue.Empty as exc:
-                raise AgentTimeoutError(f"{name}: nothing heard for {timeout_s} s "
-                                   f"(waiting for step {tick})") from exc
-            if isinstance(msg, wire.Truth):
-                truth[msg.header.step] = msg.state
-            elif isinstance(msg, wire.Measurement):
-                meas.append(msg)
-                n_meas += 1
-            elif isinstance(msg, wire.Trajectory):
-                plans.append(msg)
-                received += 1
-            elif isinstance(msg, wire.Manifest) and msg.header.sender == wire.WORLD:
-                tick, tick_meas = msg.header.step, int(msg.totals[order + 1])
-            elif isinstance(msg, wire.Manifest):
-                mine = int(msg.totals[order])
-                if msg.handshake < 0:
-                    ready[msg.header.step] = mine
+                if tick is not None and realtime:
+                    batch = []
                 else:
-                    hs_done[msg.handshake] = mine
-            elif isinstance(msg, wire.StepAck):
-                break  # the world ended the run
-            if tick is None or tick not in truth or n_meas < tick_meas:
+                    raise AgentTimeoutError(f"{name}: nothing heard for {timeout_s} s "
+                                            f"(waiting for step {tick})") from exc
+            while True:  # everything already here, so a backlog is seen whole
+                try:
+                    batch.append(inbox.q.get_nowait())
+                except queue.Empty:
+                    break
+            stop = False
+            for _key, msg in batch:
+                if isinstance(msg, wire.Truth):
+                    truth[msg.header.step] = msg.state
+                elif isinstance(msg, wire.Measurement):
+                    meas.append(msg)
+                    n_meas += 1
+                elif isinstance(msg, wire.Trajectory):
+                    if msg.header.sender == name:
+                        continue
+                    plans.append(msg)
+                    received += 1
+                    heard[msg.header.sender] = max(heard.get(msg.header.sender, -1),
+                                                   msg.header.step)
+                elif isinstance(msg, wire.Manifest) and msg.header.sender == wire.WORLD:
+                    if tick is None or msg.header.step > tick:
+                        tick_seen = time.monotonic()
+                    tick, tick_meas = msg.header.step, int(msg.totals[order + 1])
+                elif isinstance(msg, wire.Manifest):
+                    mine = int(msg.totals[order])
+                    if msg.handshake < 0:
+                        ready[msg.header.step] = mine
+                    else:
+                        hs_done[msg.handshake] = mine
+                elif isinstance(msg, wire.StepAck):
+                    stop = True  # the world ended the run
+            if stop:
+                break
+            if tick is not None and tick <= last_step:
+                tick = None  # an old tick heard again after a reconnect
+            if not ready_now():
                 continue
-            if not is_leader:
-                # everything the shaper says it sent for this step has arrived
-                if tick not in ready or received < ready[tick]:
-                    continue
-                if tick == 0 and cfg.comm.sequential_first and not (
-                        all(j in hs_done for j in range(order))
-                        and received >= max((hs_done[j] for j in range(order)), default=0)):
-                    continue
             t = tick
             tick = None
+            if last_step >= 0 and t > last_step + 1:
+                skipped += t - last_step - 1
+                log.warning("%s: skipped steps %d..%d (frozen or late)", name, last_step + 1,
+                            t - 1)
+            last_step = t
             x = truth.pop(t)
+            for old in [k for k in truth if k < t]:
+                del truth[old]
+            busy0 = time.perf_counter()
             if is_leader:
                 out = agent.step(t, x)
                 rec["step"].append(t)
@@ -150,8 +223,10 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
                 rec["solve_ms"].append(out.solve_ms)
                 pub.at(t, t * sc.dt).put(wire.key_traj(run, name), lambda h, p=out.plan:
                                          wire.Trajectory(h, "leader", p))
-                pub.at(t, t * sc.dt).put(wire.key_input(run, name), lambda h, u=out.u:
-                                         wire.Input(h, "leader", u, 0))
+                u_plan = out.inputs if out.inputs is not None else out.u[None, :]
+                pub.at(t, t * sc.dt).put(wire.key_input(run, name), lambda h, u=out.u,
+                                         up=u_plan: wire.Input(h, "leader", u, 0, up))
+                rec["busy_ms"].append((time.perf_counter() - busy0) * 1e3)
                 continue
             for m in meas:
                 if m.target == LEADER:
@@ -159,14 +234,19 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
                 else:
                     agent.observe(m.target, m.header.stamp, m.z)
             meas.clear()
-            for p in plans:
+            if rt.shaper or realtime:
+                usable, plans = plans, []
+            else:  # lockstep without a shaper: what the ideal network delivers by t, no more
+                early = set(names[:order]) if t == 0 and cfg.comm.sequential_first else set()
+                usable = [p for p in plans if p.header.step < t or p.header.sender in early]
+                plans = [p for p in plans if not (p.header.step < t
+                                                  or p.header.sender in early)]
+            for p in usable:
                 agent.receive(wire.trajectory_to_plan(p))
-            log.debug("%s step %d: plans from %s, hs %s", name, t,
-                     [(p.header.sender, p.header.step) for p in plans], sorted(hs_done))
-            plans.clear()
             out = agent.step(t, x)
             landed = out.mode == MODE_LANDED
             u = np.zeros(4) if out.u is None else out.u
+            u_plan = out.inputs if out.inputs is not None else u[None, :]
             for k, v in (("step", t), ("plan", out.plan), ("u", u), ("mode", out.mode),
                          ("solve_ms", out.solve_ms), ("iterations", out.iterations),
                          ("max_slack", out.max_slack), ("lam_P", out.lam_leader),
@@ -176,8 +256,13 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
                 rec[k].append(v)
             pub.at(t, t * sc.dt).put(wire.key_traj(run, name), lambda h, p=out.plan:
                                      wire.Trajectory(h, "follower", p))
-            pub.at(t, t * sc.dt).put(wire.key_input(run, name), lambda h, u=u, lnd=landed:
-                                     wire.Input(h, "follower", u, int(lnd)))
+            pub.at(t, t * sc.dt).put(wire.key_input(run, name), lambda h, u=u, lnd=landed,
+                                     up=u_plan: wire.Input(h, "follower", u, int(lnd), up))
+            if not landed:  # the bridge's reference: x̂*(1|t), due at t+1
+                sp = setpoint_of(out.plan, u_plan, agent.ocp.quad)
+                pub.at(t, (t + 1) * sc.dt).put(wire.key_setpoint(run, name),
+                                               lambda h, sp=sp: wire.Setpoint(h, *sp))
+            rec["busy_ms"].append((time.perf_counter() - busy0) * 1e3)
     finally:
         for s in subs:
             s.undeclare()
@@ -185,8 +270,8 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
     out_dir.mkdir(parents=True, exist_ok=True)
     arrays = {k: np.asarray(v) for k, v in rec.items() if v}
     np.savez(out_dir / f"agent_{name}.npz", rejects=np.array(
-        [inbox.rejects.count(r) for r in wire.REASONS]), **arrays)
-    log.info("%s done: %d steps, rejected %s", name, len(rec["step"]),
+        [inbox.rejects.count(r) for r in wire.REASONS]), skipped=np.array(skipped), **arrays)
+    log.info("%s done: %d steps (%d skipped), rejected %s", name, len(rec["step"]), skipped,
              {k: v for k, v in inbox.rejects.as_dict().items() if v})
     return 0
 

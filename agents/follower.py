@@ -47,6 +47,7 @@ class StepOutput:
     lam_leader0: float = 0.0  # the same at k = 0
     landing_error: float = float("nan")
     sources: dict[str, str] = field(default_factory=dict)  # neighbour -> plan/shift/ekf/naive
+    inputs: np.ndarray | None = None  # (N, 4) planned inputs from this step on (row 0 is u)
 
 
 def hermite_points(track_pos: np.ndarray, track_vel: np.ndarray, fractions: tuple[float, ...],
@@ -209,17 +210,20 @@ class FollowerAgent:
                  "landing_error": err, "sources": sources, **common}
         if sol.ok and np.all(np.isfinite(sol.u0)):
             self.prev = (t, sol.states, sol.inputs)
-            return StepOutput(sol.status, self._clip(sol.u0), sol.states, **stats)
+            return StepOutput(sol.status, self._clip(sol.u0), sol.states,
+                              inputs=self._clip(sol.inputs), **stats)
         if self.prev is not None and t - self.prev[0] <= self.cfg.solver.max_shift_steps:
             shifted = shifted_plan(self.prev[1], self.prev[2], t - self.prev[0])
             if shifted is not None:
                 states, inputs = shifted
                 states = states.copy()
                 states[0] = x
-                return StepOutput(MODE_SHIFTED, self._clip(inputs[0]), states, **stats)
+                return StepOutput(MODE_SHIFTED, self._clip(inputs[0]), states,
+                                  inputs=self._clip(inputs), **stats)
         states, inputs = brake_plan(x, self.N, self.dt, self.ocp.quad, self.cfg.follower)
         self.prev = (t, states, inputs)
-        return StepOutput(MODE_BRAKE, self._clip(inputs[0]), states, **stats)
+        return StepOutput(MODE_BRAKE, self._clip(inputs[0]), states,
+                          inputs=self._clip(inputs), **stats)
 
     def _clip(self, u: np.ndarray) -> np.ndarray:
         return np.clip(u, self.ocp.ulo, self.ocp.uhi)

@@ -18,6 +18,7 @@ class LeaderOutput:
     plan: np.ndarray  # (N+1, 6)
     solve_ms: float
     iterations: int
+    inputs: np.ndarray | None = None  # (N, 2) planned inputs from this step on (row 0 is u)
 
 
 class LeaderAgent:
@@ -33,13 +34,15 @@ class LeaderAgent:
         if sol.ok and np.all(np.isfinite(sol.u0)):
             self.prev = (t, sol.states, sol.inputs)
             return LeaderOutput(sol.status, np.clip(sol.u0, self.ocp.ulo, self.ocp.uhi),
-                                sol.states, sol.solve_s * 1e3, sol.iterations)
+                                sol.states, sol.solve_s * 1e3, sol.iterations,
+                                np.clip(sol.inputs, self.ocp.ulo, self.ocp.uhi))
         if self.prev is not None:
             shifted = shifted_plan(self.prev[1], self.prev[2], t - self.prev[0])
             if shifted is not None:
                 st, ui = shifted
-                return LeaderOutput("fallback_shifted", np.clip(ui[0], self.ocp.ulo, self.ocp.uhi),
-                                    st, sol.solve_s * 1e3, sol.iterations)
+                ui = np.clip(ui, self.ocp.ulo, self.ocp.uhi)
+                return LeaderOutput("fallback_shifted", ui[0], st, sol.solve_s * 1e3,
+                                    sol.iterations, ui)
         # No usable plan: cut the thrusters; the boat's damping brings it to rest.
         plan = np.repeat(np.asarray(x, float)[None, :], self.cfg.scenario.horizon + 1, 0)
         return LeaderOutput("fallback_idle", np.zeros(2), plan, sol.solve_s * 1e3, sol.iterations)

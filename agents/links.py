@@ -61,7 +61,15 @@ class CommModel:
 
     def __post_init__(self) -> None:
         self.shaper = Shaper(network_model(self.cfg), self.rng)
-        self._changes = {int(c["at_step"]): c["network"] for c in self.cfg.network_changes}
+        self._changes: dict[int, list[tuple[dict, str]]] = {}
+        self.applied: list[dict[str, Any]] = []  # every change made, in order, for the record
+        for c in self.cfg.network_changes:
+            self._changes.setdefault(int(c["at_step"]), []).append((c["network"], "config"))
+
+    def schedule(self, network: dict, at_step: int, source: str = "control") -> None:
+        """Queue a model change for `at_step`; raises ValueError now if it is malformed."""
+        self.shaper.model.updated(network)
+        self._changes.setdefault(int(at_step), []).append((network, source))
 
     def silent(self, agent: str, step: int) -> bool:
         """Whether `agent` has lost all its links at `step` (the schedule sugar)."""
@@ -78,9 +86,14 @@ class CommModel:
         return not self.shaper.model.blacked_out(src, dst, step, step * self.dt)
 
     def at_step(self, step: int) -> None:
-        """Apply the network changes scheduled for `step`."""
-        if step in self._changes:
-            self.shaper.update(self._changes[step])
+        """Apply the network changes scheduled for `step`, in the order they came."""
+        for network, source in self._changes.pop(step, []):
+            try:
+                self.shaper.update(network)
+            except ValueError as exc:  # valid when queued, but not over the current model
+                self.applied.append({"at_step": step, "source": source, "error": str(exc)})
+                continue
+            self.applied.append({"at_step": step, "source": source, "network": network})
 
     def delays(self, src: str, dst: str, step: int) -> list[float]:
         """Decide one transmission of src's plan of `step` to dst: delivery delays, s."""

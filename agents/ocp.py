@@ -22,7 +22,7 @@ import casadi as ca
 import numpy as np
 
 from agents import models
-from agents.codegen import compiled_library
+from agents.codegen import compiled_library, fingerprint
 from agents.config import Config
 from agents.constraints import h_c
 
@@ -71,6 +71,16 @@ def _solver_options(cfg: Config, equality: list[bool]) -> tuple[str, dict]:
     }
 
 
+def _structure(cfg: Config) -> dict:
+    """The configuration an NLP is built from: all of it but what only the run uses."""
+    d = cfg.to_dict()
+    for section in ("comm", "runtime", "disturbance"):
+        d.pop(section, None)
+    for key in ("seed", "max_steps", "name"):
+        d["scenario"].pop(key, None)
+    return d
+
+
 class _StageNLP:
     """Shared mechanics: assemble a stage-ordered NLP, solve it, check and unpack the result."""
 
@@ -88,13 +98,15 @@ class _StageNLP:
         plugin, opts = _solver_options(cfg, eq)
         nlp = {"x": self._w, "p": p, "f": cost, "g": self._g}
         name = f"{type(self).__name__}_{plugin}"
-        self.solver = ca.nlpsol(name, plugin, nlp, opts)
         self.compiled: Path | None = None
         if cfg.solver.codegen:
-            self.compiled = compiled_library(self.solver)
-            if self.compiled is not None:
-                opts = {k: v for k, v in opts.items() if k != "expand"}
-                self.solver = ca.nlpsol(name, plugin, str(self.compiled), opts)
+            key = fingerprint(name, opts, _structure(cfg))
+            self.compiled = compiled_library(lambda: ca.nlpsol(name, plugin, nlp, opts), key)
+        if self.compiled is not None:
+            opts = {k: v for k, v in opts.items() if k != "expand"}
+            self.solver = ca.nlpsol(name, plugin, str(self.compiled), opts)
+        else:
+            self.solver = ca.nlpsol(name, plugin, nlp, opts)
         self.accept_violation = cfg.solver.accept_violation
         self._guess: np.ndarray | None = None
         self._lam_g: np.ndarray | None = None

@@ -224,15 +224,20 @@ class StepAck:
 class Input:
     """The input an agent applies over step ``header.step`` in the direct plant: follower
     u (4,) = [T m/s^2, phi_ref rad, theta_ref rad, psi_rate_ref rad/s], leader u (2,) =
-    [tau_X N, tau_N N m]; ``landed`` 1 once a follower rides on the deck (u ignored)."""
+    [tau_X N, tau_N N m]; ``landed`` 1 once a follower rides on the deck (u ignored).
+    ``u_plan`` (K, n): the inputs planned for steps t .. t+K-1 (row 0 is u), which a
+    realtime clock shifts in when the next input misses its deadline; None means u alone."""
 
     header: Header
     agent_kind: str
     u: np.ndarray
     landed: int
+    u_plan: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "u", _f64(self.u, 1))
+        plan = self.u[None, :] if self.u_plan is None else _f64(self.u_plan, 2)
+        object.__setattr__(self, "u_plan", plan)
 
 
 INPUT_DIMS = {"follower": 4, "leader": 2}
@@ -282,7 +287,7 @@ _SPECS: dict[str, tuple[type, dict[str, str]]] = {
     "truth": (Truth, {"agent_kind": "ak", "state": "a1"}),
     "clock": (Clock, {"dt_s": "f"}),
     "ack": (StepAck, {"ack_step": "i"}),
-    "input": (Input, {"agent_kind": "ak", "u": "a1", "landed": "i"}),
+    "input": (Input, {"agent_kind": "ak", "u": "a1", "landed": "i", "u_plan": "a2"}),
     "manifest": (Manifest, {"handshake": "i", "totals": "a1"}),
     "telemetry": (Telemetry, {"state": "a1", "armed": "i", "mode": "s",
                               "vehicle_time_s": "f"}),
@@ -530,6 +535,12 @@ def validate(msg: Message, limits: Limits | None = None) -> None:
             raise WireError("shape", f"{msg.agent_kind} u shape {msg.u.shape}, expected ({n},)")
         _finite(msg.u, "u")
         _norm_le(msg.u, 1e4, "u: norm > 1e4")
+        rows, cols = msg.u_plan.shape
+        if cols != n or not 1 <= rows <= lim.max_horizon:
+            raise WireError("shape", f"u_plan shape {msg.u_plan.shape}, expected (K, {n}) "
+                            f"with 1 <= K <= {lim.max_horizon}")
+        _finite(msg.u_plan, "u_plan")
+        _norm_le(msg.u_plan, 1e4, "u_plan: norm > 1e4")
         if msg.landed not in (0, 1):
             raise WireError("range", f"landed {msg.landed!r} not 0 or 1")
     elif isinstance(msg, Manifest):

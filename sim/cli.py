@@ -42,6 +42,7 @@ def write_results(result, out: Path, wall_s: float, plots: bool = True) -> dict:
     metrics["config_digest"] = cfg.digest()
     metrics["dead_processes"] = getattr(result, "dead", {})
     metrics["rejected_messages"] = getattr(result, "rejects", {})
+    metrics["runtime"] = getattr(result, "runtime", {"clock": "inproc"})
     metrics["wall_s"] = wall_s
     metrics["realtime_factor"] = metrics["steps"] * metrics["dt"] / max(wall_s, 1e-9)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
@@ -178,6 +179,33 @@ def cmd_router(args) -> int:
     return 0
 
 
+def cmd_shaper_config(args) -> int:
+    """Ask a running shaper for its model, or change it (`--network JSON [--at-step k]`)."""
+    from agents import wire
+    from agents.bus import BusConfig, ZenohBus
+
+    payload = None
+    if args.network is not None:
+        try:
+            network = json.loads(args.network)
+        except json.JSONDecodeError as exc:
+            print(f"rdv: --network is not JSON: {exc}", file=sys.stderr)
+            return 2
+        req = {"network": network}
+        if args.at_step is not None:
+            req["at_step"] = args.at_step
+        payload = json.dumps(req).encode()
+    with ZenohBus(BusConfig(mode="client", connect=(args.connect,))) as bus:
+        replies = bus.get(wire.key_shaper_config(args.run_id), payload, args.timeout)
+    if not replies:
+        print(f"rdv: no shaper answered on {wire.key_shaper_config(args.run_id)}",
+              file=sys.stderr)
+        return 1
+    reply = json.loads(replies[0])
+    print(json.dumps(reply, indent=2))
+    return 0 if reply.get("ok") else 1
+
+
 def cmd_bench_runtime(args) -> int:
     from sim.bench_runtime import main as bench_main
 
@@ -220,9 +248,21 @@ def main(argv: list[str] | None = None) -> int:
     rt.add_argument("--listen", action="append", default=[], required=True,
                     metavar="ENDPOINT", help="e.g. tcp/0.0.0.0:7447 (repeatable)")
     rt.set_defaults(func=cmd_router)
+    sc = sub.add_parser("shaper-config", help="read or change a running shaper's link model")
+    sc.add_argument("--run-id", required=True)
+    sc.add_argument("--connect", default="tcp/127.0.0.1:7447",
+                    help="Zenoh endpoint of the run's router (default %(default)s)")
+    sc.add_argument("--network", default=None,
+                    help='a model update as JSON, e.g. \'{"default": {"loss": 0.3}}\'')
+    sc.add_argument("--at-step", type=int, default=None,
+                    help="the step the change applies at (default: the next one)")
+    sc.add_argument("--timeout", type=float, default=3.0)
+    sc.set_defaults(func=cmd_shaper_config)
     br = sub.add_parser("bench-runtime", help="runtime benchmark: codec, multi vs one process")
     _config_arg(br)
     br.add_argument("--out", default="bench/runtime.json")
+    br.add_argument("--no-realtime", action="store_true",
+                    help="leave out the two 60 s realtime runs")
     br.set_defaults(func=cmd_bench_runtime)
     b = sub.add_parser("bench", help="solve-time benchmark: default solver vs ipopt")
     _config_arg(b)

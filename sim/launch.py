@@ -50,6 +50,7 @@ class LaunchResult:
     config: Config
     rejects: dict[str, dict[str, int]]
     dead: dict[str, int]  # follower -> step its process was seen gone
+    runtime: dict  # the clock's account: deadlines, latencies, process events
 
 
 def _cmd(role: list[str], config_args: list[str], run: str, port: int, out: Path) -> list[str]:
@@ -68,7 +69,7 @@ def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 60
     work.mkdir(parents=True, exist_ok=True)
     run = run or f"r{os.getpid()}"
     port = port or free_port()
-    roles = [["sim"], ["shaper"], ["agent", LEADER]] + \
+    roles = [["sim"], *([["shaper"]] if cfg.runtime.shaper else []), ["agent", LEADER]] + \
         [["agent", n] for n in follower_names(cfg.scenario.followers)]
     procs: dict[str, subprocess.Popen] = {}
     logs = []
@@ -157,8 +158,11 @@ def _merge(cfg: Config, work: Path) -> LaunchResult:
     rec["leader_plans"], rec["ul"] = lead["plan"][k], lead["u"][k]
     rec["leader_solve_ms"] = lead["solve_ms"][k]
     rejects[LEADER] = _rejects(lead["rejects"])
-    shaper = json.loads((work / "shaper.json").read_text())
-    rejects["shaper"] = shaper["rejects"]
+    sj = work / "shaper.json"
+    shaper = json.loads(sj.read_text()) if sj.exists() else {
+        "totals": {"sent": 0, "delivered": 0, "dropped": 0}, "links": {}, "rejects": {}}
+    if sj.exists():
+        rejects["shaper"] = shaper["rejects"]
     _, bound, _ = theorem2(cfg, 0.0)
     rec.update({
         "dt": np.array(sc.dt), "substeps": np.array(sub), "horizon": np.array(N),
@@ -168,7 +172,42 @@ def _merge(cfg: Config, work: Path) -> LaunchResult:
         "names": np.array(names), "spots": landing_spots(cfg),
         "t": sc.dt * np.arange(steps + 1), "fine_t": sc.dt / sub * np.arange(steps * sub + 1),
     })
-    return LaunchResult(rec, _Totals(shaper), cfg, rejects, dead)
+    return LaunchResult(rec, _Totals(shaper), cfg, rejects, dead,
+                        _runtime_report(cfg, sim, work, shaper))
+
+
+def _runtime_report(cfg: Config, sim: dict, work: Path, shaper: dict) -> dict:
+    """Deadlines and latencies of the clock, per agent, and what happened to processes."""
+    agents = [LEADER, *follower_names(cfg.scenario.followers)]
+    lat = np.asarray(sim["latency_s"], float).reshape(-1, len(agents))
+    out: dict = {"clock": str(sim["clock"]), "shaper": cfg.runtime.shaper,
+                 "events": [str(e) for e in sim["events"]], "agents": {}}
+    st = np.asarray(sim["step_s"], float)
+    if st.size:  # the clock's own pace, start-up left out
+        out["step_ms_median"] = float(np.median(st) * 1e3)
+        out["step_ms_max"] = float(st.max() * 1e3)
+    if out["clock"] == "realtime":
+        tl = np.asarray(sim["tick_late_s"], float)
+        out["tick_late_ms_max"] = float(tl.max() * 1e3) if tl.size else 0.0
+        out["deadline_s"] = cfg.runtime.deadline_frac * cfg.scenario.dt
+        out["missed_deadlines"] = int(np.isnan(lat).sum())
+    for j, a in enumerate(agents):
+        col = lat[:, j]
+        ok = col[np.isfinite(col)]
+        f = work / f"agent_{a}.npz"
+        ag = dict(np.load(f)) if f.exists() else {}
+        busy = np.asarray(ag.get("busy_ms", []), float)
+        out["agents"][a] = {
+            "missed": int(np.isnan(col).sum()) if out["clock"] == "realtime" else 0,
+            "late_inputs": int(sim["late"][j]),
+            "skipped_steps": int(ag.get("skipped", 0)),
+            "input_latency_ms_p50": float(np.median(ok) * 1e3) if ok.size else float("nan"),
+            "input_latency_ms_max": float(ok.max() * 1e3) if ok.size else float("nan"),
+            "busy_ms_p50": float(np.median(busy)) if busy.size else float("nan"),
+            "busy_ms_max": float(busy.max()) if busy.size else float("nan"),
+        }
+    out["changes"] = shaper.get("changes", [])
+    return out
 
 
 def _rejects(counts: np.ndarray) -> dict[str, int]:

@@ -154,7 +154,7 @@ def run_inproc(cfg: Config, progress: Callable[[int, int], None] | None = None,
         _feed(followers, meas)
         if progress is not None:
             progress(t + 1, S)
-        if rec["landed"][t].all():
+        if rec["landed"][t].all() and cfg.runtime.stop_when_landed:
             break
     record = _trim(rec, steps, sub)
     pc, sf = cfg.platform, cfg.safety

@@ -23,6 +23,7 @@ from agents.daemon import SHAPER, AgentTimeoutError, Inbox, wait_for
 from agents.follower import LEADER
 from agents.links import CommModel, arrival_step
 from agents.rendezvous import follower_names
+from agents.shaper import DeliveryQueue
 
 
 def _comm_rng(seed: int) -> np.random.Generator:
@@ -34,14 +35,73 @@ def _comm_rng(seed: int) -> np.random.Generator:
 log = logging.getLogger(__name__)
 
 
+class Control:
+    """The shaper's control key: a put or a query on ``rdv/<run>/shaper/config`` changes the
+    link model while the run goes on.
+
+    Request (JSON): ``{"network": {<a shaper model update, docs/NETWORK.md>}, "at_step": k}``;
+    without ``at_step`` the change applies at the next step the shaper processes. A query
+    without a payload asks for the state. The reply (JSON) is ``{"ok": true, "at_step": k,
+    "model": ...}`` or ``{"ok": false, "error": "..."}``. Requests are checked here, on the
+    bus thread, and applied by the main loop at step boundaries, so a run with a change at a
+    given step stays reproducible.
+    """
+
+    def __init__(self, comm: CommModel) -> None:
+        self.comm = comm
+        self.pending: queue.Queue = queue.Queue()
+        self.step = 0  # the next step whose changes the main loop will apply
+        self.refused = 0
+
+    def __call__(self, _key: str, payload: bytes | None) -> bytes:
+        if not payload:
+            return self._reply(ok=True, step=self.step, model=self.comm.shaper.model.to_dict())
+        try:
+            req = json.loads(payload)
+            if not isinstance(req, dict) or set(req) - {"network", "at_step"} \
+                    or not isinstance(req.get("network"), dict):
+                raise ValueError('expected {"network": {...}, "at_step": k (optional)}')
+            at = req.get("at_step")
+            if at is not None and (not isinstance(at, int) or isinstance(at, bool) or at < 0):
+                raise ValueError(f"at_step must be an int >= 0, got {at!r}")
+            self.comm.shaper.model.updated(req["network"])  # refuse a bad change now
+        except ValueError as exc:  # json.JSONDecodeError is a ValueError
+            self.refused += 1
+            log.warning("shaper: refused control request: %s", exc)
+            return self._reply(ok=False, error=str(exc))
+        at = max(self.step, at if at is not None else self.step)
+        self.pending.put((req["network"], at))
+        log.info("shaper: model change scheduled at step %d: %s", at, req["network"])
+        return self._reply(ok=True, at_step=at)
+
+    def on_put(self, key: str, payload: bytes) -> None:
+        self(key, payload)
+
+    def drain(self) -> None:
+        """Main loop: hand the accepted requests to the model."""
+        while True:
+            try:
+                network, at = self.pending.get_nowait()
+            except queue.Empty:
+                return
+            self.comm.schedule(network, max(at, self.step), source="control")
+
+    @staticmethod
+    def _reply(**kw) -> bytes:
+        return json.dumps(kw).encode()
+
+
 def run_shaper(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 60.0) -> int:
     sc = cfg.scenario
     names = follower_names(sc.followers)
     agents = [LEADER, *names]
     comm = CommModel(cfg.comm, _comm_rng(sc.seed), sc.dt)
+    control = Control(comm)
     inbox = Inbox()
     subs = [bus.subscribe(f"rdv/{run}/traj/*", inbox),
-            bus.subscribe(wire.key_ack(run, wire.WORLD), inbox)]
+            bus.subscribe(wire.key_ack(run, wire.WORLD), inbox),
+            bus.subscribe(wire.key_shaper_config(run), control.on_put),
+            bus.declare_queryable(wire.key_shaper_config(run), control)]
     token = bus.declare_token(wire.key_alive(run, SHAPER))
     seq = {"n": 0}
     sent = np.zeros(len(names))  # plan copies sent to each follower so far
@@ -85,6 +145,15 @@ def run_shaper(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float 
             s.undeclare()
         token.undeclare()
         raise
+    if cfg.runtime.clock == "realtime":
+        try:
+            _serve_realtime(cfg, comm, control, inbox, forward, names, timeout_s)
+        finally:
+            for s in subs:
+                s.undeclare()
+            token.undeclare()
+        _write(out_dir, comm, inbox, control)
+        return 0
     marker(0, -1)  # nothing is due at step 0 but the handshake
     try:
         last_heard = time.monotonic()
@@ -104,9 +173,11 @@ def run_shaper(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float 
             if msg is None:
                 continue
             src, t = msg.header.sender, msg.header.step
+            control.drain()
             while applied < t:  # network changes of every step up to t, once, in order
                 applied += 1
                 comm.at_step(applied)
+                control.step = applied + 1
             data = wire.encode(msg)
             handshake = t == 0 and cfg.comm.sequential_first and src != LEADER
             for dst in names:
@@ -127,8 +198,48 @@ def run_shaper(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float 
         for s in subs:
             s.undeclare()
         token.undeclare()
+    _write(out_dir, comm, inbox, control)
+    return 0
+
+
+def _serve_realtime(cfg: Config, comm: CommModel, control: Control, inbox: Inbox, forward,
+                    names: list[str], timeout_s: float) -> None:
+    """Wall-clock delivery: each copy leaves after its link's drawn delay (no markers)."""
+    due = DeliveryQueue()
+    applied = -1
+    last_heard = time.monotonic()
+    while True:
+        now = time.monotonic()
+        for dst, src, data in due.pop_due(now):
+            forward(dst, src, data)
+        nxt = due.next_due()
+        wait = 0.05 if nxt is None else min(0.05, max(0.0, nxt - time.monotonic()))
+        try:
+            _key, msg = inbox.q.get(timeout=wait)
+            last_heard = time.monotonic()
+        except queue.Empty as exc:
+            if time.monotonic() - last_heard > timeout_s:
+                raise AgentTimeoutError(f"shaper: no plans for {timeout_s} s") from exc
+            continue
+        if isinstance(msg, wire.StepAck):
+            return
+        src, t = msg.header.sender, msg.header.step
+        control.drain()
+        while applied < t:
+            applied += 1
+            comm.at_step(applied)
+            control.step = applied + 1
+        data = wire.encode(msg)
+        sent_at = time.monotonic()
+        for dst in names:
+            if dst != src:
+                for delay in comm.delays(src, dst, t):
+                    due.push(sent_at + delay, (dst, src, data))
+
+
+def _write(out_dir: Path, comm: CommModel, inbox: Inbox, control: Control) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "shaper.json").write_text(json.dumps({
         "totals": comm.totals(), "links": comm.link_report(),
-        "rejects": inbox.rejects.as_dict()}))
-    return 0
+        "rejects": inbox.rejects.as_dict(), "changes": comm.applied,
+        "control_refused": control.refused}))

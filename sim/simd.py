@@ -82,48 +82,101 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
             t, t * sc.dt)
 
     S, sub = sc.max_steps, cfg.plant.substeps
+    rt = cfg.runtime
+    realtime = rt.clock == "realtime"
     xs, xls, fps, fpls, landed_rec = [world.x.copy()], [world.xl.copy()], \
         [world.x[:, :3].copy()], [world.platform_centre()], []
+    # realtime accounting: per step and agent, the input's latency after its tick (NaN when
+    # it missed the deadline), and how late each tick went out
+    latency: list[np.ndarray] = []
+    tick_late: list[float] = []
+    step_s: list[float] = []  # wall time from a tick to the world advanced
+    last_plan: dict[str, tuple[int, np.ndarray]] = {}  # agent -> (step, u_plan) last heard
+    late = dict.fromkeys(agents, 0)  # inputs that came after their deadline
+    events: list[str] = []  # "<agent>:gone:<step>" / "<agent>:back:<step>"
     steps = 0
+    need = set(agents) | ({SHAPER} if rt.shaper else set())
+
+    def stand_in(name: str, t: int) -> np.ndarray:
+        """A missing agent's input: its last plan shifted to t, else brake / thrusters off."""
+        s_u = last_plan.get(name)
+        if s_u is not None and 0 <= t - s_u[0] < len(s_u[1]):
+            return s_u[1][t - s_u[0]]
+        if name == LEADER:
+            return np.zeros(2)
+        return brake_input(world.x[names.index(name)], world.qp, cfg.follower)
+
     try:
-        wait_for(lambda: set(agents) | {SHAPER} <= alive, timeout_s, "every process to come up")
+        wait_for(lambda: need <= alive, timeout_s, "every process to come up")
         first = world.warmup_measurements(names)
         first.extend(world.measure(names))
-        publish(0, first)
+        meas = first
         landed = np.zeros(len(names), bool)
         dead: dict[str, int] = {}  # follower -> step its process was seen gone
+        gone_now: set[str] = set()
+        t0 = time.monotonic() + 0.1
         for t in range(S):
+            if realtime:
+                tick_at = t0 + t * sc.dt
+                time.sleep(max(0.0, tick_at - time.monotonic()))
+                tick_late.append(time.monotonic() - tick_at)
+            else:
+                tick_at = time.monotonic()
+            publish(t, meas)
             inputs: dict[str, wire.Input] = {}
-            end = time.monotonic() + timeout_s
+            arrived: dict[str, float] = {}
+            end = tick_at + (rt.deadline_frac * sc.dt if realtime else timeout_s)
             while True:
-                for n in names:  # a follower whose liveliness is gone is dead for good
-                    if n not in alive and n not in dead and n not in inputs:
-                        dead[n] = t
+                for n in names:  # a follower whose liveliness is gone is held
+                    if n not in alive and n not in gone_now and n not in inputs:
+                        gone_now.add(n)
+                        dead.setdefault(n, t)
+                        events.append(f"{n}:gone:{t}")
                         log.warning("sim: %s is gone at step %d; its vehicle holds", n, t)
-                if set(agents) - set(dead) <= set(inputs):
+                    elif realtime and n in alive and n in gone_now:
+                        gone_now.discard(n)  # back (a realtime clock does not wait for it)
+                        events.append(f"{n}:back:{t}")
+                        log.warning("sim: %s is back at step %d", n, t)
+                if set(agents) - gone_now <= set(inputs):
                     break
                 if LEADER not in alive:
                     raise AgentTimeoutError(f"sim: step {t}: the leader is gone")
+                wait = min(0.05, end - time.monotonic())
                 try:
-                    _, msg = inbox.q.get(timeout=0.05)
+                    if wait <= 0:
+                        raise queue.Empty
+                    _, msg = inbox.q.get(timeout=wait)
                 except queue.Empty as exc:
                     if time.monotonic() < end:
                         continue
-                    missing = sorted(set(agents) - set(inputs) - set(dead))
+                    if realtime:
+                        break  # the deadline: whoever is missing is stood in for
+                    missing = sorted(set(agents) - set(inputs) - gone_now)
                     raise AgentTimeoutError(f"sim: step {t}: no input from {', '.join(missing)} "
                                             f"within {timeout_s} s") from exc
-                if msg.header.step == t:
-                    inputs[msg.header.sender] = msg
+                who, s_msg = msg.header.sender, msg.header.step
+                if s_msg >= last_plan.get(who, (-1, None))[0]:
+                    last_plan[who] = (s_msg, msg.u_plan)
+                if s_msg == t:
+                    inputs[who] = msg
+                    arrived[who] = time.monotonic() - tick_at
+                elif s_msg < t:
+                    late[who] += 1
+            latency.append(np.array([arrived.get(a, np.nan) for a in agents]))
             for i, n in enumerate(names):
                 if n in inputs and inputs[n].landed:
                     world.land(i)
                     landed[i] = True
             landed_rec.append(landed.copy())
-            # a dead follower's vehicle brakes to a hover where it is (its autopilot's failsafe)
+            # a gone follower's vehicle brakes to a hover where it is (its autopilot's
+            # failsafe); one that is only late flies its last plan on (realtime)
             u_f = {i: inputs[n].u if n in inputs else
-                   brake_input(world.x[i], world.qp, cfg.follower)
+                   brake_input(world.x[i], world.qp, cfg.follower) if n in gone_now
+                   else stand_in(n, t)
                    for i, n in enumerate(names) if not landed[i]}
-            fine_p, fine_pl, meas = world.advance(inputs[LEADER].u, u_f, names)
+            u_l = inputs[LEADER].u if LEADER in inputs else stand_in(LEADER, t)
+            fine_p, fine_pl, meas = world.advance(u_l, u_f, names)
+            step_s.append(time.monotonic() - tick_at)
             xs.append(world.x.copy())
             xls.append(world.xl.copy())
             fps.extend(fine_p)
@@ -131,9 +184,8 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
             steps = t + 1
             if progress is not None:
                 progress(steps, S)
-            if landed.all() or steps == S:
+            if (landed.all() and rt.stop_when_landed) or steps == S:
                 break
-            publish(t + 1, meas)
     finally:
         try:
             put(wire.key_ack(run, wire.WORLD), lambda h: wire.StepAck(h, steps), steps,
@@ -148,6 +200,10 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
              fine_pl=np.array(fpls), landed=np.array(landed_rec), steps=np.array(steps),
              substeps=np.array(sub),
              dead=np.array([f"{k}:{v}" for k, v in sorted(dead.items())], dtype=str),
+             events=np.array(events, dtype=str), clock=np.array(rt.clock),
+             latency_s=np.array(latency).reshape(-1, len(agents)),
+             tick_late_s=np.array(tick_late), step_s=np.array(step_s),
+             late=np.array([late[a] for a in agents]),
              rejects=np.array(
                  [inbox.rejects.count(r) for r in wire.REASONS]))
     return 0

@@ -181,3 +181,108 @@ def test_rdv_router_serves_two_clients_and_stops_on_sigterm():
             proc.kill()
             proc.wait()
         proc.stderr.close()
+
+
+def _launch_in_thread(cfg, args, out, run, port):
+    import threading
+
+    from sim.launch import launch
+
+    box: dict = {}
+
+    def target():
+        try:
+            box["res"] = launch(cfg, args, out, run=run, port=port, timeout_s=240)
+        except Exception as exc:  # reported by the caller's assertion
+            box["err"] = exc
+
+    th = threading.Thread(target=target)
+    th.start()
+    return th, box
+
+
+def test_a_frozen_follower_rejoins_on_the_realtime_clock_without_stale_steps(tmp_path):
+    """SIGSTOP f3 for 3 s, then SIGCONT: the sim sees it go (lease) and come back, stands in
+    for it meanwhile, and f3 resumes on the current tick (it skips the ones it slept through,
+    never planning from stale data) and lands; nobody comes closer than 0.95 R."""
+    import os
+    import signal
+    import time
+
+    from agents import wire
+    from agents.bus import BusConfig, ZenohBus, free_port
+    from sim.metrics import compute_metrics
+
+    ov = ["runtime.clock='realtime'", "scenario.max_steps=70"]
+    cfg = load_config(PAPER, ov, seed=2)
+    args = [str(PAPER), "--seed", "2"] + [a for o in ov for a in ("--set", o)]
+    port, run = free_port(), "freeze"
+    th, box = _launch_in_thread(cfg, args, tmp_path, run, port)
+    steps: list[int] = []
+    time.sleep(1.0)
+    with ZenohBus(BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))) as bus:
+        bus.subscribe(wire.key_clock(run), lambda k, p: steps.append(wire.decode(p).header.step))
+        end = time.monotonic() + 120
+        while (not steps or steps[-1] < 8) and time.monotonic() < end and th.is_alive():
+            time.sleep(0.02)
+        pid = json.loads((tmp_path / "procs" / "pids.json").read_text())["f3"]
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            stopped = steps[-1]
+            time.sleep(3.0)
+            resumed = steps[-1]
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        th.join(timeout=240)
+    assert "res" in box, box.get("err")
+    res = box["res"]
+    ev = res.runtime["events"]
+    gone = [int(e.split(":")[2]) for e in ev if e.startswith("f3:gone")]
+    back = [int(e.split(":")[2]) for e in ev if e.startswith("f3:back")]
+    # the liveliness lease (1 s = 5 steps) runs out while it sleeps; it is back after SIGCONT
+    assert len(gone) == 1 and len(back) == 1 and stopped < gone[0] <= stopped + 8
+    assert back[0] >= resumed - 1
+    f3 = np.load(tmp_path / "procs" / "agent_f3.npz")
+    k = np.asarray(f3["step"])
+    gap = np.flatnonzero(np.diff(k) > 1)
+    assert len(gap) == 1 and k[gap[0] + 1] >= back[0] - 1  # first step after: a current tick
+    assert int(f3["skipped"]) == k[gap[0] + 1] - k[gap[0]] - 1 >= 10
+    assert res.runtime["agents"]["f3"]["missed"] >= 10
+    m = compute_metrics(res.record, cfg.to_dict(), res.comm.totals())
+    assert m["agents"]["f3"]["landed"] and m["all_landed"]
+    assert m["min_pair_distance_m"] >= 0.95 * m["R"] and m["min_hc"] >= -0.05
+
+
+def test_realtime_clock_counts_deadlines_and_lands(tmp_path):
+    """The paper scenario at wall-clock 5 Hz: every follower lands; the deadline account is in
+    metrics.json (missed inputs per agent, input latency, tick lateness)."""
+    out = tmp_path / "rt"
+    rc = main(["run", str(PAPER), "--seed", "1", "--out", str(out), "-q", "--no-plots",
+               "--set", "runtime.clock='realtime'"])
+    m = json.loads((out / "metrics.json").read_text())
+    assert rc == 0 and m["all_landed"], m["runtime"]
+    rt = m["runtime"]
+    assert rt["clock"] == "realtime" and rt["deadline_s"] == 0.9 * 0.2
+    assert rt["missed_deadlines"] == sum(a["missed"] for a in rt["agents"].values())
+    # on this loaded machine a few inputs may miss; most must not
+    assert rt["missed_deadlines"] <= 0.2 * 7 * m["steps"]
+    assert rt["tick_late_ms_max"] < 50
+    assert all(0 < a["input_latency_ms_p50"] < 180 for a in rt["agents"].values())
+    assert m["min_pair_distance_m"] >= 0.95 * m["R"]
+    assert m["wall_s"] >= m["steps"] * 0.2  # it really ran at wall-clock speed
+
+
+def test_without_a_shaper_agents_hear_each_other_directly(tmp_path):
+    """runtime.shaper = false: no shaper process, every published plan heard (an ideal
+    network), lockstep still deterministic: two runs give the same trajectories."""
+    runs = []
+    for k in range(2):
+        out = tmp_path / f"ns{k}"
+        assert main(["run", str(PAPER), "--seed", "4", "--out", str(out), "-q", "--no-plots",
+                     "--set", "runtime.shaper=false"]) == 0
+        runs.append(dict(np.load(out / "record.npz")))
+        assert not (out / "procs" / "shaper.json").exists()
+    np.testing.assert_array_equal(runs[0]["x"], runs[1]["x"])
+    src = runs[0]["sources"]
+    # the leader's plans are heard too: nobody predicts the boat from measurements alone
+    assert not np.any(src[1:, :, 0] == "ekf")

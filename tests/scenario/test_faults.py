@@ -1,8 +1,8 @@
 """Fault injection on the network, in one process: every run lands all followers or ends in a
 safe hold, and never comes closer than 0.95 R or below the funnel by more than 5 cm.
 
-The same link models (agents/shaper.py) drive the shaper daemon of the distributed runtime.
-CI runs seeds 0-1 of every row; `pytest -m slow` runs seeds 2-9 as well.
+The rows are in sim/faults.py; tests/scenario/test_faults_runtime.py runs them through real
+processes. CI runs seeds 0-1 of every row; `pytest -m slow` runs seeds 2-9 as well.
 """
 
 from __future__ import annotations
@@ -13,32 +13,11 @@ from pathlib import Path
 import pytest
 
 from agents.config import load_config
-from agents.shaper import ge_from_loss_and_burst
+from sim.faults import KNOWN, ROWS, violations
 from sim.metrics import compute_metrics
 from sim.runner import run_inproc
 
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
-
-
-def _ge(loss: float, burst: float) -> str:
-    p, r = ge_from_loss_and_burst(loss, burst)
-    return f"comm.network={{default={{ge_p={p}, ge_r={r}}}}}"
-
-
-ROWS = {
-    "1_no_loss": ("comm.silent=[]",),
-    "2_paper": (),
-    "3_bernoulli_30": ("comm.network={default={loss=0.3}}",),
-    "4_ge_30_burst_5": (_ge(0.3, 5.0),),
-    "5_ge_50": (_ge(0.5, 5.0),),
-    "6_delay_300_100": ("comm.network={default={delay_ms=300, jitter_ms=100}}",),
-    "7_reorder_20_dup_5": ("comm.network={default={delay_ms=300, jitter_ms=100, reorder=0.2, "
-                           "duplicate=0.05}}",),
-    "8_partition_5s": ("comm.network={blackouts=[{agent='f3', from_step=8, until_step=33}]}",),
-    "9_two_silent": ("comm.silent=[{agent='f2', from_step=0}, {agent='f5', from_step=0}]",),
-    "10_changed_live": ("comm.network_changes=[{at_step=6, network={default={loss=0.5}}}, "
-                        "{at_step=14, network={default={loss=0.0, delay_ms=300}}}]",),
-}
 
 
 @cache
@@ -49,17 +28,7 @@ def run(row: str, seed: int) -> dict:
 
 
 def _check(row: str, seed: int) -> None:
-    m = run(row, seed)
-    assert m["outcome"] in ("landed", "safe_hold"), (m["outcome"], m["last_landing_step"])
-    assert m["min_pair_distance_m"] >= 0.95 * m["R"], (m["min_pair_distance_m"], m["min_pair"])
-    assert m["min_hc"] >= -0.05
-
-
-# Known and open (issue 3): two followers that hear nobody for the whole run, diametrically
-# opposite, meet head-on with only each other's EKF predictions; their solves fail while the
-# soft collision constraints are violated, the shifted-plan fallback keeps them on course, and
-# they come within 0.04-0.1 m.
-KNOWN = {"9_two_silent": "two mutually silent followers collide head-on (open, issue 3)"}
+    assert not violations(run(row, seed))
 
 
 def _rows():

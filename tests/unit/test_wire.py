@@ -38,6 +38,7 @@ def samples() -> list[w.Message]:
         w.Clock(hdr(w.WORLD), 0.1),
         w.StepAck(hdr("f1"), 5),
         w.Input(hdr("f2"), "follower", [9.81, 0.1, -0.2, 0.0], 0),
+        w.Input(hdr("f2"), "follower", [9.81, 0.1, -0.2, 0.0], 0, np.ones((20, 4))),
         w.Manifest(hdr("shaper"), -1, [3.0, 0.0, 12.0]),
     ]
 

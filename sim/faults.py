@@ -1,0 +1,60 @@
+"""The network fault rows of the runtime's acceptance, as config overrides of the paper
+scenario, and the safety check every run of a row must pass.
+
+One table serves the one-process campaign, the multi-process campaign and `rdv campaign`.
+"""
+
+from __future__ import annotations
+
+from agents.shaper import ge_from_loss_and_burst
+
+
+def _ge(loss: float, burst: float) -> str:
+    p, r = ge_from_loss_and_burst(loss, burst)
+    return f"comm.network={{default={{ge_p={p}, ge_r={r}}}}}"
+
+
+# Row 10's changes: (step, model update). In one process they are scheduled through
+# comm.network_changes; through real processes they are sent to the running shaper's control
+# key, with the same steps, so both runs see the same network.
+LIVE_CHANGES: tuple[tuple[int, dict], ...] = (
+    (6, {"default": {"loss": 0.5}}),
+    (14, {"default": {"loss": 0.0, "delay_ms": 300}}),
+)
+
+ROWS: dict[str, tuple[str, ...]] = {
+    "1_no_loss": ("comm.silent=[]",),
+    "2_paper": (),
+    "3_bernoulli_30": ("comm.network={default={loss=0.3}}",),
+    "4_ge_30_burst_5": (_ge(0.3, 5.0),),
+    "5_ge_50": (_ge(0.5, 5.0),),
+    "6_delay_300_100": ("comm.network={default={delay_ms=300, jitter_ms=100}}",),
+    "7_reorder_20_dup_5": ("comm.network={default={delay_ms=300, jitter_ms=100, reorder=0.2, "
+                           "duplicate=0.05}}",),
+    "8_partition_5s": ("comm.network={blackouts=[{agent='f3', from_step=8, until_step=33}]}",),
+    "9_two_silent": ("comm.silent=[{agent='f2', from_step=0}, {agent='f5', from_step=0}]",),
+    "10_changed_live": ("comm.network_changes=[{at_step=6, network={default={loss=0.5}}}, "
+                        "{at_step=14, network={default={loss=0.0, delay_ms=300}}}]",),
+}
+
+# Known and open: two followers that hear nobody for the whole run, diametrically opposite,
+# meet head-on with only each other's EKF predictions; their solves fail while the soft
+# collision constraints are violated, the shifted-plan fallback keeps them on course, and
+# they come within 0.04-0.1 m.
+KNOWN = {"9_two_silent": "two mutually silent followers collide head-on (open)"}
+
+MIN_DISTANCE_R = 0.95  # true pairwise distance, between steps included, in units of R
+MIN_HC_M = -0.05       # true funnel margin h_C
+
+
+def violations(m: dict) -> list[str]:
+    """What a run's metrics break of the fault rows' acceptance (empty: it passed)."""
+    out = []
+    if m["outcome"] not in ("landed", "safe_hold"):
+        out.append(f"outcome {m['outcome']} (last landing step {m['last_landing_step']})")
+    if m["min_pair_distance_m"] < MIN_DISTANCE_R * m["R"]:
+        out.append(f"min pair distance {m['min_pair_distance_m']:.3f} m < "
+                   f"{MIN_DISTANCE_R} R ({m['min_pair']})")
+    if m["min_hc"] < MIN_HC_M:
+        out.append(f"min h_C {m['min_hc']:+.3f} m < {MIN_HC_M} m")
+    return out

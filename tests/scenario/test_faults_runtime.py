@@ -1,0 +1,122 @@
+"""The network fault rows through real processes: sim, shaper and seven agents over Zenoh on
+loopback, in lockstep. Row 10's changes go to the running shaper's control key.
+
+CI runs seeds 0-1 of every row; `pytest -m slow` runs seeds 2-9 as well.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agents import wire
+from agents.bus import BusConfig, ZenohBus, free_port
+from agents.config import load_config
+from sim.faults import KNOWN, LIVE_CHANGES, ROWS, violations
+from sim.launch import launch
+from sim.metrics import compute_metrics
+from sim.runner import run_inproc
+
+PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
+LIVE = "10_changed_live"
+
+
+def _send_changes(port: int, run: str, replies: list, stop: threading.Event) -> None:
+    """Send row 10's changes to the shaper as soon as it answers; keep its replies."""
+    stop.wait(1.0)  # the router (inside the sim process) is up
+    with ZenohBus(BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))) as bus:
+        for at, network in LIVE_CHANGES:
+            req = json.dumps({"network": network, "at_step": at}).encode()
+            end = time.monotonic() + 60
+            while not stop.is_set() and time.monotonic() < end:
+                got = bus.get(wire.key_shaper_config(run), req, timeout_s=1.0)
+                if got:
+                    replies.append(json.loads(got[0]))
+                    break
+                time.sleep(0.1)
+
+
+def run_row(row: str, seed: int, out: Path):
+    overrides = () if row == LIVE else ROWS[row]
+    cfg = load_config(PAPER, overrides, seed=seed)
+    args = [str(PAPER), "--seed", str(seed)] + [a for o in overrides for a in ("--set", o)]
+    port, run = free_port(), f"row{row.split('_')[0]}s{seed}"
+    replies: list = []
+    stop = threading.Event()
+    sender = threading.Thread(target=_send_changes, args=(port, run, replies, stop))
+    if row == LIVE:
+        sender.start()
+    try:
+        res = launch(cfg, args, out, timeout_s=300, step_timeout_s=60, run=run, port=port)
+    finally:
+        stop.set()
+        if sender.is_alive():
+            sender.join(timeout=10)
+    m = compute_metrics(res.record, cfg.to_dict(), res.comm.totals(), res.comm.link_report())
+    return m, res, replies
+
+
+def _rows():
+    return [pytest.param(r, marks=pytest.mark.xfail(strict=True, reason=KNOWN[r]))
+            if r in KNOWN else r for r in sorted(ROWS)]
+
+
+@pytest.mark.parametrize("seed", (0, 1))
+@pytest.mark.parametrize("row", _rows())
+def test_fault_row_through_processes(row: str, seed: int, tmp_path) -> None:
+    m, res, _ = run_row(row, seed, tmp_path)
+    assert not violations(m)
+    # a clean network carries no rejected message anywhere
+    assert sum(sum(c.values()) for c in res.rejects.values()) == 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", range(2, 10))
+@pytest.mark.parametrize("row", sorted(set(ROWS) - set(KNOWN)))
+def test_fault_row_through_processes_full_campaign(row: str, seed: int, tmp_path) -> None:
+    m, _, _ = run_row(row, seed, tmp_path)
+    assert not violations(m)
+
+
+def test_a_live_change_on_the_control_key_is_the_scheduled_change(tmp_path) -> None:
+    """Changing the model through the running shaper's control key at steps 6 and 14 gives
+    exactly the run whose config schedules the same changes (one process)."""
+    m, res, replies = run_row(LIVE, 0, tmp_path)
+    assert [r.get("at_step") for r in replies] == [at for at, _ in LIVE_CHANGES], replies
+    shaper = json.loads((tmp_path / "procs" / "shaper.json").read_text())
+    assert [(c["at_step"], c["source"]) for c in shaper["changes"]] == \
+        [(at, "control") for at, _ in LIVE_CHANGES]
+    ref = run_inproc(load_config(PAPER, ROWS[LIVE], seed=0)).record
+    np.testing.assert_allclose(res.record["x"], ref["x"], rtol=0, atol=1e-9)
+    assert m["messages"]["dropped"] > 0
+
+
+def test_a_bad_control_request_is_refused_with_the_reason(tmp_path) -> None:
+    """A malformed change is answered with an error naming what is wrong and never applied."""
+    cfg = load_config(PAPER, ["scenario.max_steps=6"], seed=0)
+    args = [str(PAPER), "--seed", "0", "--set", "scenario.max_steps=6"]
+    port, run = free_port(), "badctl"
+    box: dict = {}
+    th = threading.Thread(target=lambda: box.update(res=launch(
+        cfg, args, tmp_path, timeout_s=240, run=run, port=port)))
+    th.start()
+    answers = []
+    time.sleep(1.0)  # the router (inside the sim process) is up
+    with ZenohBus(BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))) as bus:
+        end = time.monotonic() + 60
+        while not answers and time.monotonic() < end and th.is_alive():
+            answers = bus.get(wire.key_shaper_config(run), json.dumps(
+                {"network": {"default": {"loss": 1.5}}}).encode(), timeout_s=1.0)
+        state = bus.get(wire.key_shaper_config(run), None, timeout_s=2.0)
+    th.join(timeout=240)
+    assert answers and state
+    reply = json.loads(answers[0])
+    assert reply["ok"] is False and "loss" in reply["error"]
+    assert json.loads(state[0])["model"]["default"]["loss"] == 0.0
+    shaper = json.loads((tmp_path / "procs" / "shaper.json").read_text())
+    assert shaper["changes"] == [] and shaper["control_refused"] == 1
