@@ -248,6 +248,8 @@ def main(argv: list[str] | None = None) -> int:
     rt.add_argument("--listen", action="append", default=[], required=True,
                     metavar="ENDPOINT", help="e.g. tcp/0.0.0.0:7447 (repeatable)")
     rt.set_defaults(func=cmd_router)
+    sub.add_parser("bridge", add_help=False,
+                   help="the MAVLink bridge (a daemon; `rdv bridge --help`)")
     sc = sub.add_parser("shaper-config", help="read or change a running shaper's link model")
     sc.add_argument("--run-id", required=True)
     sc.add_argument("--connect", default="tcp/127.0.0.1:7447",
@@ -269,6 +271,11 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--out", default="bench/solve_times.json")
     b.add_argument("--seeds", type=int, default=3)
     b.set_defaults(func=cmd_bench)
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["bridge"]:  # its own parser (bridge/daemon.py) takes every option
+        from bridge.daemon import main as bridge_main
+
+        return bridge_main(argv[1:])
     args = parser.parse_args(argv)
     daemon = args.cmd in ("sim", "shaper", "agent")
     logging.basicConfig(level=logging.DEBUG if args.verbose else
