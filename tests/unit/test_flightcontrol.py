@@ -1,0 +1,124 @@
+"""Cascaded flight control on the JSBSim quadrotor: mixer, hover, step, tracking."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+
+from sim.flightcontrol import ControlGains, FlightController, Mixer, Setpoint
+from sim.quadrotor import Home, JSBSimQuad, QuadParams
+
+DT = 1.0 / 400.0
+DECIMATION = 2  # control at 200 Hz, as the autopilot runs it
+
+
+def fly(sp: Callable[[float], Setpoint], duration_s: float, x0: np.ndarray,
+        wind: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Closed loop; returns times (n,) and ENU states (n, 9) after each physics step."""
+    q = JSBSimQuad(Home(), DT, start_enu=x0)
+    if wind is not None:
+        q.set_wind(wind)
+    c = FlightController(q.params, gravity=q.gravity)
+    n = int(duration_s / DT)
+    ts, xs = np.empty(n), np.empty((n, 9))
+    for k in range(n):
+        if k % DECIMATION == 0:
+            q.set_inputs(c.update(q.state_enu(), q.rates_flu(), sp(k * DT),
+                                  DT * DECIMATION).thrusts_n)
+        q.run(1)
+        ts[k], xs[k] = (k + 1) * DT, q.state_enu()
+    return ts, xs
+
+
+def _x0(z: float = 10.0, vx: float = 0.0, vy: float = 0.0) -> np.ndarray:
+    return np.array([0.0, 0.0, z, vx, vy, 0.0, 0.0, 0.0, 0.0])
+
+
+def test_mixer_reproduces_torques_when_unsaturated() -> None:
+    m = Mixer(QuadParams())
+    torque = np.array([0.05, -0.03, 0.01])
+    t, sat = m.mix(14.0, torque)
+    assert not sat
+    np.testing.assert_allclose(m.alloc @ t, [14.0, *torque], atol=1e-9)
+
+
+def test_mixer_saturation_keeps_roll_pitch_and_sheds_yaw() -> None:
+    p = QuadParams()
+    m = Mixer(p)
+    torque = np.array([0.4, 0.0, 0.3])
+    t, sat = m.mix(28.0, torque)
+    assert sat
+    assert np.all(t >= p.rotor_min_n - 1e-12) and np.all(t <= p.rotor_max_n + 1e-12)
+    achieved = m.alloc @ t
+    assert achieved[1] == pytest.approx(0.4, abs=1e-9)  # roll kept in full
+    assert abs(achieved[3]) < 0.3  # yaw gets what is left
+    assert achieved[0] < 28.0  # collective gave way before roll
+
+
+def test_mixer_scales_impossible_roll_pitch() -> None:
+    p = QuadParams()
+    m = Mixer(p)
+    t, sat = m.mix(10.0, np.array([5.0, 5.0, 0.0]))
+    assert sat
+    assert np.all(t >= p.rotor_min_n - 1e-12) and np.all(t <= p.rotor_max_n + 1e-12)
+    achieved = m.alloc @ t
+    assert achieved[1] == pytest.approx(achieved[2], rel=1e-6)  # direction kept
+
+
+def test_hover_at_10_m_holds_within_a_few_cm() -> None:
+    ts, xs = fly(lambda t: Setpoint(pos_enu=np.array([0.0, 0.0, 10.0])), 6.0, _x0())
+    err = np.linalg.norm(xs[:, 0:3] - [0.0, 0.0, 10.0], axis=1)
+    assert err[ts > 2.0].max() < 0.02
+    assert np.abs(xs[ts > 2.0, 6:8]).max() < 0.01
+
+
+def test_hover_rejects_a_wind_gust() -> None:
+    ts, xs = fly(lambda t: Setpoint(pos_enu=np.array([0.0, 0.0, 10.0])), 8.0, _x0(),
+                 wind=np.array([3.0, 0.0, 0.0]))
+    err = np.linalg.norm(xs[:, 0:3] - [0.0, 0.0, 10.0], axis=1)
+    assert err.max() < 0.1
+    assert err[ts > 6.0].max() < 0.02
+
+
+def test_5_m_step_settles_without_overshoot() -> None:
+    ts, xs = fly(lambda t: Setpoint(pos_enu=np.array([5.0, 0.0, 10.0]), yaw_rad=0.0), 7.0,
+                 _x0())
+    overshoot = (xs[:, 0].max() - 5.0) / 5.0
+    assert overshoot < 0.10
+    outside = np.where(np.abs(xs[:, 0] - 5.0) > 0.05)[0]
+    assert ts[outside[-1]] < 4.0  # within 5 cm after 4 s
+    assert abs(xs[:, 2] - 10.0).max() < 0.1
+
+
+def test_climb_step_settles() -> None:
+    _, xs = fly(lambda t: Setpoint(pos_enu=np.array([0.0, 0.0, 15.0])), 7.0, _x0())
+    assert xs[:, 2].max() < 15.5
+    assert abs(xs[-1, 2] - 15.0) < 0.05
+
+
+def test_moving_setpoint_tracked_with_velocity_feed_forward() -> None:
+    v = np.array([1.6, 1.2, 0.0])  # 2 m/s
+
+    def sp(t: float) -> Setpoint:
+        return Setpoint(pos_enu=np.array([0.0, 0.0, 10.0]) + v * t, vel_enu=v)
+
+    ts, xs = fly(sp, 6.0, _x0(vx=v[0], vy=v[1]))
+    ref = np.array([0.0, 0.0, 10.0]) + np.outer(ts, v)
+    err = np.linalg.norm(xs[:, 0:3] - ref, axis=1)
+    assert err.max() < 0.1
+    assert err[ts > 2.0].max() < 0.03
+
+
+def test_velocity_only_and_yaw_setpoints() -> None:
+    _, xs = fly(lambda t: Setpoint(vel_enu=np.array([0.0, 1.0, 0.5]), yaw_rad=1.0), 5.0, _x0())
+    np.testing.assert_allclose(xs[-1, 3:6], [0.0, 1.0, 0.5], atol=0.03)
+    assert xs[-1, 8] == pytest.approx(1.0, abs=0.02)
+
+
+def test_gains_are_validated() -> None:
+    with pytest.raises(ValueError, match="kp_pos"):
+        ControlGains(kp_pos=(1.0, -1.0, 1.0))
+    with pytest.raises(ValueError, match="max_tilt_rad"):
+        ControlGains(max_tilt_rad=2.0)
