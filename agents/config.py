@@ -98,6 +98,12 @@ class SafetyCfg:
                                 doc="Taylor order of the intermediate points (1: p + h v)")
     tighten: bool = _f(True, doc="tighten by sqrt(s lambda_max(P)) against EKF predictions")
     soft_penalty: float = _f(1e4, lo=0.0, doc="L1 exact-penalty weight of constraint slacks")
+    unheard: str = _f("cell", choices=("cell", "predict"),
+                      doc="[choice] against a neighbour known only from measurements: stay in "
+                          "a buffered Voronoi half-space (cell) or avoid its EKF prediction")
+    keep_right: float = _f(0.35, lo=0.0, hi=1.2,
+                           doc="[choice] the cell's boundary turned clockwise by this angle, "
+                               "rad, so two unheard followers pass each other on the right")
 
 
 @dataclass(frozen=True)
@@ -157,6 +163,28 @@ class CommCfg:
 @dataclass(frozen=True)
 class PlantCfg:
     substeps: int = _f(10, lo=10, hi=1000, doc="integration substeps per control step")
+    kind: str = _f("direct", choices=("direct", "autopilot"),
+                   doc="direct: the plant applies u*(0|t) (the paper); autopilot: the setpoint "
+                       "x̂*(1|t) flies through the bridge, MAVLink and emulated autopilots "
+                       "(JSBSim)")
+
+
+@dataclass(frozen=True)
+class AutopilotCfg:
+    base_port: int = _f(0, lo=0, hi=65000,
+                        doc="UDP port of vehicle 1's MAVLink endpoint (vehicle i: +10 (i-1)); "
+                            "0: free ports picked by the launcher")
+    rate_hz: float = _f(400.0, lo=100.0, hi=2000.0, doc="flight dynamics rate (JSBSim), Hz")
+    telemetry_hz: float = _f(20.0, lo=10.0, hi=50.0, doc="LOCAL_POSITION_NED etc. rate, Hz")
+    setpoint_timeout_s: float = _f(1.0, lo=0.1, hi=30.0,
+                                   doc="setpoint loss before the failsafe (BRAKE, then LAND), s")
+    gcs_timeout_s: float = _f(5.0, lo=0.5, hi=60.0, doc="GCS heartbeat loss before LAND, s")
+    bridge_rate_hz: float = _f(20.0, lo=1.0, hi=100.0, doc="setpoint stream rate of the bridge")
+    bridge_stale_s: float = _f(0.5, lo=0.05, hi=10.0,
+                               doc="a setpoint older than this is not forwarded, s")
+    signing: bool = _f(False, doc="MAVLink 2 signing on every bridge-autopilot link")
+    state_from: str = _f("telemetry", choices=("telemetry", "truth"),
+                         doc="a follower's own state: its autopilot's telemetry, or the sim")
 
 
 @dataclass(frozen=True)
@@ -184,6 +212,7 @@ class Config:
     comm: CommCfg = field(default_factory=CommCfg)
     plant: PlantCfg = field(default_factory=PlantCfg)
     runtime: RuntimeCfg = field(default_factory=RuntimeCfg)
+    autopilot: AutopilotCfg = field(default_factory=AutopilotCfg)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
