@@ -62,3 +62,38 @@ def intersample_cut(R: float, v_rel: float, dt: float) -> float:
     """Depth a straight relative path may cut into the sphere between two samples at R, m."""
     half = v_rel * dt / 2.0
     return R - math.sqrt(max(R * R - half * half, 0.0))
+
+
+CELL_RADIUS_M = 1e3  # the sphere standing in for a half-space (flat to 5 cm over 10 m)
+
+
+def cell_sphere(p_i: np.ndarray, p_j: np.ndarray, buffer_m: float, c_z: float,
+                keep_right: float) -> tuple[np.ndarray, float]:
+    """A buffered Voronoi half-space between i and j, as the outside of one huge sphere.
+
+    In the scaled space q = C p the half-space is n.q >= n.(q_i + q_j)/2 + buffer_m, with n
+    the unit vector from j to i turned by `keep_right` so that i's side opens to i's right. j, using
+    the same rule, gets the opposite half-space, so the two are `2 buffer_m` apart whatever
+    either does: no messages needed. The turn breaks the symmetry of a head-on meeting (both
+    slide to their right) that a plain bisector would freeze. Returns the sphere's centre
+    (unscaled, (3,)) and radius, for the OCP's distance constraint.
+
+    When i is already inside the buffer the boundary is put where i stands (less 1 cm): it
+    may not come closer, and the constraint stays satisfiable, so its slack (shared by every
+    distance constraint of a stage) does not excuse the others.
+    """
+    C = np.array([1.0, 1.0, c_z])
+    qi, qj = C * np.asarray(p_i, float), C * np.asarray(p_j, float)
+    d = qi - qj
+    norm = float(np.linalg.norm(d))
+    n = d / norm if norm > 1e-9 else np.array([1.0, 0.0, 0.0])
+    c, s = math.cos(keep_right), math.sin(keep_right)
+    # turning n anticlockwise turns i's side of the plane clockwise: ahead of i, its side
+    # opens to its right (COLREG-style: meeting head-on, both pass the other on the left)
+    n = np.array([c * n[0] - s * n[1], s * n[0] + c * n[1], n[2]])
+    n /= np.linalg.norm(n)
+    mid = 0.5 * (qi + qj)
+    offset = min(buffer_m, float(n @ (qi - mid)) - 0.01)
+    touch = mid + offset * n
+    centre = (touch - CELL_RADIUS_M * n) / C
+    return centre, CELL_RADIUS_M

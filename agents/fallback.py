@@ -9,14 +9,15 @@ from agents.config import FollowerCfg
 
 
 def brake_input(x: np.ndarray, qp: models.QuadParams, fc: FollowerCfg,
-                gain: float = 1.0) -> np.ndarray:
+                gain: float = 1.0, gain_z: float = 2.0) -> np.ndarray:
     """Input that brakes a quadrotor towards hover where it is: (4,) within the input bounds.
 
-    Desired acceleration a = -gain * v (all axes), mapped through the yaw to attitude
+    Desired acceleration a = -gain * v horizontally and -gain_z * v_z vertically (a descent is
+    stopped quickly: below the funnel lies the boat), mapped through the yaw to attitude
     references and a tilt-compensated thrust; the yaw rate is zeroed.
     """
     v = x[models.QVEL]
-    a = -gain * v
+    a = -np.array([gain, gain, gain_z]) * v
     psi = x[8]
     c, s = np.cos(psi), np.sin(psi)
     ax_b = c * a[0] + s * a[1]

@@ -7,6 +7,7 @@ what to broadcast. Nothing here sleeps, reads a clock or does I/O.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -14,7 +15,7 @@ import numpy as np
 from agents import models
 from agents.collection import DataCollection, ReceivedPlan, Track
 from agents.config import Config
-from agents.constraints import tightened_radius
+from agents.constraints import cell_sphere, chi2_scale, tightened_radius
 from agents.fallback import brake_plan, shifted_plan
 from agents.ocp import FollowerOCP, Solution
 from agents.predictor import BoatPredictor, Prediction, QuadPredictor
@@ -187,6 +188,15 @@ class FollowerAgent:
         for j, name in enumerate(self.neighbours):
             tr, src = self.track(name, t)
             sources[name] = src
+            if src == "ekf" and sf.unheard == "cell":
+                # known from measurements only: keep to my side of our buffered bisector
+                buffer = 0.5 * (sf.R + sf.margin) + np.sqrt(chi2_scale(sf.p) * tr.lam[0])
+                c_cell, rad = cell_sphere(x[:3], tr.pos[0], buffer, sf.c_z, sf.keep_right)
+                nb_pos[j] = c_cell
+                # over the first steps only: the cell is redrawn at every step, and holding
+                # the whole horizon inside today's cell would stall the approach
+                nb_rad[j] = np.where(np.arange(N) < sf.predicted_steps, rad, 0.0)[:, None]
+                continue
             nb_pos[j] = hermite_points(tr.pos, tr.vel, fr, self.dt)
             # a step is predicted when either of its end points comes from the EKF
             pred = np.logical_or(tr.predicted[:-1], tr.predicted[1:])
@@ -200,6 +210,15 @@ class FollowerAgent:
                                   cfg.follower.reference_velocity == "leader")
         u_prev = self.prev[2][min(t - self.prev[0], N - 1)] if self.prev is not None else None
         sol = self.ocp.solve(x, xref, centre, nb_pos, nb_rad, u_prev=u_prev)
+        if not sol.ok:
+            # A warm start can mislead the solver after the constraints moved (a cell turns,
+            # a neighbour swerves): its shifted multipliers belong to another problem. One
+            # cold retry recovers most of these before the fallback ladder is needed.
+            first = sol
+            self.ocp.reset_warm_start()
+            sol = self.ocp.solve(x, xref, centre, nb_pos, nb_rad, u_prev=u_prev)
+            sol = dataclasses.replace(sol, solve_s=sol.solve_s + first.solve_s,
+                                      iterations=sol.iterations + first.iterations)
         return self._decide(t, x, sol, err, sources, out_common)
 
     def _decide(self, t: int, x: np.ndarray, sol: Solution, err: float,
@@ -212,7 +231,12 @@ class FollowerAgent:
             self.prev = (t, sol.states, sol.inputs)
             return StepOutput(sol.status, self._clip(sol.u0), sol.states,
                               inputs=self._clip(sol.inputs), **stats)
-        if self.prev is not None and t - self.prev[0] <= self.cfg.solver.max_shift_steps:
+        limit = self.cfg.solver.max_shift_steps
+        if any(v == "ekf" for k, v in sources.items() if k != LEADER):
+            # a plan is checked against a neighbour known only from measurements over its
+            # first predicted_steps: past those it is not flown blind, the vehicle brakes
+            limit = min(limit, self.cfg.safety.predicted_steps - 1)
+        if self.prev is not None and t - self.prev[0] <= limit:
             shifted = shifted_plan(self.prev[1], self.prev[2], t - self.prev[0])
             if shifted is not None:
                 states, inputs = shifted

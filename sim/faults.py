@@ -37,11 +37,12 @@ ROWS: dict[str, tuple[str, ...]] = {
                         "{at_step=14, network={default={loss=0.0, delay_ms=300}}}]",),
 }
 
-# Known and open: two followers that hear nobody for the whole run, diametrically opposite,
-# meet head-on with only each other's EKF predictions; their solves fail while the soft
-# collision constraints are violated, the shifted-plan fallback keeps them on course, and
-# they come within 0.04-0.1 m.
-KNOWN = {"9_two_silent": "two mutually silent followers collide head-on (open)"}
+# Known and open, per (row, seed). Two followers that hear nobody for the whole run keep to
+# buffered Voronoi cells against everyone they cannot hear (safety.unheard = "cell"); in
+# seed 5 two communicating followers squeezed between them pass at 0.925 R.
+KNOWN: dict[tuple[str, int], str] = {
+    ("9_two_silent", 5): "two followers squeezed by the silent ones pass at 0.925 R (open)",
+}
 
 MIN_DISTANCE_R = 0.95  # true pairwise distance, between steps included, in units of R
 MIN_HC_M = -0.05       # true funnel margin h_C

@@ -61,13 +61,13 @@ def run_row(row: str, seed: int, out: Path):
     return m, res, replies
 
 
-def _rows():
-    return [pytest.param(r, marks=pytest.mark.xfail(strict=True, reason=KNOWN[r]))
-            if r in KNOWN else r for r in sorted(ROWS)]
+def cases(seeds) -> list:
+    """(row, seed) pairs, the known failures (sim/faults.py KNOWN) marked xfail (strict)."""
+    return [pytest.param(r, s, marks=pytest.mark.xfail(strict=True, reason=KNOWN[(r, s)]))
+            if (r, s) in KNOWN else pytest.param(r, s) for r in sorted(ROWS) for s in seeds]
 
 
-@pytest.mark.parametrize("seed", (0, 1))
-@pytest.mark.parametrize("row", _rows())
+@pytest.mark.parametrize(("row", "seed"), cases((0, 1)))
 def test_fault_row_through_processes(row: str, seed: int, tmp_path) -> None:
     m, res, _ = run_row(row, seed, tmp_path)
     assert not violations(m)
@@ -76,8 +76,7 @@ def test_fault_row_through_processes(row: str, seed: int, tmp_path) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", range(2, 10))
-@pytest.mark.parametrize("row", sorted(set(ROWS) - set(KNOWN)))
+@pytest.mark.parametrize(("row", "seed"), cases(range(2, 10)))
 def test_fault_row_through_processes_full_campaign(row: str, seed: int, tmp_path) -> None:
     m, _, _ = run_row(row, seed, tmp_path)
     assert not violations(m)

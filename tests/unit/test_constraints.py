@@ -115,3 +115,47 @@ def test_intersample_cut():
     assert intersample_cut(1.0, 5.6, 0.2) == pytest.approx(1 - math.sqrt(1 - 0.56**2), abs=1e-14)
     assert intersample_cut(1.0, 0.0, 0.2) == 0.0
     assert intersample_cut(1.0, 20.0, 0.2) == 1.0  # path passes through the centre
+
+
+def _outside(p, centre, rad, c_z=1.0):
+    return scaled_distance(p, centre, c_z) >= rad - 1e-9
+
+
+def test_cells_of_two_unheard_followers_are_apart_by_twice_the_buffer():
+    """What i may reach and what j may reach (each by its own rule) never come within
+    2 buffer, in the scaled metric, near the pair; the planes are parallel."""
+    from agents.constraints import cell_sphere
+
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        pi, pj = rng.uniform(-5, 5, 3), rng.uniform(-5, 5, 3)
+        if scaled_distance(pi, pj, 2.0) < 2.5:
+            continue
+        ci, ri = cell_sphere(pi, pj, 0.55, 2.0, 0.35)
+        cj, rj = cell_sphere(pj, pi, 0.55, 2.0, 0.35)
+        # sample points near the pair; keep those each may occupy
+        pts = 0.5 * (pi + pj) + rng.uniform(-4, 4, (4000, 3))
+        a = pts[_outside(pts, ci, ri, 2.0)]
+        b = pts[_outside(pts, cj, rj, 2.0)]
+        assert len(a) and len(b)
+        d = scaled_distance(a[:, None, :][:200], b[None, :, :][:, :200], 2.0)
+        assert d.min() >= 2 * 0.55 - 0.02
+        assert _outside(pi, ci, ri, 2.0) and _outside(pj, cj, rj, 2.0)
+
+
+def test_a_head_on_cell_leans_to_the_right():
+    """j ahead on +x: i may go forward on its right (-y) side, not on its left."""
+    from agents.constraints import cell_sphere
+
+    c, r = cell_sphere(np.zeros(3), np.array([4.0, 0.0, 0.0]), 0.5, 1.0, 0.35)
+    assert _outside(np.array([2.0, -1.5, 0.0]), c, r)
+    assert not _outside(np.array([2.0, 1.5, 0.0]), c, r)
+
+
+def test_inside_the_buffer_the_plane_is_where_the_follower_stands():
+    from agents.constraints import cell_sphere
+
+    pi, pj = np.zeros(3), np.array([0.6, 0.0, 0.0])
+    c, r = cell_sphere(pi, pj, 0.55, 1.0, 0.0)
+    assert _outside(pi, c, r)  # satisfiable now
+    assert not _outside(np.array([0.05, 0.0, 0.0]), c, r)  # but no closer

@@ -45,10 +45,10 @@ def test_brake_input_known_values():
     # +x at 1 m/s with the nose along +y: the brake is a roll (phi < 0 pushes towards -x)
     u = brake_input(_moving((1.0, 0.0, 0.0), psi=math.pi / 2), QP, FC, gain=1.5)
     np.testing.assert_allclose(u, [QP.g / math.cos(th), th, 0.0, 0.0], atol=1e-12)
-    # descending at 1 m/s: thrust g + gain
+    # descending at 1 m/s: thrust g + gain_z (default 2: a descent is stopped quickly)
     u = brake_input(_moving((0.0, 0.0, -1.0)), QP, FC, gain=1.5)
-    np.testing.assert_allclose(u, [QP.g + 1.5, 0.0, 0.0, 0.0], atol=1e-12)
-    u = brake_input(_moving((0.0, 0.0, -1.0)), QP, FC, gain=0.8)
+    np.testing.assert_allclose(u, [QP.g + 2.0, 0.0, 0.0, 0.0], atol=1e-12)
+    u = brake_input(_moving((0.0, 0.0, -1.0)), QP, FC, gain=1.5, gain_z=0.8)
     np.testing.assert_allclose(u, [QP.g + 0.8, 0.0, 0.0, 0.0], atol=1e-12)
 
 
