@@ -206,6 +206,12 @@ def cmd_shaper_config(args) -> int:
     return 0 if reply.get("ok") else 1
 
 
+def cmd_campaign(args) -> int:
+    from sim.campaign import main as campaign_main
+
+    return campaign_main(args)
+
+
 def cmd_bench_runtime(args) -> int:
     from sim.bench_runtime import main as bench_main
 
@@ -250,6 +256,15 @@ def main(argv: list[str] | None = None) -> int:
     rt.set_defaults(func=cmd_router)
     sub.add_parser("bridge", add_help=False,
                    help="the MAVLink bridge (a daemon; `rdv bridge --help`)")
+    cp = sub.add_parser("campaign", help="fault rows or a parameter sweep over seeds")
+    _config_arg(cp)
+    cp.add_argument("--seeds", default="0-9", help="e.g. 0-9 or 0,3,5 (default %(default)s)")
+    cp.add_argument("--sweep", default=None, metavar="KEY=V1,V2,...",
+                    help="sweep one config value instead of running the fault rows")
+    cp.add_argument("--jobs", type=int, default=0, help="parallel runs (default: cores)")
+    cp.add_argument("--out", default="runs/campaign")
+    cp.add_argument("-q", "--quiet", action="store_true")
+    cp.set_defaults(func=cmd_campaign)
     sc = sub.add_parser("shaper-config", help="read or change a running shaper's link model")
     sc.add_argument("--run-id", required=True)
     sc.add_argument("--connect", default="tcp/127.0.0.1:7447",
