@@ -10,6 +10,7 @@ interpreted functions are used instead.
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import logging
@@ -76,6 +77,16 @@ def compiled_library(make_solver: Callable[[], ca.Function], key: str) -> Path |
     if cc is None:
         log.warning("no C compiler found: NLP functions stay interpreted")
         return None
+    out.parent.mkdir(parents=True, exist_ok=True)
+    # one builder per problem: the agents of a run start together and would all compile it
+    with open(out.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if out.exists():
+            return out
+        return _build(make_solver, cc, out)
+
+
+def _build(make_solver: Callable[[], ca.Function], cc: str, out: Path) -> Path | None:
     solver = make_solver()
     with tempfile.TemporaryDirectory(prefix="rdv-gen-") as tmp:
         old = os.getcwd()

@@ -71,13 +71,24 @@ def _solver_options(cfg: Config, equality: list[bool]) -> tuple[str, dict]:
     }
 
 
+# what never enters an NLP (it reaches the solver as parameter values, or not at all)
+_NOT_IN_NLP = {
+    "scenario": ("seed", "max_steps", "name"),
+    "follower": ("eps", "eps_sigmas", "start_radius", "start_height", "reference_velocity"),
+    "leader": ("speed", "heading", "turn_rate"),
+    "platform": ("spot_radius", "assignment", "r_safe"),
+    "safety": ("p", "predicted_steps", "tighten", "unheard", "keep_right"),
+}
+
+
 def _structure(cfg: Config) -> dict:
     """The configuration an NLP is built from: all of it but what only the run uses."""
     d = cfg.to_dict()
-    for section in ("comm", "runtime", "disturbance"):
+    for section in ("comm", "runtime", "disturbance", "predictor", "autopilot"):
         d.pop(section, None)
-    for key in ("seed", "max_steps", "name"):
-        d["scenario"].pop(key, None)
+    for section, keys in _NOT_IN_NLP.items():
+        for key in keys:
+            d[section].pop(key, None)
     return d
 
 

@@ -43,6 +43,11 @@ def run_case(case: Case) -> dict:
             "last_landing_step": m["last_landing_step"],
             "min_pair_distance_m": m["min_pair_distance_m"], "min_pair": m["min_pair"],
             "min_hc": m["min_hc"], "fallbacks": m["solver_failures"], "R": m["R"],
+            "first_landing_step": min((a["landing_step"] for a in m["agents"].values()
+                                       if a["landed"]), default=None),
+            "max_landing_error_m": max((a["landing_error_m"] for a in m["agents"].values()
+                                        if a["landed"]), default=None),
+            "lambda_max_P": m["lambda_max_P"],
             "violations": violations(m), "wall_s": time.perf_counter() - t0}
 
 
