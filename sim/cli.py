@@ -206,6 +206,24 @@ def cmd_shaper_config(args) -> int:
     return 0 if reply.get("ok") else 1
 
 
+def cmd_report(args) -> int:
+    from sim.report import main as report_main
+
+    return report_main(args)
+
+
+def cmd_replay(args) -> int:
+    from sim.replay import main as replay_main
+
+    return replay_main(args)
+
+
+def cmd_export_mcap(args) -> int:
+    from sim.mcap_export import main as mcap_main
+
+    return mcap_main(args)
+
+
 def cmd_campaign(args) -> int:
     from sim.campaign import main as campaign_main
 
@@ -256,6 +274,19 @@ def main(argv: list[str] | None = None) -> int:
     rt.set_defaults(func=cmd_router)
     sub.add_parser("bridge", add_help=False,
                    help="the MAVLink bridge (a daemon; `rdv bridge --help`)")
+    rp = sub.add_parser("report", help="a run's summary table (landing, distances, links...)")
+    rp.add_argument("dir", help="a run directory (rdv run --out)")
+    rp.set_defaults(func=cmd_report)
+    rl = sub.add_parser("replay", help="redraw a run's plots and animate the landing")
+    rl.add_argument("dir")
+    rl.add_argument("--out", default=None, help="where to write (default: the run directory)")
+    rl.add_argument("--no-animation", action="store_true")
+    rl.add_argument("--format", choices=("gif", "mp4"), default="gif")
+    rl.set_defaults(func=cmd_replay)
+    mc = sub.add_parser("export-mcap", help="a run as an MCAP file for Foxglove")
+    mc.add_argument("dir")
+    mc.add_argument("--out", default=None, help="the MCAP file (default: DIR/run.mcap)")
+    mc.set_defaults(func=cmd_export_mcap)
     cp = sub.add_parser("campaign", help="fault rows or a parameter sweep over seeds")
     _config_arg(cp)
     cp.add_argument("--seeds", default="0-9", help="e.g. 0-9 or 0,3,5 (default %(default)s)")

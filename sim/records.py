@@ -1,0 +1,160 @@
+"""Load a run directory back (metrics, resolved config, record arrays) and flatten it into
+long tables, so a run can be analysed without knowing how it was written.
+
+The tables are dicts of equal-length lists: ``pandas.DataFrame(steps_table(run))`` works, and
+nothing here needs pandas. The layout of every file is described in docs/RECORDS.md.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["RUN_FILES", "Run", "RunDirError", "agents_table", "load_run", "steps_table"]
+
+#: The files every run directory holds, in the order they are checked.
+RUN_FILES: tuple[str, ...] = ("metrics.json", "config.json", "record.npz")
+
+#: Column 0 of ``record["sources"]`` is the leader, then the followers in ``record["names"]``.
+LEADER_NAME = "leader"
+
+
+class RunDirError(FileNotFoundError):
+    """The directory is not a run: a file every run writes is missing."""
+
+
+@dataclass
+class Run:
+    """One run directory, loaded.
+
+    ``record`` maps the keys of record.npz to arrays (shapes in docs/RECORDS.md). ``procs``
+    maps the stem of every ``procs/*.npz`` (``sim``, ``agent_f1``, ...) of a multi-process run
+    to its arrays, and is empty for an in-process run.
+    """
+
+    path: Path
+    config: dict[str, Any]
+    digest: str
+    metrics: dict[str, Any]
+    record: dict[str, np.ndarray]
+    procs: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
+
+    @property
+    def names(self) -> list[str]:
+        """Follower names, in record column order."""
+        return [str(n) for n in np.asarray(self.record["names"]).reshape(-1)]
+
+    @property
+    def steps(self) -> int:
+        """Control steps run (S): the length of the per-step arrays."""
+        return int(np.asarray(self.record["solve_ms"]).shape[0])
+
+    @property
+    def multi_process(self) -> bool:
+        return bool(self.procs) or (self.path / "procs").is_dir()
+
+
+def _npz(path: Path) -> dict[str, np.ndarray]:
+    # allow_pickle stays off: every array of a record is numeric, bool or fixed-width text
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+def check_run_dir(run_dir: str | Path) -> Path:
+    """The directory as a Path, or RunDirError naming the first missing file."""
+    p = Path(run_dir)
+    if not p.is_dir():
+        raise RunDirError(f"{p} is not a run directory: it does not exist")
+    for name in RUN_FILES:
+        if not (p / name).is_file():
+            raise RunDirError(f"{p} is not a run directory: {name} is missing "
+                              f"(a run writes {', '.join(RUN_FILES)})")
+    return p
+
+
+def load_run(run_dir: str | Path) -> Run:
+    """Read a run directory written by ``rdv run`` (in-process or multi-process)."""
+    p = check_run_dir(run_dir)
+    metrics = json.loads((p / "metrics.json").read_text())
+    cfg_file = json.loads((p / "config.json").read_text())
+    procs: dict[str, dict[str, np.ndarray]] = {}
+    if (p / "procs").is_dir():
+        procs = {f.stem: _npz(f) for f in sorted((p / "procs").glob("*.npz"))}
+    return Run(path=p, config=cfg_file.get("config", {}), digest=str(cfg_file.get("digest", "")),
+               metrics=metrics, record=_npz(p / "record.npz"), procs=procs)
+
+
+def _col(values: np.ndarray) -> list:
+    """Plain Python scalars (NaN kept as float('nan')), so the lists serialise anywhere."""
+    return np.asarray(values).reshape(-1).tolist()
+
+
+def steps_table(run: Run) -> dict[str, list]:
+    """One row per control step and follower (S * M rows, step-major).
+
+    Columns: step, t [s], agent, x y z [m] and vx vy vz [m/s] (world ENU, at the start of the
+    step, i.e. the state the follower solved from), landed (bool, after its decision at this
+    step), mode, solve_ms, iterations, max_slack, lam_P and lam_P0 [m^2], landing_error_est [m],
+    and ``src_<name>`` for the leader and every follower: where this follower's picture of that
+    agent came from at this step (plan, shift, ekf, deck, naive; "" for itself, and for every
+    follower once it has landed).
+    """
+    rec = run.record
+    names = run.names
+    S, M = run.steps, len(names)
+    x = np.asarray(rec["x"], float)[:S]
+    step = np.repeat(np.arange(S), M)
+    table: dict[str, list] = {
+        "step": step.tolist(),
+        "t": _col(np.repeat(np.asarray(rec["t"], float)[:S], M)),
+        "agent": names * S,
+    }
+    for k, col in enumerate(("x", "y", "z", "vx", "vy", "vz")):
+        table[col] = _col(x[:, :, k])
+    table["landed"] = _col(np.asarray(rec["landed"], bool)[:S])
+    for key in ("modes", "solve_ms", "iterations", "max_slack", "lam_P", "lam_P0",
+                "landing_error_est"):
+        if key in rec:
+            table["mode" if key == "modes" else key] = _col(np.asarray(rec[key])[:S])
+    if "sources" in rec:
+        src = np.asarray(rec["sources"])[:S]
+        for j, who in enumerate([LEADER_NAME, *names][: src.shape[2]]):
+            table[f"src_{who}"] = _col(src[:, :, j])
+    return table
+
+
+def agents_table(run: Run) -> dict[str, list]:
+    """One row per follower (M rows): the per-agent block of metrics.json, flattened.
+
+    Columns: agent, landed, landing_step, landing_time_s, landing_error_m, min_hc [m],
+    min_distance_m, fallbacks, softened_steps, solve_ms_median, solve_ms_p99, solve_ms_max,
+    solves, and the counts of each ``src_*`` value over the run (``heard_plan``,
+    ``heard_shift``, ``heard_ekf``: how often its neighbours' plans reached it).
+    """
+    agents = run.metrics.get("agents", {})
+    names = run.names
+    src = np.asarray(run.record.get("sources", np.zeros((0, len(names), 0), "<U1")))
+    rows: dict[str, list] = {k: [] for k in (
+        "agent", "landed", "landing_step", "landing_time_s", "landing_error_m", "min_hc",
+        "min_distance_m", "fallbacks", "softened_steps", "solve_ms_median", "solve_ms_p99",
+        "solve_ms_max", "solves", "heard_plan", "heard_shift", "heard_ekf")}
+    for i, n in enumerate(names):
+        a = agents.get(n, {})
+        sm = a.get("solve_ms", {})
+        rows["agent"].append(n)
+        for k in ("landed", "landing_step", "landing_time_s", "landing_error_m", "min_hc",
+                  "min_distance_m", "fallbacks", "softened_steps"):
+            rows[k].append(a.get(k))
+        rows["solve_ms_median"].append(sm.get("median"))
+        rows["solve_ms_p99"].append(sm.get("p99"))
+        rows["solve_ms_max"].append(sm.get("max"))
+        rows["solves"].append(sm.get("count"))
+        # follower columns only (column 0 is the leader, never heard in the paper's scenario)
+        mine = src[:, i, 1:] if src.ndim == 3 and i < src.shape[1] else np.zeros(0, "<U1")
+        for kind in ("plan", "shift", "ekf"):
+            rows[f"heard_{kind}"].append(int((mine == kind).sum()))
+    return rows

@@ -1,0 +1,121 @@
+"""sim.report on a real (short) run: its numbers are metrics.json's, the sections of a
+multi-process run appear when present and are left out when absent."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import time
+from pathlib import Path
+
+import pytest
+
+from agents.config import load_config
+from sim.cli import write_results
+from sim.records import RunDirError
+from sim.report import main, report
+from sim.runner import run_inproc
+
+PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
+
+
+@pytest.fixture(scope="session")
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The paper scenario run once per session (it lands in about 27 steps), without plots.
+    The directory is shared by the records, report, replay and MCAP tests."""
+    out = tmp_path_factory.getbasetemp() / "rdv_paper_run"
+    if not (out / "record.npz").exists():
+        t0 = time.perf_counter()
+        res = run_inproc(load_config(PAPER, ["scenario.max_steps=30"], seed=0))
+        write_results(res, out, time.perf_counter() - t0, plots=False)
+    return out
+
+
+def _rows(text: str, section: str) -> dict[str, list[str]]:
+    """The rows of a table section, by their first cell."""
+    block = text.split(f"\n\n{section}")[1].split("\n\n")[0]
+    lines = block.splitlines()
+    start = next(i for i, ln in enumerate(lines) if ln.strip().startswith("---")) + 1
+    return {ln.split()[0]: ln.split() for ln in lines[start:] if ln.strip()}
+
+
+def test_report_numbers_are_the_metrics(run_dir: Path) -> None:
+    m = json.loads((run_dir / "metrics.json").read_text())
+    text = report(run_dir)
+    assert m["all_landed"], "the fixture run should land"
+    rows = _rows(text, "followers")
+    assert list(rows) == list(m["agents"])
+    for n, a in m["agents"].items():
+        r = rows[n]
+        assert r[1] == str(a["landing_step"])
+        assert r[3] == f"{a['landing_error_m']:.3f}"
+        assert r[4] == f"{a['min_hc']:+.3f}"
+        assert r[5] == f"{a['min_distance_m']:.3f}"
+        assert r[6] == str(a["fallbacks"])
+        assert r[8] == f"{a['solve_ms']['median']:.1f}"
+        assert r[9] == f"{a['solve_ms']['p99']:.1f}"
+    pi, pj = m["min_pair"]
+    assert (f"min pair distance {m['min_pair_distance_m']:.3f} m between {pi} and {pj} "
+            f"at t = {m['min_pair_distance_at_s']:.2f} s") in text
+    assert (f"lambda_max(P) = {m['lambda_max_P']:.4f} m^2 vs bound "
+            f"{m['theorem2_bound']:.3f} m^2: holds") in text
+    links = _rows(text, "links")
+    assert set(links) == set(m["links"])
+    for name, lk in m["links"].items():
+        assert links[name][1:4] == [str(lk["sent"]), str(lk["delivered"]), str(lk["dropped"])]
+    msg = m["messages"]
+    assert (f"sent {msg['sent']}, delivered {msg['delivered']}, dropped {msg['dropped']}"
+            in text)
+    assert "runtime: clock inproc" in text and "(in-process)" in text
+    assert "rejected messages" not in text  # an in-process run has no wire to reject from
+
+
+def test_report_of_a_multi_process_run(run_dir: Path, tmp_path: Path) -> None:
+    d = tmp_path / "mp"
+    shutil.copytree(run_dir, d)
+    (d / "procs").mkdir()
+    m = json.loads((d / "metrics.json").read_text())
+    reasons = {"malformed": 0, "stale": 0}
+    m["rejected_messages"] = {"f1": dict(reasons), "f3": {**reasons, "stale": 2}}
+    m["dead_processes"] = {"f4": 9}
+    m["runtime"] = {"clock": "realtime", "deadline_s": 0.18, "missed_deadlines": 45,
+                    "tick_late_ms_max": 0.27, "events": ["f4 gone at step 9"],
+                    "agents": {"f1": {"missed": 7, "late_inputs": 1, "skipped_steps": 0,
+                                      "input_latency_ms_p50": 61.5,
+                                      "input_latency_ms_max": 100.9,
+                                      "busy_ms_p50": 30.0, "busy_ms_max": 125.5}}}
+    (d / "metrics.json").write_text(json.dumps(m))
+    text = report(d)
+    assert "(multi-process)" in text
+    assert "dead processes: f4 at step 9" in text
+    assert "  f3: stale 2" in text and "  f1:" not in text.split("rejected messages")[1]
+    assert "runtime: clock realtime" in text
+    assert "deadline 180 ms, missed deadlines 45" in text
+    assert _rows(text, "runtime")["f1"][1:3] == ["7", "1"]
+    assert "event: f4 gone at step 9" in text
+
+
+def test_missing_sections_are_left_out(run_dir: Path, tmp_path: Path) -> None:
+    d = tmp_path / "bare"
+    shutil.copytree(run_dir, d)
+    m = json.loads((d / "metrics.json").read_text())
+    for key in ("links", "messages", "runtime", "rejected_messages", "dead_processes"):
+        m.pop(key)
+    (d / "metrics.json").write_text(json.dumps(m))
+    text = report(d)
+    assert "followers" in text and "Theorem 2" in text
+    assert "\nlinks" not in text and "runtime" not in text and "dead processes" not in text
+
+
+def test_not_a_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "metrics.json").write_text("{}")
+    with pytest.raises(RunDirError, match=r"config\.json is missing"):
+        report(tmp_path)
+    assert main(argparse.Namespace(dir=str(tmp_path))) == 2
+    assert "config.json is missing" in capsys.readouterr().err
+
+
+def test_main_prints_the_report(run_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(argparse.Namespace(dir=str(run_dir))) == 0
+    assert capsys.readouterr().out == report(run_dir) + "\n"
