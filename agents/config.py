@@ -402,8 +402,9 @@ def iter_fields(cls: type = Config, prefix: str = ""):
             yield from iter_fields(sub, key)
             continue
         m = f.metadata
+        lo, hi = m.get("lo"), m.get("hi")
         rule = (f"one of {', '.join(m['choices'])}" if m.get("choices") else
-                f"[{m.get('lo', '')}, {m.get('hi', '')}]" if m.get("lo") is not None
-                or m.get("hi") is not None else "")
+                f"[{lo}, {hi}]" if lo is not None and hi is not None else
+                f">= {lo}" if lo is not None else f"<= {hi}" if hi is not None else "")
         yield key, str(f.type), getattr(inst, f.name), rule, m.get("doc", "")
 

@@ -1,4 +1,4 @@
-"""The `rdv` command line: `rdv run`, `rdv bench` (more roles come with the runtime)."""
+"""The `rdv` command line: runs, daemons, benchmarks, campaigns and run inspection."""
 
 from __future__ import annotations
 
@@ -242,7 +242,8 @@ def cmd_bench(args) -> int:
     return bench_main(args)
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParser]]:
+    """The `rdv` parser and its subcommands (also the source of docs/CLI.md)."""
     parser = argparse.ArgumentParser(prog="rdv", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true")
     sub = parser.add_subparsers(dest="cmd", required=True)
@@ -317,6 +318,11 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--out", default="bench/solve_times.json")
     b.add_argument("--seeds", type=int, default=3)
     b.set_defaults(func=cmd_bench)
+    return parser, {k: v for k, v in sub.choices.items() if k != "bridge"}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser, _ = build_parser()
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["bridge"]:  # its own parser (bridge/daemon.py) takes every option
         from bridge.daemon import main as bridge_main

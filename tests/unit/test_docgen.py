@@ -1,0 +1,21 @@
+"""The config and CLI references are generated, and the committed ones are current."""
+
+from __future__ import annotations
+
+from agents.config import iter_fields
+from sim.docgen import DOCS, cli_reference, config_reference
+
+
+def test_the_config_reference_lists_every_key_and_is_current():
+    text = config_reference()
+    for key, *_ in iter_fields():
+        assert f"| `{key}` |" in text
+    assert (DOCS / "CONFIG.md").read_text() == text, "run: python -m sim.docgen"
+
+
+def test_the_cli_reference_covers_every_command_and_is_current():
+    text = cli_reference()
+    for cmd in ("run", "sim", "shaper", "agent", "router", "bridge", "campaign", "report",
+                "replay", "export-mcap", "shaper-config", "bench", "bench-runtime"):
+        assert f"## rdv {cmd}\n" in text
+    assert (DOCS / "CLI.md").read_text() == text, "run: python -m sim.docgen"
