@@ -123,8 +123,15 @@ def cmd_run(args) -> int:
 
 
 def _bus_config(args):
+    """Loopback by default: the sim's session is the router on 127.0.0.1:PORT and every
+    other process its client. `--connect` makes any role (the sim too) a client of a router
+    elsewhere (`rdv router`), so the processes of a run can sit on several machines."""
     from agents.bus import BusConfig
 
+    if args.connect:
+        return BusConfig(mode="client", connect=tuple(args.connect))
+    if args.router_port is None:
+        raise SystemExit("rdv: give --router-port (loopback) or --connect ENDPOINT")
     ep = f"tcp/127.0.0.1:{args.router_port}"
     if args.cmd == "sim":
         return BusConfig(mode="router", listen=(ep,))
@@ -263,8 +270,10 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
             r.add_argument("name", help="leader, f1, f2, ...")
         _config_arg(r)
         r.add_argument("--run-id", required=True, help="the run's key prefix rdv/<run>/...")
-        r.add_argument("--router-port", type=int, required=True,
+        r.add_argument("--router-port", type=int, default=None,
                        help="the Zenoh router on 127.0.0.1 (the sim listens on it)")
+        r.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                       help="instead: a router elsewhere, e.g. tcp/10.0.0.1:7447 (repeatable)")
         r.add_argument("--work", required=True, help="directory for this process's record")
         r.add_argument("--step-timeout", type=float, default=60.0,
                        help="seconds to wait for a step's data before failing")
