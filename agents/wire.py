@@ -16,6 +16,7 @@ Key space (Zenoh key expressions; ``run`` and agent names must match :data:`NAME
     rdv/<run>/link/<dst>/<src>/traj     Trajectory from <src> delivered to <dst> by the shaper
     rdv/<run>/setpoint/<agent>          Setpoint for the bridge of <agent> (sent by <agent>)
     rdv/<run>/telemetry/<agent>         Telemetry of <agent>'s vehicle (sent by the bridge)
+    rdv/<run>/status/<agent>            Status of <agent>'s last step (for live views)
     rdv/<run>/meas/<observer>/<target>  Measurement of <target> made by <observer>
     rdv/<run>/truth/<agent>             Truth (simulator state) of <agent>
     rdv/<run>/clock                     Clock (the step master)
@@ -51,6 +52,7 @@ __all__ = [
     "RejectCounter",
     "SeqGuard",
     "Setpoint",
+    "Status",
     "StepAck",
     "Telemetry",
     "Trajectory",
@@ -68,6 +70,7 @@ __all__ = [
     "key_meas",
     "key_setpoint",
     "key_shaper_config",
+    "key_status",
     "key_telemetry",
     "key_traj",
     "key_truth",
@@ -275,8 +278,26 @@ class Telemetry:
         object.__setattr__(self, "vehicle_time_s", float(self.vehicle_time_s))
 
 
+@dataclass(frozen=True)
+class Status:
+    """What an agent did at step ``header.step``, for live views (`rdv status`): its mode
+    (optimal, acceptable, fallback_shifted, fallback_brake, landed), the solve time in ms
+    (NaN-free: -1 when it did not solve), the iterations, and its distance to its landing
+    spot in m (-1 for the leader)."""
+
+    header: Header
+    mode: str
+    solve_ms: float
+    iterations: int
+    spot_distance_m: float
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "solve_ms", float(self.solve_ms))
+        object.__setattr__(self, "spot_distance_m", float(self.spot_distance_m))
+
+
 Message = (Trajectory | Setpoint | Measurement | Truth | Clock | StepAck | Input | Manifest
-           | Telemetry)
+           | Telemetry | Status)
 
 # kind tag -> (class, {field: type code}); type codes: "a1"/"a2" array ndim, "f" float,
 # "i" int, "s" name string, "ak" agent kind.
@@ -291,6 +312,8 @@ _SPECS: dict[str, tuple[type, dict[str, str]]] = {
     "manifest": (Manifest, {"handshake": "i", "totals": "a1"}),
     "telemetry": (Telemetry, {"state": "a1", "armed": "i", "mode": "s",
                               "vehicle_time_s": "f"}),
+    "status": (Status, {"mode": "s", "solve_ms": "f", "iterations": "i",
+                        "spot_distance_m": "f"}),
 }
 KIND_TAGS: dict[type, str] = {cls: tag for tag, (cls, _) in _SPECS.items()}
 
@@ -564,6 +587,14 @@ def validate(msg: Message, limits: Limits | None = None) -> None:
         _finite(msg.vehicle_time_s, "vehicle_time_s")
         if msg.vehicle_time_s < 0:
             raise WireError("range", f"vehicle_time_s {msg.vehicle_time_s} < 0")
+    elif isinstance(msg, Status):
+        _check_name(msg.mode, "mode")
+        for name in ("solve_ms", "spot_distance_m"):
+            _finite(getattr(msg, name), name)
+            if not -1.0 <= getattr(msg, name) <= 1e6:
+                raise WireError("range", f"{name} {getattr(msg, name)} outside [-1, 1e6]")
+        if not _is_int(msg.iterations) or not -1 <= msg.iterations < _INT_MAX:
+            raise WireError("range", f"iterations {msg.iterations!r}")
     elif isinstance(msg, StepAck):
         if not _is_int(msg.ack_step):
             raise WireError("malformed", "ack_step must be an int")
@@ -671,6 +702,10 @@ def key_input(run: str, agent: str) -> str:
     return f"rdv/{_run(run)}/input/{_n(agent)}"
 
 
+def key_status(run: str, agent: str) -> str:
+    return f"rdv/{_run(run)}/status/{_n(agent)}"
+
+
 def key_telemetry(run: str, agent: str) -> str:
     return f"rdv/{_run(run)}/telemetry/{_n(agent)}"
 
@@ -708,6 +743,7 @@ _KEY_FORMS: dict[str, tuple[int, str | None, int | None]] = {
     "alive": (2, None, 1),
     "clock": (1, "clock", None),
     "telemetry": (2, "telemetry", None),
+    "status": (2, "status", 1),
 }
 WORLD = "sim"  # the process that owns the world publishes truth, measurements and the clock
 BRIDGE = "bridge"  # the MAVLink bridge publishes every vehicle's telemetry

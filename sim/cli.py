@@ -231,6 +231,12 @@ def cmd_export_mcap(args) -> int:
     return mcap_main(args)
 
 
+def cmd_status(args) -> int:
+    from sim.status import main as status_main
+
+    return status_main(args)
+
+
 def cmd_campaign(args) -> int:
     from sim.campaign import main as campaign_main
 
@@ -297,6 +303,15 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     mc.add_argument("dir")
     mc.add_argument("--out", default=None, help="the MCAP file (default: DIR/run.mcap)")
     mc.set_defaults(func=cmd_export_mcap)
+    st = sub.add_parser("status", help="a live view of a running fleet (over Zenoh)")
+    st.add_argument("--run-id", required=True)
+    st.add_argument("--connect", default="tcp/127.0.0.1:7447",
+                    help="Zenoh endpoint of the run's router (default %(default)s)")
+    st.add_argument("--interval", type=float, default=0.5, help="refresh period, s")
+    st.add_argument("--duration", type=float, default=0.0, help="stop after this long, s")
+    st.add_argument("--once", action="store_true",
+                    help="listen for --duration seconds, print one table and exit")
+    st.set_defaults(func=cmd_status)
     cp = sub.add_parser("campaign", help="fault rows or a parameter sweep over seeds")
     _config_arg(cp)
     cp.add_argument("--seeds", default="0-9", help="e.g. 0-9 or 0,3,5 (default %(default)s)")
