@@ -237,6 +237,12 @@ def cmd_status(args) -> int:
     return status_main(args)
 
 
+def cmd_fuzz(args) -> int:
+    from sim.fuzz import main as fuzz_main
+
+    return fuzz_main(args)
+
+
 def cmd_campaign(args) -> int:
     from sim.campaign import main as campaign_main
 
@@ -312,6 +318,11 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     st.add_argument("--once", action="store_true",
                     help="listen for --duration seconds, print one table and exit")
     st.set_defaults(func=cmd_status)
+    fz = sub.add_parser("fuzz", help="hostile messages on every key during a run")
+    _config_arg(fz)
+    fz.add_argument("--messages", type=int, default=100_000)
+    fz.add_argument("--out", default="runs/fuzz")
+    fz.set_defaults(func=cmd_fuzz)
     cp = sub.add_parser("campaign", help="fault rows or a parameter sweep over seeds")
     _config_arg(cp)
     cp.add_argument("--seeds", default="0-9", help="e.g. 0-9 or 0,3,5 (default %(default)s)")

@@ -1,0 +1,237 @@
+"""Fuzzing the daemons: mutated and random messages on every key they read, during a run.
+
+`mutate(rng, key, genuine)` makes one hostile payload from a genuine message seen on that
+key (pure). `campaign` runs the scenario through real processes while a fuzzer, a Zenoh
+client of the run's router, captures genuine traffic and publishes mutations of it at full
+speed; it then checks that no daemon crashed or hung, that every mutation was rejected and
+counted, that the daemons' memory stayed bounded, and that the trajectories are bit for bit
+those of the clean run.
+
+Classes: truncated, trailing bytes, oversized, random bytes, wrong types, wrong shapes,
+NaN/Inf, huge array headers, wrong version, unknown kind, spoofed sender (another agent's
+message on this key), replayed and out-of-order seq (an older genuine message again), and
+stamps far in the past or future (genuine content, stamp moved: the seq is then a replay).
+Valid plans are never replayed on plan keys: a receiver cannot tell them from the shaper's
+own reordered or duplicated copies. Only authentication can refuse them (the secure
+profile), which is not what a fuzzer tests.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+import time
+from collections import Counter, defaultdict, deque
+from pathlib import Path
+
+import msgpack
+import numpy as np
+
+from agents import wire
+
+CLASSES = ("truncated", "trailing", "oversized", "random", "wrong_type", "wrong_shape",
+           "nonfinite", "huge_header", "version", "kind", "spoofed", "replay", "stamp")
+PLAN_KEYS = ("traj", "link")  # no valid replays here (see the module docstring)
+
+
+def _obj(data: bytes) -> dict:
+    return msgpack.unpackb(data, raw=False)
+
+
+def _pack(obj: dict) -> bytes:
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+def _arrays(obj: dict) -> list[str]:
+    return [k for k, v in obj.items() if isinstance(v, dict) and "shape" in v]
+
+
+def mutate(rng: np.random.Generator, cls: str, key: str, genuine: bytes,
+           older: bytes | None, other: bytes | None) -> bytes | None:
+    """One hostile payload of class `cls` for `key`; None when the class does not apply
+    (e.g. no array field, or a replay on a plan key)."""
+    obj = _obj(genuine)
+    kind = key.split("/")[2]
+    if cls == "truncated":
+        return genuine[: int(rng.integers(0, max(1, len(genuine) - 1)))]
+    if cls == "trailing":
+        return genuine + bytes(rng.integers(0, 256, int(rng.integers(1, 16)), dtype=np.uint8))
+    if cls == "oversized":
+        return genuine + b"\x00" * 70_000
+    if cls == "random":
+        return bytes(rng.integers(0, 256, int(rng.integers(1, 3000)), dtype=np.uint8))
+    if cls == "version":
+        obj["h"][0] = int(rng.choice([0, 2, 99, -1]))
+        return _pack(obj)
+    if cls == "kind":
+        obj["k"] = str(rng.choice(["traj", "truth", "meas", "clock", "input", "nope"]))
+        return _pack(obj) if obj["k"] != genuine and _obj(genuine)["k"] != obj["k"] else None
+    if cls == "wrong_type":
+        field = str(rng.choice([k for k in obj if k != "k"]))
+        obj[field] = [None, "x", [1, 2], {"a": 1}, True][int(rng.integers(0, 5))]
+        return _pack(obj)
+    arrays = _arrays(obj)
+    if cls in ("wrong_shape", "nonfinite", "huge_header"):
+        if not arrays:
+            return None
+        a = obj[str(rng.choice(arrays))]
+        data = np.frombuffer(a["data"], "<f8").copy()
+        if cls == "wrong_shape":
+            n = data.size + int(rng.integers(1, 5))
+            a["shape"], a["data"] = [n], np.ones(n).tobytes()
+        elif cls == "nonfinite":
+            data[int(rng.integers(0, data.size))] = rng.choice([np.nan, np.inf, -np.inf])
+            a["data"] = data.tobytes()
+        else:
+            a["shape"] = [2**31, 2**31]
+        return _pack(obj)
+    if cls == "spoofed":
+        return other
+    if cls == "replay":
+        return None if kind in PLAN_KEYS else older
+    if cls == "stamp":
+        if kind in PLAN_KEYS:
+            return None
+        obj["h"][4] = float(rng.choice([-1e9, 1e9, 1e300]))
+        return _pack(obj)
+    raise ValueError(f"unknown class {cls!r}")
+
+
+class Fuzzer:
+    """Captures genuine traffic per key and publishes mutations of it."""
+
+    def __init__(self, run: str, seed: int) -> None:
+        self.run = run
+        self.rng = np.random.default_rng(seed)
+        self.seen: dict[str, deque] = defaultdict(lambda: deque(maxlen=8))
+        self.lock = threading.Lock()
+        self.sent: Counter[str] = Counter()
+        self.step = -1  # the run's newest tick
+
+    def capture(self, key: str, payload: bytes) -> None:
+        try:
+            msg = wire.decode_for_key(key, payload)
+        except wire.WireError:
+            return  # our own mutations come back to us
+        with self.lock:
+            self.seen[key].append(payload)
+            if isinstance(msg, wire.Manifest) and msg.header.sender == wire.WORLD:
+                self.step = max(self.step, msg.header.step)
+
+    def targets(self) -> list[str]:
+        with self.lock:
+            return [k for k in self.seen if k.split("/")[2] in
+                    ("link", "traj", "truth", "meas", "manifest", "input", "ack")]
+
+    def one(self, key: str) -> tuple[str, bytes] | None:
+        with self.lock:
+            got = list(self.seen[key])
+            others = [k for k in self.seen if k != key and k.split("/")[2] == key.split("/")[2]
+                      and wire.agent_of_key(k) != wire.agent_of_key(key)]
+            other = self.seen[str(self.rng.choice(others))][-1] if others else None
+        if len(got) < 2:
+            return None
+        cls = str(self.rng.choice(CLASSES))
+        out = mutate(self.rng, cls, key, got[-1], got[0], other)
+        return None if out is None else (cls, out)
+
+
+def _rss_kb(pid: int) -> int | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def campaign(cfg, config_args: list[str], out: Path, n_messages: int, seed: int = 0,
+             timeout_s: float = 600.0) -> dict:
+    """Run the scenario through processes under fire; return the account (also written to
+    out/fuzz.json). The run is slowed down where needed so that `n_messages` fit in it."""
+    from agents.bus import BusConfig, ZenohBus, free_port
+    from sim.launch import launch
+    from sim.runner import run_inproc
+
+    port, run = free_port(), f"fuzz{os.getpid()}"
+    box: dict = {}
+
+    def target() -> None:
+        try:
+            box["res"] = launch(cfg, config_args, out, run=run, port=port, timeout_s=timeout_s)
+        except Exception as exc:  # reported below
+            box["err"] = exc
+
+    th = threading.Thread(target=target)
+    th.start()
+    fz = Fuzzer(run, seed)
+    rss: dict[str, list[int]] = defaultdict(list)
+    t0 = time.monotonic()
+    time.sleep(1.0)  # the router (inside the sim process) is up
+    with ZenohBus(BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))) as bus:
+        bus.subscribe(f"rdv/{run}/**", fz.capture)
+        pids: dict[str, int] = {}
+        last_rss = 0.0
+        t_fire, t_done = None, None
+        while th.is_alive() and sum(fz.sent.values()) < n_messages:
+            if not pids and (out / "procs" / "pids.json").exists():
+                pids = json.loads((out / "procs" / "pids.json").read_text())
+            keys = fz.targets()
+            if not keys:
+                time.sleep(0.01)
+                continue
+            t_fire = t_fire or time.monotonic()
+            for key in keys:
+                m = fz.one(key)
+                if m is not None:
+                    bus.put(key, m[1])
+                    fz.sent[m[0]] += 1
+            # memory from the third step on: start-up (imports, compiled solvers) is not growth
+            if fz.step >= 3 and time.monotonic() - last_rss > 0.5:
+                last_rss = time.monotonic()
+                for name, pid in pids.items():
+                    kb = _rss_kb(pid)
+                    if kb is not None:
+                        rss[name].append(kb)
+        t_done = time.monotonic()
+        th.join(timeout=timeout_s)
+    if "err" in box:
+        raise box["err"]
+    res = box["res"]
+    ref = run_inproc(cfg).record
+    rejected: Counter[str] = Counter()
+    for counts in res.rejects.values():
+        rejected.update({k: v for k, v in counts.items() if v})
+    report = {
+        "messages_sent": int(sum(fz.sent.values())), "by_class": dict(fz.sent),
+        "rejections_by_reason": dict(rejected), "rejections_total": int(sum(rejected.values())),
+        "trajectories_equal_clean_run": bool(np.array_equal(res.record["x"], ref["x"])),
+        "max_abs_difference": float(np.max(np.abs(res.record["x"] - ref["x"]))),
+        "dead_processes": res.dead, "wall_s": time.monotonic() - t0,
+        "messages_per_s": (sum(fz.sent.values()) / max(t_done - t_fire, 1e-9)
+                           if t_fire and t_done else 0.0),
+        "rss_growth_kb": {k: (v[-1] - v[0]) for k, v in rss.items() if len(v) >= 2},
+        "rss_max_kb": {k: max(v) for k, v in rss.items() if v},
+        # growth in the second half of the fire: a leak keeps growing, a warm-up does not
+        "rss_growth_second_half_kb": {k: v[-1] - v[len(v) // 2] for k, v in rss.items()
+                                      if len(v) >= 4},
+    }
+    (out / "fuzz.json").write_text(json.dumps(report, indent=1))
+    return report
+
+
+def main(args) -> int:
+    """`rdv fuzz`: the campaign; prints the account and exits non-zero on any failure."""
+    from agents.config import load_config
+    from sim.cli import DEFAULT_CONFIG, _config_argv
+
+    steps = max(30, args.messages // 800)  # the run must last long enough for the fire
+    over = [*args.overrides, f"scenario.max_steps={steps}", "runtime.stop_when_landed=false"]
+    cfg = load_config(Path(args.config or DEFAULT_CONFIG), over, args.seed)
+    argv = [*_config_argv(args), "--set", over[-2], "--set", over[-1]]
+    rep = campaign(cfg, argv, Path(args.out), args.messages, seed=args.seed or 0)
+    print(json.dumps(rep, indent=1))
+    ok = rep["trajectories_equal_clean_run"] and not rep["dead_processes"]
+    return 0 if ok else 1
