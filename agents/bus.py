@@ -274,7 +274,12 @@ class ZenohBus:
         self._closed = False
         self._handles: list[_Handle] = []
         self._publishers: dict[str, Any] = {}
-        self._session = zenoh.open(cfg.to_zenoh())
+        self._session: Any = None
+        try:
+            self._session = zenoh.open(cfg.to_zenoh())
+        except Exception:
+            self._closed = True  # nothing to close: a refused connection is not a session
+            raise
         _register_for_shutdown(self)
 
     # -- helpers

@@ -1,0 +1,107 @@
+"""Zenoh security profiles: mutual TLS with a run's own certificate authority, and access
+control so that every process may publish only on its own keys.
+
+`make_pki` issues a CA and one certificate per process (CN = the process name: leader, f1..,
+sim, shaper, bridge, operator) with the `openssl` command line. `tls_extra` gives a process
+its BusConfig insertions; `access_control` is the router's policy: default deny for
+publications, each agent allowed its own trajectory/input/setpoint/status keys, the shaper
+the delivery keys, the sim the world's keys, the bridge telemetry, the operator the shaper's
+control key; everyone may subscribe. Multicast scouting stays off in every profile.
+"""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+from agents.rendezvous import follower_names
+
+WORLD_KEYS = ("meas/**", "truth/*", "clock", "manifest/sim", "ack/sim")
+AGENT_KEYS = ("traj/{a}", "input/{a}", "setpoint/{a}", "status/{a}")
+
+
+class PKIError(RuntimeError):
+    """The certificates could not be made (no openssl, or it failed)."""
+
+
+def _openssl(*args: str, cwd: Path) -> None:
+    try:
+        subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True,
+                       timeout=60)
+    except (OSError, subprocess.SubprocessError) as exc:
+        raise PKIError(f"openssl {args[0]} failed: {exc}") from exc
+
+
+def make_pki(out: Path, names: list[str], days: int = 7, ca_name: str = "rdv-ca") -> Path:
+    """A CA (`ca.pem`) and `<name>.pem`/`<name>.key` for each name, in `out`; returns out.
+
+    Certificates carry CN = name and SAN localhost/127.0.0.1, usable by both ends of mTLS.
+    Keys are P-256 and never leave `out` (mode 0600).
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    _openssl("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes",
+             "-keyout", "ca.key", "-out", "ca.pem", "-days", str(days), "-subj",
+             f"/CN={ca_name}", cwd=out)
+    ext = out / "leaf.ext"
+    ext.write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n"
+                   "extendedKeyUsage=serverAuth,clientAuth\n")
+    for n in names:
+        _openssl("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes",
+                 "-keyout", f"{n}.key", "-out", f"{n}.csr", "-subj", f"/CN={n}", cwd=out)
+        _openssl("x509", "-req", "-in", f"{n}.csr", "-CA", "ca.pem", "-CAkey", "ca.key",
+                 "-CAcreateserial", "-out", f"{n}.pem", "-days", str(days), "-extfile",
+                 str(ext), cwd=out)
+        (out / f"{n}.csr").unlink()
+    for key in out.glob("*.key"):
+        key.chmod(0o600)
+    return out
+
+
+def process_names(followers: int) -> list[str]:
+    return ["sim", "shaper", "bridge", "operator", "leader", *follower_names(followers)]
+
+
+def tls_extra(pki: Path, name: str, listen: bool) -> dict[str, object]:
+    """BusConfig.extra for process `name`: its certificate for listening (the router) or
+    connecting (every client), the CA, and mutual authentication."""
+    side = "listen" if listen else "connect"
+    return {"transport/link/tls/root_ca_certificate": str(pki / "ca.pem"),
+            "transport/link/tls/enable_mtls": True,
+            f"transport/link/tls/{side}_private_key": str(pki / f"{name}.key"),
+            f"transport/link/tls/{side}_certificate": str(pki / f"{name}.pem")}
+
+
+def access_control(followers: int, run: str = "*") -> dict:
+    """The router's policy for a run (`run` = "*": any run id)."""
+    pre = f"rdv/{run}/"
+    rules = [
+        {"id": "subscribe", "permission": "allow", "flows": ["ingress", "egress"],
+         "messages": ["declare_subscriber", "liveliness_token",
+                      "declare_liveliness_subscriber", "liveliness_query"],
+         "key_exprs": [f"{pre}**"]},
+        {"id": "forward", "permission": "allow", "flows": ["egress"],
+         "messages": ["put", "query", "reply"], "key_exprs": [f"{pre}**"]},
+        {"id": "world", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
+         "key_exprs": [pre + k for k in WORLD_KEYS]},
+        {"id": "shaper", "permission": "allow", "flows": ["ingress"],
+         "messages": ["put", "declare_queryable", "reply"],
+         "key_exprs": [f"{pre}link/**", f"{pre}manifest/shaper", f"{pre}shaper/config"]},
+        {"id": "bridge", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
+         "key_exprs": [f"{pre}telemetry/*", f"{pre}mavlink/**"]},
+        {"id": "operator", "permission": "allow", "flows": ["ingress"],
+         "messages": ["put", "query"], "key_exprs": [f"{pre}shaper/config"]},
+    ]
+    subjects = [{"id": n, "cert_common_names": [n]} for n in process_names(followers)]
+    policies = [{"id": "all", "rules": ["subscribe", "forward"],
+                 "subjects": [s["id"] for s in subjects]},
+                {"id": "sim", "rules": ["world"], "subjects": ["sim"]},
+                {"id": "shaper", "rules": ["shaper"], "subjects": ["shaper"]},
+                {"id": "bridge", "rules": ["bridge"], "subjects": ["bridge"]},
+                {"id": "operator", "rules": ["operator"], "subjects": ["operator"]}]
+    for a in ["leader", *follower_names(followers)]:
+        rules.append({"id": f"own-{a}", "permission": "allow", "flows": ["ingress"],
+                      "messages": ["put"], "key_exprs": [pre + k.format(a=a)
+                                                         for k in AGENT_KEYS]})
+        policies.append({"id": a, "rules": [f"own-{a}"], "subjects": [a]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": subjects, "policies": policies}
