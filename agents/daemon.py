@@ -28,6 +28,9 @@ from agents.rendezvous import follower_names, landing_spots
 log = logging.getLogger(__name__)
 
 SHAPER = "shaper"
+# autopilot plant: how long a follower waits for its vehicle's telemetry sample of a step
+# before it steps on the sim's truth (counted in its record's state_src)
+TELEMETRY_WAIT_S = 5.0
 
 
 class AgentTimeoutError(RuntimeError):
@@ -69,7 +72,11 @@ class _Publisher:
 
 
 def setpoint_of(plan: np.ndarray, u_plan: np.ndarray, qp: QuadParams) -> tuple:
-    """x̂*(1|t) for the bridge: position, velocity, the model's acceleration there, yaw."""
+    """x̂*(1|t) for the bridge: position, velocity, the model's acceleration there, yaw.
+
+    (Tried on the autopilot plant: the step's mean acceleration, or the one joining x̂*(0|t)
+    to x̂*(1|t), tracked the plan worse than the model's own acceleration at x̂*(1|t).)
+    """
     x1 = plan[1]
     u1 = u_plan[min(1, len(u_plan) - 1)]
     acc = quad_rhs_np(x1, u1, qp)[QVEL]
@@ -107,6 +114,28 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
                 (alive.add if up else alive.discard)(key.rsplit("/", 1)[-1])
 
             subs.append(bus.watch_liveliness(f"rdv/{run}/alive/*", on_alive))
+    # autopilot plant: a follower's own state is its vehicle's telemetry (through the bridge),
+    # the sample of the step boundary (vehicle time t·dt); the sim's truth only if the bridge
+    # is gone
+    use_telemetry = (not is_leader and cfg.plant.kind == "autopilot"
+                     and cfg.autopilot.state_from == "telemetry")
+    telemetry: dict[int, np.ndarray] = {}
+    bridge = {"seen": False, "gone": False}
+    state_src: list[str] = []
+    autopilot = not is_leader and cfg.plant.kind == "autopilot"
+    att_plan: np.ndarray | None = None  # autopilot plant: [phi, theta, psi] of x̂*(1|t-1)
+    latest_tel: dict[str, np.ndarray] = {}  # realtime: the newest sample is the state
+    if use_telemetry:
+        subs.append(bus.subscribe(wire.key_telemetry(run, name), inbox))
+
+        def on_bridge(key: str, up: bool) -> None:
+            if up:
+                bridge["seen"], bridge["gone"] = True, False
+            elif bridge["seen"]:
+                bridge["gone"] = True
+                inbox.q.put(("", None))  # wake the loop: it may be waiting for telemetry
+
+        subs.append(bus.watch_liveliness(wire.key_alive(run, wire.BRIDGE), on_bridge))
     bus.prepare([wire.key_traj(run, name), wire.key_input(run, name)]
                 + ([] if is_leader else [wire.key_setpoint(run, name)]))
     pub = _Publisher(bus, name)
@@ -150,6 +179,9 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
     def ready_now() -> bool:
         if tick is None or tick not in truth:
             return False
+        if (use_telemetry and not realtime and tick not in telemetry and not bridge["gone"]
+                and time.monotonic() - tick_seen < TELEMETRY_WAIT_S):
+            return False
         if realtime:  # the measurements counted by the tick, or a quarter period for them
             return n_meas >= tick_meas or time.monotonic() - tick_seen > 0.25 * sc.dt
         if n_meas < tick_meas:
@@ -160,9 +192,11 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
         while True:
             try:
                 batch = [inbox.q.get(timeout=0.01 if realtime and tick is not None
+                                     else 0.05 if use_telemetry and tick is not None
                                      else timeout_s)]
             except queue.Empty as exc:
-                if tick is not None and realtime:
+                if tick is not None and (realtime or (
+                        use_telemetry and time.monotonic() - tick_seen < timeout_s)):
                     batch = []
                 else:
                     raise AgentTimeoutError(f"{name}: nothing heard for {timeout_s} s "
@@ -179,6 +213,12 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
                 elif isinstance(msg, wire.Measurement):
                     meas.append(msg)
                     n_meas += 1
+                elif isinstance(msg, wire.Telemetry):
+                    k = round(msg.vehicle_time_s / sc.dt)
+                    latest_tel["x"] = msg.state
+                    if abs(msg.vehicle_time_s - k * sc.dt) < 5e-4 and k not in telemetry \
+                            and k > last_step:
+                        telemetry[k] = msg.state  # the first sample of the step boundary
                 elif isinstance(msg, wire.Trajectory):
                     if msg.header.sender == name:
                         continue
@@ -214,6 +254,19 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
             x = truth.pop(t)
             for old in [k for k in truth if k < t]:
                 del truth[old]
+            if use_telemetry:
+                x_tel = telemetry.pop(t, latest_tel.get("x") if realtime else None)
+                for old in [k for k in telemetry if k < t]:
+                    del telemetry[old]
+                state_src.append("truth" if x_tel is None else "telemetry")
+                if x_tel is not None:
+                    x = np.asarray(x_tel, float)
+            if autopilot and att_plan is not None:
+                # the model's attitude is the MPC's own acceleration state: the autopilot's
+                # inner loops fly the feed-forward their own way, so the measured angles
+                # would feed back an attitude the model never commanded
+                x = x.copy()
+                x[6:9] = att_plan
             busy0 = time.perf_counter()
             if is_leader:
                 out = agent.step(t, x)
@@ -258,6 +311,8 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
                                      wire.Trajectory(h, "follower", p))
             pub.at(t, t * sc.dt).put(wire.key_input(run, name), lambda h, u=u, lnd=landed,
                                      up=u_plan: wire.Input(h, "follower", u, int(lnd), up))
+            if autopilot and out.plan is not None and not landed:
+                att_plan = np.asarray(out.plan[1, 6:9], float).copy()
             if not landed:  # the bridge's reference: x̂*(1|t), due at t+1
                 sp = setpoint_of(out.plan, u_plan, agent.ocp.quad)
                 pub.at(t, (t + 1) * sc.dt).put(wire.key_setpoint(run, name),
@@ -269,6 +324,8 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
         token.undeclare()
     out_dir.mkdir(parents=True, exist_ok=True)
     arrays = {k: np.asarray(v) for k, v in rec.items() if v}
+    if state_src:
+        arrays["state_src"] = np.array(state_src)
     np.savez(out_dir / f"agent_{name}.npz", rejects=np.array(
         [inbox.rejects.count(r) for r in wire.REASONS]), skipped=np.array(skipped), **arrays)
     log.info("%s done: %d steps (%d skipped), rejected %s", name, len(rec["step"]), skipped,

@@ -123,6 +123,7 @@ class BridgeSettings:
     retries: int = 3                          # 0..20 re-sends of an unconfirmed command
     heartbeat_timeout_s: float = 30.0         # 0.5..600 wait for the vehicle's heartbeat
     prestream_s: float = 1.2                  # (1, 10] px4: stream before OFFBOARD
+    lockstep: bool = False                    # a lockstep simulator: see docs/BRIDGE.md
 
     def __post_init__(self) -> None:
         if self.profile not in PROFILES:
@@ -147,8 +148,8 @@ class BridgeSettings:
         _range("component", self.component, 1, 255, integer=True)
         if self.content not in CONTENTS:
             raise ValueError(f"BridgeSettings.content {self.content!r} not one of {CONTENTS}")
-        if not isinstance(self.use_yaw, bool) or not isinstance(self.takeoff, bool):
-            raise ValueError("BridgeSettings.use_yaw and takeoff must be bools")
+        if not all(isinstance(b, bool) for b in (self.use_yaw, self.takeoff, self.lockstep)):
+            raise ValueError("BridgeSettings.use_yaw, takeoff and lockstep must be bools")
         if self.stale_action not in STALE_ACTIONS:
             raise ValueError(f"BridgeSettings.stale_action {self.stale_action!r} not one of "
                              f"{STALE_ACTIONS}")
@@ -259,6 +260,10 @@ class _Vehicle:
         self.info_published = 0
         self.errors = 0
         self.last_telemetry: float | None = None
+        self.controller_seen = False   # the follower's liveliness token was seen
+        self.controller_lost = 0       # times it vanished (its setpoint dropped at once)
+        self.lost_at: float | None = None
+        self.last_send_at: float | None = None
         self.forwarded_step = 0
         self.latency: list[float] = []      # arrival on Zenoh -> MAVLink send, new setpoints
         self.intervals: list[float] = []    # between consecutive setpoint sends
@@ -287,6 +292,23 @@ class _Vehicle:
             log.debug("%s: dropped setpoint on %s: %s", self.agent, key, err)
             return
         with contextlib.suppress(OSError):  # buffer full (already awake) or closing
+            self._wake_w.send(b"\0")
+
+    def on_alive(self, up: bool) -> None:
+        """The follower's liveliness: when its process dies its last setpoint is dropped now,
+        not after `stale_s`, so the autopilot's own failsafe sees the stream stop."""
+        with self._lock:
+            if up:
+                self.controller_seen = True
+                return
+            if not self.controller_seen:
+                return
+            self.controller_seen = False
+            self.controller_lost += 1
+            self.lost_at = time.monotonic()
+            self._latest, self._arrival, self._new = None, -math.inf, False
+        log.warning("%s: its controller is gone: streaming stopped", self.agent)
+        with contextlib.suppress(OSError):
             self._wake_w.send(b"\0")
 
     def _take(self) -> tuple[wire.Setpoint | None, float, bool]:
@@ -364,9 +386,14 @@ class _Vehicle:
                         pass
 
     def _send(self, sp: wire.Setpoint, now: float, arrival: float | None) -> None:
-        target = setpoint_to_target(sp, self.profile, int((now - self._t0) * 1000))
+        # lockstep: time_boot_ms carries the setpoint's stamp (the simulated time it is due),
+        # so the simulator can tell that this step's target has reached the autopilot
+        ms = (round(sp.header.stamp * 1000) if self.s.lockstep
+              else int((now - self._t0) * 1000))
+        target = setpoint_to_target(sp, self.profile, ms)
         self.link.send_target(target)
         sent = time.monotonic()
+        self.last_send_at = sent
         self.forwarded += 1
         self.forwarded_step = int(sp.header.step)
         if arrival is not None and len(self.latency) < self._MAX_SAMPLES:
@@ -395,9 +422,9 @@ class _Vehicle:
         st = self.status
         if st.pos_ned is None or st.att_ned is None or st.custom_mode is None:
             return
-        if self.last_telemetry is not None and \
+        if not self.s.lockstep and self.last_telemetry is not None and \
                 now - self.last_telemetry < 0.999 / self.s.telemetry_hz:
-            return
+            return  # lockstep: every sample (the agents step on the step boundary's one)
         try:
             state = telemetry_state(st.pos_ned, st.vel_ned, st.att_ned)
             header = wire.Header(wire.BRIDGE, self.tseq.next(), self.forwarded_step,
@@ -439,6 +466,9 @@ class _Vehicle:
             "vehicle_heartbeat_age_s": None if self.status.last_heartbeat is None
             else now - self.status.last_heartbeat,
             "errors": self.errors, "link_dead": self.link.dead,
+            "controller_lost": self.controller_lost,
+            "lost_to_last_send_ms": None if self.lost_at is None or self.last_send_at is None
+            else (self.last_send_at - self.lost_at) * 1e3,
         }
 
     def close(self) -> None:
@@ -488,16 +518,30 @@ def run_bridge(settings: BridgeSettings, bus: Bus, run: str, agents: Sequence[st
         bus.prepare([wire.key_telemetry(run, a) for a in agents])
         for v in vehicles:
             subs.append(bus.subscribe(v.key, v.on_sample))
-        token = bus.declare_token(wire.key_alive(run, wire.BRIDGE))
+        by_agent = {v.agent: v for v in vehicles}
+
+        def on_alive(k: str, up: bool) -> None:
+            v = by_agent.get(k.rsplit("/", 1)[-1])
+            if v is not None:
+                v.on_alive(up)
+
+        subs.append(bus.watch_liveliness(f"rdv/{run}/alive/*", on_alive))
+        if not settings.lockstep:
+            token = bus.declare_token(wire.key_alive(run, wire.BRIDGE))
         for v in vehicles:
             t = threading.Thread(target=v.serve, args=(worker_stop,), name=f"bridge-{v.agent}",
                                  daemon=True)
             t.start()
             threads.append(t)
-        while not stop.wait(0.2):
+        while not stop.wait(0.02 if token is None else 0.2):
             if not all(t.is_alive() for t in threads):
                 log.error("a vehicle worker died; stopping the bridge")
                 break
+            # lockstep: alive (to the simulator) once every link streams, so its clock starts
+            # with the setpoint path complete
+            if token is None and all(v.machine.streaming for v in vehicles):
+                token = bus.declare_token(wire.key_alive(run, wire.BRIDGE))
+                log.info("bridge: every vehicle streams; alive")
     finally:
         worker_stop.set()
         for s in subs:
@@ -547,6 +591,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-yaw", action="store_true", help="ignore the setpoints' yaw")
     p.add_argument("--stale-action", default="auto", choices=STALE_ACTIONS)
     p.add_argument("--no-takeoff", action="store_true", help="stream without NAV_TAKEOFF")
+    p.add_argument("--lockstep", action="store_true",
+                   help="a lockstep simulator: every telemetry sample is published, the "
+                   "setpoint's stamp goes in time_boot_ms, alive once every link streams")
     p.add_argument("--stats", metavar="FILE", help="write the stats as JSON at exit")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
@@ -564,7 +611,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             rate_hz=args.rate_hz, stale_s=args.stale_s, telemetry_hz=args.telemetry_hz,
             signing_key_file=args.signing_key, component=args.component, content=args.content,
             use_yaw=not args.no_yaw, stale_action=args.stale_action,
-            takeoff=not args.no_takeoff)
+            takeoff=not args.no_takeoff, lockstep=args.lockstep)
         agents = args.agents or [f"f{i}" for i in range(1, (args.followers or 1) + 1)]
         if args.vehicles and len(args.vehicles) != len(agents) and not args.agents \
                 and args.followers is None:

@@ -95,6 +95,10 @@ class AutopilotSettings:
     max_target_accel_mps2: float = 20.0
     signing_key: bytes | None = None  # 32 bytes; unsigned input is then rejected
     gains: ControlGains = field(default_factory=ControlGains)
+    # time_boot_ms of a target is the (simulated) time it is due: until then the position
+    # target is flown back along its velocity/acceleration (a lockstep simulator's bridge
+    # sends x(t+1) at t; without this the position loop would chase a point dt ahead)
+    timed_targets: bool = False
 
     def __post_init__(self) -> None:
         _check_range("rate_hz", self.rate_hz, 100.0, 2000.0)
@@ -183,7 +187,9 @@ class EmulatedAutopilot:
 
     def __init__(self, index: int, port: int, settings: AutopilotSettings | None = None,
                  origin: Home | None = None, start_enu: np.ndarray | None = None,
-                 host: str = "127.0.0.1") -> None:
+                 host: str = "127.0.0.1", airborne: bool = False) -> None:
+        """`airborne`: start armed in GUIDED, hovering at `start_enu` (a scenario that begins
+        in flight, as the paper's does), instead of disarmed on the surface."""
         self.settings = settings or AutopilotSettings()
         s = self.settings
         self.index = index
@@ -236,6 +242,11 @@ class EmulatedAutopilot:
         self._next_hb = 0.0
         self._refusal = ("", -math.inf)
         self._closed = False
+        self.last_target_ms: int | None = None  # time_boot_ms of the last accepted target
+        self._sp_due: float | None = None  # timed_targets: when the target is due (s)
+        self.mode_log: list[tuple[float, str]] = [(0.0, self.mode_name)]
+        if airborne and not self.quad.landed:
+            self._start_airborne()
 
     # ------------------------------------------------------------------ public API
     @property
@@ -265,6 +276,23 @@ class EmulatedAutopilot:
 
     def clear_deck(self) -> None:
         self.quad.set_deck(None)
+
+    def report_now(self) -> None:
+        """Send ATTITUDE then LOCAL_POSITION_NED of this instant (time_boot_ms rounded to the
+        ms), so a lockstep simulator's step boundary has a telemetry sample of its own."""
+        self._send_by_id(mav.MAVLINK_MSG_ID_ATTITUDE, exact_ms=True)
+        self._send_by_id(mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, exact_ms=True)
+
+    def beat(self) -> None:
+        """A heartbeat now, outside the simulated-time schedule (a client's handshake before
+        the simulator's clock starts)."""
+        self._send_heartbeat()
+
+    def cut_motors(self, text: str) -> None:
+        """Force-disarm (the deck's touchdown switch): the vehicle falls onto whatever is below
+        it and rests there; nothing moves it but JSBSim and the contact model."""
+        if self.armed:
+            self._disarm(text)
 
     def reset_state(self, x_enu: np.ndarray) -> None:
         """Teleport to an ENU state (9,), disarmed in STABILIZE (scenario restarts)."""
@@ -328,6 +356,16 @@ class EmulatedAutopilot:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    def _start_airborne(self) -> None:
+        q = self.quad
+        q.spin_up(np.full(4, q.params.mass_kg * q.gravity / 4.0))
+        self.mode = GUIDED
+        self.armed = True
+        self._armed_t = self._t
+        self._landed_t = None
+        self.home_enu = q.state_enu()[0:3].copy()
+        self.mode_log.append((self._t, self.mode_name))
+
     # ------------------------------------------------------------------ control
     def _control(self, dt: float) -> None:
         q = self.quad
@@ -350,7 +388,7 @@ class EmulatedAutopilot:
 
     def _wants_climb(self, x: np.ndarray, sp: Setpoint) -> bool:
         surface = self.quad.surface_height(x[0], x[1])[0]
-        if sp.pos_enu is not None and sp.pos_enu[2] > surface + 0.05:
+        if sp.pos_enu is not None and sp.pos_enu[2] > surface + 0.02:
             return True
         if sp.vel_enu is not None and sp.vel_enu[2] > 0.05:
             return True
@@ -359,6 +397,8 @@ class EmulatedAutopilot:
     def _mode_setpoint(self, x: np.ndarray, dt: float) -> Setpoint:
         m = self.mode
         if m == GUIDED:
+            if self._sp is not None and self._sp_due is not None:
+                return self._timed(self._sp, self._t - self._sp_due)
             if self._sp is not None:
                 return self._sp
             return Setpoint(pos_enu=self._hold.copy(), yaw_rad=self._hold_yaw)
@@ -383,6 +423,17 @@ class EmulatedAutopilot:
             return Setpoint(pos_enu=np.array([h[0], h[1], alt]), yaw_rad=self._hold_yaw)
         return Setpoint(pos_enu=self._hold.copy(), yaw_rad=self._hold_yaw)
 
+    @staticmethod
+    def _timed(sp: Setpoint, lag_s: float) -> Setpoint:
+        """The target's trajectory sample `lag_s` after its due time (-1 s <= lag < 0); from
+        the due time on, the target itself (as an untimed one)."""
+        if sp.pos_enu is None or sp.vel_enu is None or not -1.0 <= lag_s < 0.0:
+            return sp
+        a = np.zeros(3) if sp.acc_enu is None else sp.acc_enu
+        return Setpoint(pos_enu=sp.pos_enu + sp.vel_enu * lag_s + 0.5 * a * lag_s * lag_s,
+                        vel_enu=sp.vel_enu + a * lag_s, acc_enu=sp.acc_enu,
+                        yaw_rad=sp.yaw_rad, yaw_rate_rad_s=sp.yaw_rate_rad_s)
+
     def _set_mode(self, mode: int, reason: str = "") -> None:
         x = self.quad.state_enu()
         self._hold = x[0:3].copy()
@@ -397,6 +448,7 @@ class EmulatedAutopilot:
         changed = mode != self.mode
         self.mode = mode
         if changed:
+            self.mode_log.append((self._t, self.mode_name))
             self._send_heartbeat()  # tell the GCS now rather than at the next 1 Hz beat
         if reason:
             self.statustext(reason)
@@ -673,6 +725,8 @@ class EmulatedAutopilot:
         self._sp = sp
         self._sp_t = self._t
         self._takeoff_alt = None
+        self.last_target_ms = int(msg.time_boot_ms)
+        self._sp_due = self.last_target_ms / 1000.0 if s.timed_targets else None
         self.counters.setpoints_accepted += 1
 
     def _refuse(self, text: str) -> None:
@@ -767,11 +821,11 @@ class EmulatedAutopilot:
             return mav.MAV_LANDED_STATE_TAKEOFF
         return mav.MAV_LANDED_STATE_IN_AIR
 
-    def _send_by_id(self, mid: int) -> bool:
+    def _send_by_id(self, mid: int, exact_ms: bool = False) -> bool:
         """Send one message by id; False if this autopilot does not produce it."""
         m = self.conn.mav
         x = self.quad.state_enu()
-        ms = int(self._t * 1000) & 0xFFFFFFFF
+        ms = (round(self._t * 1000) if exact_ms else int(self._t * 1000)) & 0xFFFFFFFF
         if mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
             self._send_heartbeat()
         elif mid == mav.MAVLINK_MSG_ID_SYS_STATUS:
@@ -829,7 +883,7 @@ class AutopilotFleet:
                  settings: AutopilotSettings | Sequence[AutopilotSettings] | None = None,
                  origin: Home | None = None,
                  start_enu: Sequence[np.ndarray] | np.ndarray | None = None,
-                 spacing_m: float = 3.0) -> None:
+                 spacing_m: float = 3.0, airborne: bool = False) -> None:
         """`settings` is shared or one per vehicle; `start_enu` gives each vehicle's start
         position (3,) or state (9,), else they stand `spacing_m` apart along east."""
         if not (1 <= n <= 32):
@@ -852,7 +906,7 @@ class AutopilotFleet:
                 x0 = (np.asarray(start_enu[i], dtype=float) if start_enu is not None
                       else np.array([spacing_m * i, 0.0, 0.0]))
                 self.vehicles.append(EmulatedAutopilot(i, base_port + 10 * i, per_vehicle[i],
-                                                       self.origin, x0))
+                                                       self.origin, x0, airborne=airborne))
         except BaseException:
             self.close()  # no half-built fleet holding sockets
             raise
@@ -872,6 +926,11 @@ class AutopilotFleet:
 
     def poll(self) -> int:
         return sum(v.poll() for v in self.vehicles)
+
+    def report_now(self) -> None:
+        """Every vehicle's telemetry sample of this instant (see `EmulatedAutopilot`)."""
+        for v in self.vehicles:
+            v.report_now()
 
     def states_enu(self) -> np.ndarray:
         """(n, 9) true states, ENU."""

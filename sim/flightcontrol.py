@@ -139,6 +139,10 @@ class FlightController:
         self.gravity = float(gravity)
         self.mixer = Mixer(self.params)
         self._J = np.array(self.params.inertia_kg_m2)
+        g = self.gains  # as arrays once: update runs 200 times a second per vehicle
+        self._kp_pos, self._kp_vel = np.array(g.kp_pos), np.array(g.kp_vel)
+        self._ki_vel, self._kp_att = np.array(g.ki_vel), np.array(g.kp_att)
+        self._max_rate, self._kp_rate = np.array(g.max_rate), np.array(g.kp_rate)
         self._s = _LoopState()
 
     def reset(self) -> None:
@@ -150,7 +154,7 @@ class FlightController:
         """Outer loops: desired ENU acceleration (3,) m/s^2 from the 9-state `x`."""
         g = self.gains
         p, v = x[0:3], x[3:6]
-        kp_pos = np.array(g.kp_pos)
+        kp_pos = self._kp_pos
         v_cmd = np.zeros(3) if sp.vel_enu is None else np.array(sp.vel_enu, dtype=float)
         if sp.pos_enu is not None:
             v_cmd = v_cmd + kp_pos * (np.asarray(sp.pos_enu, dtype=float) - p)
@@ -162,12 +166,12 @@ class FlightController:
             a = np.zeros(3)
         else:
             ev = v_cmd - v
-            a = np.array(g.kp_vel) * ev + self._s.vel_int
+            a = self._kp_vel * ev + self._s.vel_int
             if integrate:
                 # Integrate only near steady state, so manoeuvres do not wind it up.
                 ev_i = np.where(np.abs(ev) < g.int_input_limit, ev, 0.0)
-                self._s.vel_int = np.clip(self._s.vel_int + np.array(g.ki_vel) * ev_i * dt,
-                                          -g.int_limit, g.int_limit)
+                self._s.vel_int = np.minimum(np.maximum(
+                    self._s.vel_int + self._ki_vel * ev_i * dt, -g.int_limit), g.int_limit)
             a += (self.params.drag_n_per_mps / self.params.mass_kg) * v_cmd
         if sp.acc_enu is not None:
             a = a + np.asarray(sp.acc_enu, dtype=float)
@@ -202,15 +206,15 @@ class FlightController:
         yd = _cross(zd, xc)
         yd /= np.linalg.norm(yd)
         xd = _cross(yd, zd)
-        rd = np.column_stack([xd, yd, zd])
+        rd = np.array([xd, yd, zd]).T
         r = euler_enu_to_rot(float(x[6]), float(x[7]), float(x[8]))
         collective = float(f @ r[:, 2])
         e_r = _vee_err(rd, r)
-        w_cmd = -np.array(g.kp_att) * e_r
+        w_cmd = -self._kp_att * e_r
         w_cmd[2] += sp.yaw_rate_rad_s * r[2, 2]
-        w_cmd = np.clip(w_cmd, -np.array(g.max_rate), np.array(g.max_rate))
+        w_cmd = np.minimum(np.maximum(w_cmd, -self._max_rate), self._max_rate)
         w = np.asarray(rates_flu, dtype=float)
-        alpha = np.array(g.kp_rate) * (w_cmd - w)
+        alpha = self._kp_rate * (w_cmd - w)
         torque = self._J * alpha + _cross(w, self._J * w)
         thrusts, sat = self.mixer.mix(collective, torque)
         return ControlOutput(thrusts, collective, a, w_cmd, sat)

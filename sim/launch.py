@@ -9,6 +9,7 @@ import json
 import logging
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -58,6 +59,45 @@ def _cmd(role: list[str], config_args: list[str], run: str, port: int, out: Path
             "--router-port", str(port), "--work", str(out)]
 
 
+def free_udp_base(n: int, spacing: int = 10, tries: int = 50) -> int:
+    """A base port with base + spacing·i free for UDP on 127.0.0.1, i < n."""
+    for _ in range(tries):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s0:
+            s0.bind(("127.0.0.1", 0))
+            base = s0.getsockname()[1]
+        if base + spacing * (n - 1) > 65535:
+            continue
+        socks = []
+        try:
+            for i in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + spacing * i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise LaunchError(f"no free UDP ports for {n} vehicles")
+
+
+def _bridge_cmd(cfg: Config, run: str, port: int, base: int, work: Path,
+                key_file: Path | None) -> list[str]:
+    """`rdv bridge` for the autopilot plant: emulator profile, vehicles already flying."""
+    ap = cfg.autopilot
+    cmd = [sys.executable, "-m", "sim.cli", "bridge", "--run-id", run, "--router-port",
+           str(port), "--followers", str(cfg.scenario.followers), "--base-port", str(base),
+           "--profile", "emulator", "--no-takeoff", "--rate-hz", str(ap.bridge_rate_hz),
+           "--stale-s", str(ap.bridge_stale_s), "--telemetry-hz", str(ap.telemetry_hz),
+           "--stats", str(work / "bridge.json")]
+    if cfg.runtime.clock == "lockstep":
+        cmd.append("--lockstep")
+    if key_file is not None:
+        cmd += ["--signing-key", str(key_file)]
+    return cmd
+
+
 def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 600.0,
            step_timeout_s: float = 60.0, run: str | None = None,
            port: int | None = None) -> LaunchResult:
@@ -74,35 +114,64 @@ def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 60
     procs: dict[str, subprocess.Popen] = {}
     logs = []
     extra = ["--step-timeout", str(step_timeout_s)]
+    autopilot = cfg.plant.kind == "autopilot"
+    cmds = {role[-1]: role for role in roles}
+    base, key_file = 0, None
+    if autopilot:  # the fleet's ports and signing key, shared by the sim and the bridge
+        from sim.plant_autopilot import KEY_FILE
+
+        base = cfg.autopilot.base_port or free_udp_base(cfg.scenario.followers)
+        config_args = [*config_args, "--set", f"autopilot.base_port={base}"]
+        if cfg.autopilot.signing:
+            key_file = work / KEY_FILE
+            fd = os.open(key_file, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+            with os.fdopen(fd, "w") as f:
+                f.write(os.urandom(32).hex())
+        (work / "bridge.json").unlink(missing_ok=True)
+        cmds[wire.BRIDGE] = ["bridge"]
     try:
-        for role in roles:
-            label = role[-1]
+        for label, role in cmds.items():
             logf = open(work / f"{label}.log", "w")  # noqa: SIM115 (closed below)
             logs.append(logf)
-            procs[label] = subprocess.Popen(
-                _cmd(role, config_args + extra, run, port, work), stdout=logf,
-                stderr=subprocess.STDOUT, start_new_session=True)
+            cmd = (_bridge_cmd(cfg, run, port, base, work, key_file) if label == wire.BRIDGE
+                   else _cmd(role, config_args + extra, run, port, work))
+            procs[label] = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT,
+                                            start_new_session=True)
             if label == "sim":
                 time.sleep(0.3)  # the router listens before its clients connect
         (work / "pids.json").write_text(json.dumps({k: p.pid for k, p in procs.items()}))
         end = time.monotonic() + timeout_s
-        followers = set(follower_names(cfg.scenario.followers))
-        while any(p.poll() is None for p in procs.values()):
+        # a follower or the bridge that dies is the fleet's problem (the others treat the
+        # follower as silent; the autopilots' failsafes handle a dead bridge), not the run's
+        followers = set(follower_names(cfg.scenario.followers)) | {wire.BRIDGE}
+        # the bridge serves until stopped: the run is over when every other process is
+        while any(p.poll() is None for k, p in procs.items() if k != wire.BRIDGE):
             failed = {k: p.returncode for k, p in procs.items()
                       if p.poll() is not None and p.returncode != 0}
-            # a follower that dies is the fleet's problem, not the run's: the others treat
-            # it as silent; the sim, the shaper or the leader dying ends the run
+            # the sim, the shaper or the leader dying ends the run
             if set(failed) - followers:
                 raise LaunchError(f"process failed: {failed}; logs in {work}")
             if time.monotonic() > end:
                 raise LaunchError(f"run did not finish within {timeout_s} s; logs in {work}")
             time.sleep(0.05)
+        bridge = procs.get(wire.BRIDGE)
+        if bridge is not None and bridge.poll() is None:  # stop it so it writes its stats
+            os.killpg(bridge.pid, signal.SIGTERM)
+            try:
+                bridge.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                os.killpg(bridge.pid, signal.SIGKILL)
+                bridge.wait()
+            else:
+                if bridge.returncode in (0, -signal.SIGTERM):
+                    bridge.returncode = 0
         failed = {k: p.returncode for k, p in procs.items() if p.returncode != 0}
         if set(failed) - followers:
             raise LaunchError(f"process failed: {failed}; logs in {work}")
         for k, rc in failed.items():
-            log.warning("follower %s exited with %s during the run", k, rc)
-            print(f"rdv: follower {k} exited with code {rc} during the run", file=sys.stderr)
+            what = "the bridge" if k == wire.BRIDGE else f"follower {k}"
+            log.warning("%s exited with %s during the run", what, rc)
+            print(f"rdv: {what} exited with code {rc} during the run", file=sys.stderr)
     finally:
         for p in procs.values():
             if p.poll() is None:
@@ -207,6 +276,44 @@ def _runtime_report(cfg: Config, sim: dict, work: Path, shaper: dict) -> dict:
             "busy_ms_max": float(busy.max()) if busy.size else float("nan"),
         }
     out["changes"] = shaper.get("changes", [])
+    if cfg.plant.kind == "autopilot":
+        out["autopilot"] = _autopilot_report(cfg, work)
+    return out
+
+
+def _autopilot_report(cfg: Config, work: Path) -> dict:
+    """The MAVLink side of an autopilot-plant run: the fleet's and the bridge's counters."""
+    ap = work / "autopilot.json"
+    fleet = json.loads(ap.read_text()) if ap.exists() else {}
+    bj = work / "bridge.json"
+    bridge = json.loads(bj.read_text()) if bj.exists() else None
+    out: dict = {"state_from": cfg.autopilot.state_from, "signing": cfg.autopilot.signing,
+                 "target_wait_ms": fleet.get("target_wait_ms"),
+                 "target_misses": fleet.get("target_misses", []),
+                 "bridge_stats": bridge is not None, "vehicles": {}}
+    for n, v in fleet.get("vehicles", {}).items():
+        c = v["counters"]
+        row = {"setpoints_accepted": c.get("setpoints_accepted", 0),
+               "setpoints_refused": c.get("setpoints_refused", 0),
+               "setpoints_invalid": c.get("setpoints_invalid", 0),
+               "failsafes": c.get("failsafes", 0), "mode": v["mode"], "armed": v["armed"],
+               "on_deck": v["on_deck"], "mode_log": v["mode_log"],
+               "motors_cut_s": v["motors_cut_s"]}
+        if bridge is not None and n in bridge.get("vehicles", {}):
+            b = bridge["vehicles"][n]
+            row.update({"bridge_forwarded": b["setpoints_forwarded"],
+                        "bridge_mavlink_sent": b["mavlink_sent_total"],
+                        "bridge_telemetry": b["telemetry_published"],
+                        "bridge_latency_ms": b["latency_ms"],
+                        "bridge_controller_lost": b.get("controller_lost", 0),
+                        "bridge_lost_to_last_send_ms": b.get("lost_to_last_send_ms")})
+        f = work / f"agent_{n}.npz"
+        if f.exists():
+            src = np.load(f).get("state_src")
+            if src is not None:
+                row["state_from_telemetry_steps"] = int((src == "telemetry").sum())
+                row["state_from_truth_steps"] = int((src == "truth").sum())
+        out["vehicles"][n] = row
     return out
 
 

@@ -208,6 +208,11 @@ class JSBSimQuad:
         self._cmd = np.clip(t, self.params.rotor_min_n, self.params.rotor_max_n)
         self._yaw_moment_cmd = yaw_moment_nm
 
+    def spin_up(self, thrusts_n: np.ndarray) -> None:
+        """Rotors already at these thrusts (4,) N, no lag: a vehicle that starts in flight."""
+        self.set_inputs(thrusts_n)
+        self._thrust = self._cmd.copy()
+
     def set_wind(self, wind_enu: np.ndarray) -> None:
         """Air velocity (3,) m/s ENU that the linear drag acts against."""
         w = np.asarray(wind_enu, dtype=float).reshape(3)
@@ -329,7 +334,7 @@ class JSBSimQuad:
         self._rates[:] = 0.0
         self._contact.on_deck = deck
         weight = self.params.mass_kg * self._gravity
-        if float(np.sum(self._thrust)) > 1.02 * weight:
+        if float(np.sum(self._thrust)) > 1.005 * weight:
             self._contact = _Contact(landed=False, since_s=self._t)
             lift = x.copy()
             lift[2] = h + 1e-3

@@ -15,7 +15,7 @@ import numpy as np
 
 from agents import models
 from agents.collection import ReceivedPlan
-from agents.config import Config
+from agents.config import Config, ConfigError
 from agents.follower import LEADER, MODE_LANDED, FollowerAgent, StepOutput
 from agents.leader import LeaderAgent
 from agents.links import CommModel, arrival_step
@@ -54,6 +54,10 @@ def run_inproc(cfg: Config, progress: Callable[[int, int], None] | None = None,
     `make_follower(cfg, name, spot, neighbours)` builds each follower (the benchmark wraps
     the OCP of each one with a reference solver).
     """
+    if cfg.plant.kind != "direct":
+        raise ConfigError(f"plant.kind={cfg.plant.kind} needs the multi-process run (`rdv run` "
+                          "without --inproc): the autopilots are driven over MAVLink by the "
+                          "bridge process")
     sc = cfg.scenario
     N, M, S = sc.horizon, sc.followers, sc.max_steps
     names = follower_names(M)

@@ -33,12 +33,25 @@ def _world_rng(seed: int) -> np.random.Generator:
     return np.random.default_rng(world)
 
 
+def _make_world(cfg: Config, out_dir: Path) -> World:
+    """The autopilot plant: the fleet on the configured ports, signed if asked."""
+    from sim.plant_autopilot import KEY_FILE, AutopilotWorld, load_key
+
+    ap = cfg.autopilot
+    if ap.base_port == 0:
+        raise ValueError("plant.kind=autopilot: autopilot.base_port is 0 (the launcher picks "
+                         "the ports and passes them; give one when starting rdv sim alone)")
+    key = load_key(out_dir / KEY_FILE) if ap.signing else None
+    return AutopilotWorld(cfg, _world_rng(cfg.scenario.seed), ap.base_port, key)
+
+
 def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 60.0,
             progress=None) -> int:
     sc = cfg.scenario
     names = follower_names(sc.followers)
     agents = [LEADER, *names]
-    world = World(cfg, _world_rng(sc.seed))
+    autopilot = cfg.plant.kind == "autopilot"
+    world = _make_world(cfg, out_dir) if autopilot else World(cfg, _world_rng(sc.seed))
     inbox = Inbox()
     subs = [bus.subscribe(f"rdv/{run}/input/*", inbox)]
     alive: set[str] = set()
@@ -95,7 +108,8 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
     late = dict.fromkeys(agents, 0)  # inputs that came after their deadline
     events: list[str] = []  # "<agent>:gone:<step>" / "<agent>:back:<step>"
     steps = 0
-    need = set(agents) | ({SHAPER} if rt.shaper else set())
+    need = set(agents) | ({SHAPER} if rt.shaper else set()) | ({wire.BRIDGE} if autopilot
+                                                               else set())
 
     def stand_in(name: str, t: int) -> np.ndarray:
         """A missing agent's input: its last plan shifted to t, else brake / thrusters off."""
@@ -107,7 +121,16 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
         return brake_input(world.x[names.index(name)], world.qp, cfg.follower)
 
     try:
-        wait_for(lambda: need <= alive, timeout_s, "every process to come up")
+        if autopilot:  # the bridge is ready once its links stream: answer it meanwhile
+            end_up = time.monotonic() + timeout_s
+            while not need <= alive:
+                if time.monotonic() > end_up:
+                    raise AgentTimeoutError(f"timed out after {timeout_s} s waiting for "
+                                            f"{', '.join(sorted(need - alive))} to come up")
+                world.pump()
+                time.sleep(0.005)
+        else:
+            wait_for(lambda: need <= alive, timeout_s, "every process to come up")
         first = world.warmup_measurements(names)
         first.extend(world.measure(names))
         meas = first
@@ -122,6 +145,13 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
                 tick_late.append(time.monotonic() - tick_at)
             else:
                 tick_at = time.monotonic()
+            if autopilot:
+                world.report()  # the vehicles' telemetry of this step boundary
+                if wire.BRIDGE not in alive and wire.BRIDGE not in dead:
+                    dead[wire.BRIDGE] = t
+                    events.append(f"{wire.BRIDGE}:gone:{t}")
+                    log.warning("sim: the bridge is gone at step %d; the vehicles' "
+                                "failsafes act", t)
             publish(t, meas)
             inputs: dict[str, wire.Input] = {}
             arrived: dict[str, float] = {}
@@ -168,6 +198,10 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
                     world.land(i)
                     landed[i] = True
             landed_rec.append(landed.copy())
+            if autopilot and not realtime:  # this step's setpoints reach the autopilots first
+                pending = {i for i, n in enumerate(names) if not landed[i] and n in inputs}
+                world.wait_targets(t, pending, lambda i: names[i] in alive
+                                   and wire.BRIDGE in alive, min(timeout_s, 10.0))
             # a gone follower's vehicle brakes to a hover where it is (its autopilot's
             # failsafe); one that is only late flies its last plan on (realtime)
             u_f = {i: inputs[n].u if n in inputs else
@@ -194,6 +228,10 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
             for s in subs:
                 s.undeclare()
             token.undeclare()
+            if autopilot:
+                out_dir.mkdir(parents=True, exist_ok=True)
+                world.write(out_dir / "autopilot.json")
+                world.close()
     out_dir.mkdir(parents=True, exist_ok=True)
     landed_rec.append(landed_rec[-1] if landed_rec else np.zeros(len(names), bool))
     np.savez(out_dir / "sim.npz", x=np.array(xs), xl=np.array(xls), fine_p=np.array(fps),

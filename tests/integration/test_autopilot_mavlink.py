@@ -550,3 +550,42 @@ def test_mavsdk_arm_takeoff_offboard_position_and_land() -> None:
             p = tel.position_velocity_ned().position
             assert abs(p.down_m) < 0.05
             assert math.dist((p.north_m, p.east_m), (3.0, 2.0)) < 0.3
+
+
+def test_airborne_start_timed_targets_and_motor_cut_on_deck_lockstep() -> None:
+    """The autopilot plant's start (armed, GUIDED, hovering), a timed target (time_boot_ms =
+    when it is due, flown back along its velocity until then), and a cut on the deck."""
+    settings = AutopilotSettings(timed_targets=True)
+    start = np.array([0.0, 0.0, 3.0])
+    with AutopilotFleet(1, free_port(), settings, start_enu=[start], airborne=True) as fleet:
+        ap = fleet.vehicles[0]
+        assert ap.armed and ap.mode == GUIDED and not ap.landed
+        c = _client(fleet.ports[0])
+        try:
+            _lockstep(fleet, c, 1.0, lambda _t: _gcs_heartbeat(c))
+            np.testing.assert_allclose(ap.state_enu()[0:3], start, atol=0.05)  # hovers
+            # a target due 1 s ahead, moving east at 1 m/s: at its due time the vehicle is
+            # there, not 1 m ahead of the trajectory through it
+            due_ms = round(ap.time_s * 1000) + 1000
+            c.mav.set_position_target_local_ned_send(
+                due_ms, 1, 1, mav.MAV_FRAME_LOCAL_NED, 0x0DC0, 0.0, 1.0, -3.0, 0.0, 1.0, 0.0,
+                0.0, 0.0, 0.0, 0.0, 0.0)
+            _lockstep(fleet, c, 1.0, lambda _t: _gcs_heartbeat(c))
+            assert ap.last_target_ms == due_ms
+            x = ap.state_enu()
+            # (from rest it is still catching up the 1 m/s: untimed, it would be ~1 m ahead)
+            assert x[0] == pytest.approx(1.0, abs=0.15) and x[3] == pytest.approx(1.0, abs=0.5)
+            ap.report_now()
+            got = _lockstep(fleet, c, 0.02)
+            stamps = [m.time_boot_ms for m in got if m.get_type() == "LOCAL_POSITION_NED"]
+            assert due_ms in stamps  # the sample of this instant, to the ms
+            # the deck's touchdown switch: it falls onto the deck below and is carried
+            fleet.set_deck(2.9, (0.5, 0.0, 0.0), x[0:2], 2.0)
+            ap.cut_motors("test: cut")
+            _lockstep(fleet, c, 1.5, lambda _t: fleet.set_deck(
+                2.9, (0.5, 0.0, 0.0), x[0:2], 2.0))
+            assert not ap.armed and ap.quad.on_deck
+            assert ap.state_enu()[3] == pytest.approx(0.5, abs=1e-6)
+            assert [m for _, m in ap.mode_log][:2] == ["STABILIZE", "GUIDED"]
+        finally:
+            c.close()

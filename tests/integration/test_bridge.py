@@ -496,3 +496,40 @@ def test_cli_daemon_stops_cleanly_on_sigterm(tmp_path) -> None:
     stats = json.loads(stats_file.read_text())
     s = stats["vehicles"]["f1"]
     assert s["state"] == "STREAMING" and s["setpoints_forwarded"] >= 5
+
+
+def test_lockstep_stamps_targets_and_a_dead_controller_is_cut_at_once() -> None:
+    """--lockstep: the setpoint's stamp is the target's time_boot_ms (ms) and the bridge's
+    token appears only once the link streams; a follower whose liveliness token vanishes
+    has its stream stopped at once (well before stale_s)."""
+    vehicle = FakeVehicle(1)
+    follower: Follower | None = None
+    alive: list[bool] = []
+    try:
+        with _buses() as (abus, bbus):
+            abus.watch_liveliness(wire.key_alive(RUN, wire.BRIDGE),
+                                  lambda k, up: alive.append(up))
+            token = abus.declare_token(wire.key_alive(RUN, "f1"))
+            settings = BridgeSettings(vehicles=(vehicle.url,), rate_hz=20.0, stale_s=5.0,
+                                      ack_timeout_s=0.5, takeoff=False, lockstep=True)
+            bridge = Bridge(settings, bbus, ["f1"])
+            follower = Follower(abus, "f1")
+            _wait(lambda: len(vehicle.targets) >= 5, 8.0, "setpoints at sysid 1")
+            assert alive and alive[-1]  # declared once the link streams
+            with vehicle.lock:
+                _, m = vehicle.targets[-1]
+            step = round((float(m.y) - 10.0) / 0.01)  # x_enu -> y_ned encodes the step
+            assert m.time_boot_ms == round(step * 0.2 * 1000)
+            follower.close()  # no new setpoints; the last one stays fresh for 5 s
+            time.sleep(0.3)
+            token.undeclare()  # the controller's process is gone
+            t_lost = time.monotonic()
+            time.sleep(0.6)
+            t_last = vehicle.last_target_time()
+            stats = bridge.stop()["vehicles"]["f1"]
+        assert stats["controller_lost"] == 1
+        assert t_last is not None and t_last - t_lost <= 0.1  # two 50 ms stream periods
+    finally:
+        if follower is not None:
+            follower.close()
+        vehicle.close()

@@ -1,0 +1,156 @@
+"""The autopilot plant end to end through real processes: sim (the emulated autopilots on
+JSBSim), shaper, bridge and seven agents over Zenoh and MAVLink/UDP on loopback, in lockstep.
+
+CI runs seed 0 and the two fault cases; `pytest -m slow` adds seeds 1 and 2.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agents import wire
+from agents.bus import BusConfig, ZenohBus, free_port
+from agents.config import load_config
+from sim.cli import main
+from sim.launch import launch
+from sim.metrics import compute_metrics
+
+CONFIG = Path(__file__).resolve().parents[2] / "config" / "autopilot.toml"
+
+
+def _run(seed: int, out: Path, sets: tuple[str, ...] = ()):
+    cfg = load_config(CONFIG, list(sets), seed=seed)
+    args = [str(CONFIG), "--seed", str(seed)] + [a for s in sets for a in ("--set", s)]
+    res = launch(cfg, args, out, timeout_s=400, step_timeout_s=200)
+    return cfg, res, compute_metrics(res.record, cfg.to_dict(), res.comm.totals())
+
+
+def _check_landing(cfg, res, m) -> None:
+    assert m["all_landed"], {n: a["landed"] for n, a in m["agents"].items()}
+    assert m["min_pair_distance_m"] >= 0.9 * cfg.safety.R, m["min_pair_distance_m"]
+    for n, a in m["agents"].items():
+        assert a["landing_error_m"] <= 0.25, (n, a["landing_error_m"])
+    ap = res.runtime["autopilot"]
+    assert not ap["target_misses"]
+    for n, v in ap["vehicles"].items():
+        assert v["setpoints_accepted"] > 0 and v["bridge_forwarded"] > 0, n
+        assert v["bridge_mavlink_sent"] > 0 and v["bridge_telemetry"] > 0, n
+        assert v["state_from_truth_steps"] == 0, n  # every step on the telemetry sample
+        assert v["on_deck"] and not v["armed"], n  # resting on the deck, motors cut
+        assert v["setpoints_refused"] == v["setpoints_invalid"] == 0, n
+
+
+def test_autopilot_plant_lands_the_paper_scenario(tmp_path) -> None:
+    cfg, res, m = _run(0, tmp_path / "run")
+    _check_landing(cfg, res, m)
+    # landed vehicles are carried by the deck: their last state is on it, near their spot
+    x, xl = res.record["x"][-1], res.record["xl"][-1]
+    off = x[:, :2] - xl[None, :2] - res.record["spots"][:, :2]
+    assert np.all(np.linalg.norm(off, axis=1) <= 0.3)
+    assert np.all(np.abs(x[:, 2]) <= 0.02)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", (1, pytest.param(2, marks=pytest.mark.xfail(
+    strict=True, reason="measured: min pair distance 0.874 m < 0.9 R (f4/f5 crossing; the "
+    "OCP's collision slacks open up against the tracking gap), see docs/AUTOPILOT.md"))))
+def test_autopilot_plant_lands_other_seeds(seed: int, tmp_path) -> None:
+    cfg, res, m = _run(seed, tmp_path / "run")
+    _check_landing(cfg, res, m)
+
+
+def test_inproc_refuses_the_autopilot_plant(tmp_path, capsys) -> None:
+    assert main(["run", str(CONFIG), "--inproc", "--out", str(tmp_path), "-q"]) == 2
+    assert "plant.kind=autopilot needs the multi-process run" in capsys.readouterr().err
+
+
+def _kill_during(cfg, args, out: Path, run: str, label: str, at_step: int):
+    """Launch in a thread, SIGKILL process `label` when the clock reaches `at_step`."""
+    port = free_port()
+    box: dict = {}
+
+    def target() -> None:
+        try:
+            box["res"] = launch(cfg, args, out, run=run, port=port, timeout_s=400,
+                                step_timeout_s=200)
+        except Exception as exc:  # reported by the caller's assertion
+            box["err"] = exc
+
+    th = threading.Thread(target=target)
+    th.start()
+    steps: list[int] = []
+    time.sleep(1.0)
+    with ZenohBus(BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))) as bus:
+        bus.subscribe(wire.key_clock(run), lambda k, p: steps.append(wire.decode(p).header.step))
+        end = time.monotonic() + 300
+        while (not steps or steps[-1] < at_step) and time.monotonic() < end and th.is_alive():
+            time.sleep(0.01)
+        pids = json.loads((out / "procs" / "pids.json").read_text())
+        os.kill(pids[label], signal.SIGKILL)
+        killed_at = steps[-1]
+        th.join(timeout=400)
+    assert "res" in box, box.get("err")
+    return box["res"], killed_at
+
+
+def _mode_times(log: list, mode: str) -> list[float]:
+    return [t for t, m in log if m == mode]
+
+
+def test_killing_the_bridge_mid_descent_every_vehicle_fails_safe(tmp_path) -> None:
+    """SIGKILL the bridge at step 10 (t = 2 s, followers near 6 m): each flying vehicle enters
+    BRAKE within setpoint_timeout + 0.5 s of simulated time, then LAND; none flies away."""
+    sets = ("scenario.max_steps=32",)
+    cfg = load_config(CONFIG, list(sets), seed=0)
+    args = [str(CONFIG), "--seed", "0", "--set", sets[0]]
+    res, killed_at = _kill_during(cfg, args, tmp_path / "run", "kbridge", "bridge", 10)
+    assert wire.BRIDGE in res.dead and killed_at <= res.dead[wire.BRIDGE] <= killed_at + 2
+    dt, timeout = cfg.scenario.dt, cfg.autopilot.setpoint_timeout_s
+    x = res.record["x"]
+    k0 = res.dead[wire.BRIDGE]
+    ap = res.runtime["autopilot"]["vehicles"]
+    flying = [n for n, v in ap.items() if v["motors_cut_s"] is None]
+    assert flying, "every follower landed before the bridge died"
+    for i, n in enumerate(res.record["names"]):
+        v = ap[str(n)]
+        if v["motors_cut_s"] is not None:
+            continue
+        brake = _mode_times(v["mode_log"], "BRAKE")
+        land = _mode_times(v["mode_log"], "LAND")
+        assert brake and land, (n, v["mode_log"])
+        assert brake[0] <= killed_at * dt + timeout + 0.5, (n, brake[0], killed_at)
+        assert brake[0] < land[0]
+        # it stays where it was: no fly-away (a few metres at most, and not climbing)
+        p = x[k0:, i, :3]
+        assert np.max(np.linalg.norm(p[:, :2] - p[0, :2], axis=1)) <= 3.0, n
+        assert np.max(p[:, 2]) <= p[0, 2] + 0.5, n
+    assert res.record["x"][:, :, 2].max() <= cfg.follower.start_height + 0.5
+
+
+def test_killing_one_follower_its_stream_stops_and_its_vehicle_fails_safe(tmp_path) -> None:
+    """SIGKILL f3 at step 8: the bridge stops forwarding its setpoints within two stream
+    periods, its vehicle brakes then lands, and the other five land."""
+    sets = ("scenario.max_steps=45",)
+    cfg = load_config(CONFIG, list(sets), seed=0)
+    args = [str(CONFIG), "--seed", "0", "--set", sets[0]]
+    res, killed_at = _kill_during(cfg, args, tmp_path / "run", "kf3", "f3", 8)
+    assert set(res.dead) == {"f3"} and killed_at <= res.dead["f3"] <= killed_at + 2
+    v = res.runtime["autopilot"]["vehicles"]["f3"]
+    assert v["bridge_controller_lost"] == 1
+    period_ms = 1e3 / cfg.autopilot.bridge_rate_hz
+    assert v["bridge_lost_to_last_send_ms"] is not None
+    assert v["bridge_lost_to_last_send_ms"] <= 2 * period_ms
+    assert _mode_times(v["mode_log"], "BRAKE") and _mode_times(v["mode_log"], "LAND")
+    m = compute_metrics(res.record, cfg.to_dict(), res.comm.totals())
+    others = {n: a for n, a in m["agents"].items() if n != "f3"}
+    assert all(a["landed"] for a in others.values()), others
+    assert not m["agents"]["f3"]["landed"]
+    assert m["min_pair_distance_m"] >= 0.9 * cfg.safety.R
