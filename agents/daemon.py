@@ -28,6 +28,9 @@ from agents.rendezvous import follower_names, landing_spots
 log = logging.getLogger(__name__)
 
 SHAPER = "shaper"
+# start-up (imports, and the first build of a compiled solver, ~20 s per problem on a loaded
+# machine) is allowed longer than a step: a run's first wait uses this, not the step timeout
+STARTUP_S = 600.0
 # autopilot plant: how long a follower waits for its vehicle's telemetry sample of a step
 # before it steps on the sim's truth (counted in its record's state_src)
 TELEMETRY_WAIT_S = 5.0
@@ -38,16 +41,38 @@ class AgentTimeoutError(RuntimeError):
 
 
 class Inbox:
-    """Decodes and validates every sample from the bus thread; the main loop drains it."""
+    """Decodes and validates every sample from the bus thread; the main loop drains it.
 
-    def __init__(self) -> None:
+    With the run's `dt` (and the sensors' warm-up) it also checks what only a receiver of
+    this run can: a measurement's stamp lies in the step it came with (a stamp is the time the
+    measurement was taken, and the EKF trusts it), and a manifest counts every agent.
+    """
+
+    def __init__(self, dt: float | None = None, warmup_s: float = 0.0,
+                 manifest_sizes: dict[str, int] | None = None) -> None:
         self.q: queue.Queue = queue.Queue()
         self.rejects = wire.RejectCounter()
         self.seq = wire.SeqGuard()
+        self.dt, self.warmup_s = dt, warmup_s
+        self.manifest_sizes = manifest_sizes or {}
+
+    def _check_run(self, msg: wire.Message) -> None:
+        if isinstance(msg, wire.Measurement) and self.dt is not None:
+            t, eps = msg.header.step, 1e-6
+            lo = -self.warmup_s - self.dt if t == 0 else (t - 1) * self.dt
+            if not lo - eps <= msg.header.stamp <= t * self.dt + eps:
+                raise wire.WireError("range", f"measurement stamp {msg.header.stamp} s "
+                                     f"outside step {t}")
+        elif isinstance(msg, wire.Manifest):
+            n = self.manifest_sizes.get(msg.header.sender)
+            if n is not None and msg.totals.shape != (n,):
+                raise wire.WireError("shape", f"manifest of {msg.header.sender} counts "
+                                     f"{msg.totals.shape[0]} agents, not {n}")
 
     def __call__(self, key: str, payload: bytes) -> None:
         try:
             msg = wire.decode_for_key(key, payload)
+            self._check_run(msg)
             if not isinstance(msg, wire.Trajectory):  # relayed plans keep their own seq
                 self.seq.check(msg)
         except wire.WireError as exc:
@@ -97,7 +122,8 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
     is_leader = name == LEADER
     if not is_leader and name not in names:
         raise ValueError(f"unknown agent {name!r}; expected {LEADER} or one of {names}")
-    inbox = Inbox()
+    inbox = Inbox(sc.dt, cfg.predictor.warmup,
+                  {wire.WORLD: len(names) + 1, SHAPER: len(names)})
     subs = [bus.subscribe(wire.key_manifest(run, wire.WORLD), inbox),
             bus.subscribe(wire.key_truth(run, name), inbox),
             bus.subscribe(wire.key_ack(run, wire.WORLD), inbox)]
@@ -136,7 +162,8 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
                 inbox.q.put(("", None))  # wake the loop: it may be waiting for telemetry
 
         subs.append(bus.watch_liveliness(wire.key_alive(run, wire.BRIDGE), on_bridge))
-    bus.prepare([wire.key_traj(run, name), wire.key_input(run, name)]
+    bus.prepare([wire.key_traj(run, name), wire.key_input(run, name),
+                 wire.key_status(run, name)]
                 + ([] if is_leader else [wire.key_setpoint(run, name)]))
     pub = _Publisher(bus, name)
     if is_leader:
@@ -193,7 +220,8 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
             try:
                 batch = [inbox.q.get(timeout=0.01 if realtime and tick is not None
                                      else 0.05 if use_telemetry and tick is not None
-                                     else timeout_s)]
+                                     else timeout_s if last_step >= 0 or tick is not None
+                                     else max(timeout_s, STARTUP_S))]
             except queue.Empty as exc:
                 if tick is not None and (realtime or (
                         use_telemetry and time.monotonic() - tick_seen < timeout_s)):
@@ -279,6 +307,9 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
                 u_plan = out.inputs if out.inputs is not None else out.u[None, :]
                 pub.at(t, t * sc.dt).put(wire.key_input(run, name), lambda h, u=out.u,
                                          up=u_plan: wire.Input(h, "leader", u, 0, up))
+                pub.at(t, t * sc.dt).put(wire.key_status(run, name), lambda h, o=out:
+                                         wire.Status(h, o.mode, _ms(o.solve_ms),
+                                                     max(o.iterations, -1), -1.0))
                 rec["busy_ms"].append((time.perf_counter() - busy0) * 1e3)
                 continue
             for m in meas:
@@ -311,6 +342,10 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
                                      wire.Trajectory(h, "follower", p))
             pub.at(t, t * sc.dt).put(wire.key_input(run, name), lambda h, u=u, lnd=landed,
                                      up=u_plan: wire.Input(h, "follower", u, int(lnd), up))
+            pub.at(t, t * sc.dt).put(wire.key_status(run, name), lambda h, o=out:
+                                     wire.Status(h, o.mode, _ms(o.solve_ms),
+                                                 max(o.iterations, -1),
+                                                 _ms(o.landing_error)))
             if autopilot and out.plan is not None and not landed:
                 att_plan = np.asarray(out.plan[1, 6:9], float).copy()
             if not landed:  # the bridge's reference: x̂*(1|t), due at t+1
@@ -331,6 +366,11 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
     log.info("%s done: %d steps (%d skipped), rejected %s", name, len(rec["step"]), skipped,
              {k: v for k, v in inbox.rejects.as_dict().items() if v})
     return 0
+
+
+def _ms(v: float) -> float:
+    """A Status figure: finite and within its range, -1 for "none" (NaN)."""
+    return float(min(v, 1e6)) if np.isfinite(v) and v >= 0 else -1.0
 
 
 def wait_for(cond, timeout_s: float, what: str, poll_s: float = 0.005) -> None:

@@ -110,7 +110,7 @@ def cmd_run(args) -> int:
         from sim.launch import LaunchError, launch
 
         try:
-            result = launch(cfg, _config_argv(args), out)
+            result = launch(cfg, _config_argv(args), out, announce=not args.quiet)
         except LaunchError as exc:
             print(f"rdv: run failed: {exc}", file=sys.stderr)
             return 1
@@ -249,6 +249,12 @@ def cmd_campaign(args) -> int:
     return campaign_main(args)
 
 
+def cmd_bench_autopilot(args) -> int:
+    from sim.bench_autopilot import main as bench_main
+
+    return bench_main(args)
+
+
 def cmd_bench_runtime(args) -> int:
     from sim.bench_runtime import main as bench_main
 
@@ -348,6 +354,12 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     br.add_argument("--no-realtime", action="store_true",
                     help="leave out the two 60 s realtime runs")
     br.set_defaults(func=cmd_bench_runtime)
+    ba = sub.add_parser("bench-autopilot",
+                        help="MAVLink bridge latency and rates, JSBSim + autopilot speed")
+    ba.add_argument("--out", default="bench/autopilot.json")
+    ba.add_argument("--seconds", type=float, default=5.0,
+                    help="length of each stream measurement, s")
+    ba.set_defaults(func=cmd_bench_autopilot)
     b = sub.add_parser("bench", help="solve-time benchmark: default solver vs ipopt")
     _config_arg(b)
     b.add_argument("--out", default="bench/solve_times.json")

@@ -100,7 +100,7 @@ def _bridge_cmd(cfg: Config, run: str, port: int, base: int, work: Path,
 
 def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 600.0,
            step_timeout_s: float = 60.0, run: str | None = None,
-           port: int | None = None) -> LaunchResult:
+           port: int | None = None, announce: bool = False) -> LaunchResult:
     """Run the scenario with every role in its own process; raise LaunchError on failure.
 
     `run` (the key prefix) and `port` (the router's, on 127.0.0.1) default to fresh ones.
@@ -140,6 +140,9 @@ def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 60
             if label == "sim":
                 time.sleep(0.3)  # the router listens before its clients connect
         (work / "pids.json").write_text(json.dumps({k: p.pid for k, p in procs.items()}))
+        if announce:
+            print(f"rdv: run {run} on tcp/127.0.0.1:{port}; watch it with: rdv status "
+                  f"--run-id {run} --connect tcp/127.0.0.1:{port}", file=sys.stderr)
         end = time.monotonic() + timeout_s
         # a follower or the bridge that dies is the fleet's problem (the others treat the
         # follower as silent; the autopilots' failsafes handle a dead bridge), not the run's

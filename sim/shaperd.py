@@ -19,7 +19,7 @@ import numpy as np
 from agents import wire
 from agents.bus import Bus
 from agents.config import Config
-from agents.daemon import SHAPER, AgentTimeoutError, Inbox, wait_for
+from agents.daemon import SHAPER, STARTUP_S, AgentTimeoutError, Inbox, wait_for
 from agents.follower import LEADER
 from agents.links import CommModel, arrival_step
 from agents.rendezvous import follower_names
@@ -139,7 +139,8 @@ def run_shaper(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float 
 
     subs.append(bus.watch_liveliness(f"rdv/{run}/alive/*", on_alive))
     try:
-        wait_for(lambda: set(agents) <= alive, timeout_s, "every agent to come up")
+        wait_for(lambda: set(agents) <= alive, max(timeout_s, STARTUP_S),
+                 "every agent to come up")
     except AgentTimeoutError:
         for s in subs:
             s.undeclare()

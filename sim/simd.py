@@ -19,7 +19,7 @@ import numpy as np
 from agents import wire
 from agents.bus import Bus
 from agents.config import Config
-from agents.daemon import SHAPER, AgentTimeoutError, Inbox, wait_for
+from agents.daemon import SHAPER, STARTUP_S, AgentTimeoutError, Inbox, wait_for
 from agents.fallback import brake_input
 from agents.follower import LEADER
 from agents.rendezvous import follower_names
@@ -122,15 +122,17 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
 
     try:
         if autopilot:  # the bridge is ready once its links stream: answer it meanwhile
-            end_up = time.monotonic() + timeout_s
+            up_s = max(timeout_s, STARTUP_S)
+            end_up = time.monotonic() + up_s
             while not need <= alive:
                 if time.monotonic() > end_up:
-                    raise AgentTimeoutError(f"timed out after {timeout_s} s waiting for "
+                    raise AgentTimeoutError(f"timed out after {up_s} s waiting for "
                                             f"{', '.join(sorted(need - alive))} to come up")
                 world.pump()
                 time.sleep(0.005)
         else:
-            wait_for(lambda: need <= alive, timeout_s, "every process to come up")
+            wait_for(lambda: need <= alive, max(timeout_s, STARTUP_S),
+                     "every process to come up")
         first = world.warmup_measurements(names)
         first.extend(world.measure(names))
         meas = first

@@ -286,3 +286,34 @@ def test_without_a_shaper_agents_hear_each_other_directly(tmp_path):
     src = runs[0]["sources"]
     # the leader's plans are heard too: nobody predicts the boat from measurements alone
     assert not np.any(src[1:, :, 0] == "ekf")
+
+
+def test_rdv_status_shows_the_running_fleet(tmp_path, capsys):
+    """`rdv status --once` against a run in progress: every agent with its mode and plan
+    age, and the links' recent delivery (the leader is never heard: 0 %)."""
+    import time
+
+    from agents.bus import free_port
+
+    ov = ["runtime.clock='realtime'", "scenario.max_steps=40"]
+    cfg = load_config(PAPER, ov, seed=0)
+    args = [str(PAPER), "--seed", "0"] + [a for o in ov for a in ("--set", o)]
+    port, run = free_port(), "watch"
+    th, box = _launch_in_thread(cfg, args, tmp_path, run, port)
+    time.sleep(1.0)
+    deadline = time.monotonic() + 120
+    while not (tmp_path / "procs" / "pids.json").exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    time.sleep(4.0)  # the clock is running: step 10 is past after 2 s
+    capsys.readouterr()
+    assert main(["status", "--run-id", run, "--connect", f"tcp/127.0.0.1:{port}", "--once",
+                 "--duration", "2.5"]) == 0
+    text = capsys.readouterr().out
+    th.join(timeout=240)
+    assert "res" in box, box.get("err")
+    rows = {line.split()[0]: line for line in text.splitlines()
+            if line[:2] in ("le", "f1", "f2", "f3", "f4", "f5", "f6")}
+    assert set(rows) >= {"leader", "f1", "f2", "f3", "f4", "f5", "f6"}, text
+    assert all("yes" in rows[a] for a in rows)
+    assert any(m in rows["f2"] for m in ("optimal", "acceptable", "fallback", "landed"))
+    assert "leader->f1   0%" in text and "f2->f3 100%" in text  # the leader is never heard
