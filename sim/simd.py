@@ -157,7 +157,9 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
             publish(t, meas)
             inputs: dict[str, wire.Input] = {}
             arrived: dict[str, float] = {}
-            end = tick_at + (rt.deadline_frac * sc.dt if realtime else timeout_s)
+            # step 0 is the initialisation (every follower's first, cold solve): the
+            # realtime clock starts once it is done, as a mission starts once planned
+            end = tick_at + (rt.deadline_frac * sc.dt if realtime and t > 0 else timeout_s)
             while True:
                 for n in names:  # a follower whose liveliness is gone is held
                     if n not in alive and n not in gone_now and n not in inputs:
@@ -213,6 +215,8 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
             u_l = inputs[LEADER].u if LEADER in inputs else stand_in(LEADER, t)
             fine_p, fine_pl, meas = world.advance(u_l, u_f, names)
             step_s.append(time.monotonic() - tick_at)
+            if realtime and t == 0:
+                t0 = time.monotonic() - sc.dt  # tick 1 now, then every dt
             xs.append(world.x.copy())
             xls.append(world.xl.copy())
             fps.extend(fine_p)
