@@ -47,8 +47,15 @@ class PlatformCfg:
     spot_radius: float = _f(1.5, lo=0.0, doc="radius of the circle of landing spots, m (3 r_safe)")
     h_s: float = _f(2.0, lo=0.0, doc="funnel safety height h_s, m")
     beta: float = _f(1.0, lo=1e-3, hi=100.0, doc="funnel slope beta")
-    assignment: str = _f("opposite", choices=("opposite", "nearest"),
-                         doc="spot assignment: diagonally opposite the start (paper) or nearest")
+    assignment: str = _f("opposite", choices=("opposite", "nearest", "optimal"),
+                         doc="spot assignment: diagonally opposite the start (paper), nearest "
+                             "by angle, or optimal (least total squared horizontal distance)")
+    rings: list = _f([], doc="[choice] landing spots on rings: [{radius, count, phase?}], "
+                             "inner first; empty: the paper's single circle of spot_radius")
+    landing_order: str = _f("none", choices=("none", "inner_first"),
+                            doc="[choice] priorities: inner_first starts followers bound for "
+                                "inner rings lower (start_height_step per ring) so that "
+                                "followers do not reach the deck together")
 
 
 @dataclass(frozen=True)
@@ -69,6 +76,9 @@ class FollowerCfg:
     vz_max: float = _f(2.0, lo=0.0, hi=30.0, doc="highest vertical speed, m/s")
     reference_velocity: str = _f("leader", choices=("leader", "zero"),
                                  doc="[choice] velocity part of the follower reference")
+    start_height_step: float = _f(0.0, lo=0.0, hi=10.0,
+                                  doc="[choice] with platform.landing_order, extra start "
+                                      "height per priority rank (ring), m")
 
 
 @dataclass(frozen=True)
@@ -104,6 +114,13 @@ class SafetyCfg:
     keep_right: float = _f(0.35, lo=0.0, hi=1.2,
                            doc="[choice] the cell's boundary turned clockwise by this angle, "
                                "rad, so two unheard followers pass each other on the right")
+    neighbour_slots: int = _f(5, lo=0, hi=63,
+                              doc="[choice] neighbour slots K of the compiled OCP; only "
+                                  "neighbours whose constraints can bind fill them, and more "
+                                  "relevant ones grow the OCP to the next size (never dropped)")
+    selection_margin: float = _f(0.2, lo=0.0, hi=10.0,
+                                 doc="[choice] slack added to the reachable box when deciding "
+                                     "which neighbours can bind (RK4 and Taylor-point errors), m")
 
 
 @dataclass(frozen=True)
@@ -344,6 +361,7 @@ def validate(cfg: Config) -> None:
         raise ConfigError(
             f"platform.spot_radius: {cfg.platform.spot_radius} + r_safe must fit inside "
             f"platform.radius {cfg.platform.radius}")
+    _validate_rings(cfg)
     if cfg.predictor.max_age > cfg.scenario.horizon:
         raise ConfigError(f"predictor.max_age: {cfg.predictor.max_age} is outside the allowed "
                           f"range [0, scenario.horizon={cfg.scenario.horizon}]")
@@ -370,6 +388,29 @@ def validate(cfg: Config) -> None:
             v = item.get(k, 0)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ConfigError(f"{key}.{k}: expected an integer >= 0, got {v!r}")
+
+
+def _validate_rings(cfg: Config) -> None:
+    pc = cfg.platform
+    if not pc.rings:
+        return
+    total = 0
+    for i, ring in enumerate(pc.rings):
+        key = f"platform.rings[{i}]"
+        if not isinstance(ring, dict) or not {"radius", "count"} <= set(ring) \
+                or set(ring) - {"radius", "count", "phase"}:
+            raise ConfigError(f"{key}: expected a table with radius, count and optional phase")
+        r, n = ring["radius"], ring["count"]
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ConfigError(f"{key}.count: expected an integer >= 1, got {n!r}")
+        if isinstance(r, bool) or not isinstance(r, int | float) or r < 0 \
+                or r + pc.r_safe > pc.radius + 1e-9:
+            raise ConfigError(f"{key}.radius: {r!r} + r_safe must fit inside platform.radius "
+                              f"{pc.radius}")
+        total += n
+    if total != cfg.scenario.followers:
+        raise ConfigError(f"platform.rings: {total} spots for scenario.followers = "
+                          f"{cfg.scenario.followers}")
 
 
 def _validate_network(cfg: Config) -> None:

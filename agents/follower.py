@@ -8,6 +8,7 @@ what to broadcast. Nothing here sleeps, reads a clock or does I/O.
 from __future__ import annotations
 
 import dataclasses
+import logging
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -17,9 +18,11 @@ from agents.collection import DataCollection, ReceivedPlan, Track
 from agents.config import Config
 from agents.constraints import cell_sphere, chi2_scale, tightened_radius
 from agents.fallback import brake_plan, shifted_plan
-from agents.ocp import FollowerOCP, Solution
+from agents.ocp import FAR, FollowerOCP, Solution
 from agents.predictor import BoatPredictor, Prediction, QuadPredictor
 from agents.rendezvous import follower_reference, landing_error
+
+log = logging.getLogger(__name__)
 
 LEADER = "leader"
 DECK_HEIGHT = 0.0  # m: the platform is at sea level (paper: heave neglected)
@@ -31,6 +34,7 @@ MODE_ACCEPTABLE = "acceptable"
 MODE_SHIFTED = "fallback_shifted"
 MODE_BRAKE = "fallback_brake"
 MODE_LANDED = "landed"
+RETRY_BUDGET_FRAC = 0.15  # realtime: retry a failed solve only if it took less than this·dt
 
 
 @dataclass
@@ -49,6 +53,18 @@ class StepOutput:
     landing_error: float = float("nan")
     sources: dict[str, str] = field(default_factory=dict)  # neighbour -> plan/shift/ekf/naive
     inputs: np.ndarray | None = None  # (N, 4) planned inputs from this step on (row 0 is u)
+    relevant: int = 0  # neighbours whose constraints can bind at this step
+    slots: int = 0  # neighbour slots of the OCP that solved (grows past safety.neighbour_slots)
+
+
+@dataclass
+class SelectionStats:
+    """What the neighbour selection did over a run (it never drops a relevant neighbour)."""
+
+    steps: int = 0
+    relevant_max: int = 0
+    skipped: int = 0  # neighbour-steps left out: proven unable to bind
+    grown: int = 0  # steps solved on the full-size OCP because more than K were relevant
 
 
 def hermite_points(track_pos: np.ndarray, track_vel: np.ndarray, fractions: tuple[float, ...],
@@ -64,6 +80,68 @@ def hermite_points(track_pos: np.ndarray, track_vel: np.ndarray, fractions: tupl
     return h00 * p0 + h10 * v0 + h01 * p1 + h11 * v1
 
 
+def reach_box(x: np.ndarray, cfg: Config, taus: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where the OCP can put the follower at times `taus` (T,): boxes (lo, hi), (T, 3) each, m.
+
+    Every trajectory of the OCP's model from state x (9,) stays inside: per axis the position
+    is bounded by accelerating at the most the model allows (thrust at its maximum, tilted to
+    the bound on either angle; for z, free fall and full thrust) up to the velocity bound,
+    which between the stage points may be exceeded by a quarter of a step's acceleration on
+    average. Inflated by `safety.selection_margin` for the RK4 and Taylor-point errors.
+    """
+    fc, g = cfg.follower, models.QuadParams().g
+    dt = cfg.scenario.dt
+    t_max = fc.thrust_max_g * g
+    a_h = t_max * np.sqrt(2.0) * np.sin(fc.tilt_max) + 0.01 * fc.vxy_max
+    a_hi = np.array([a_h, a_h, t_max - g])
+    a_lo = np.array([a_h, a_h, g])  # magnitudes of the deceleration bounds
+    v0 = np.asarray(x[models.QVEL], float)
+    v_hi = np.maximum(np.array([fc.vxy_max, fc.vxy_max, fc.vz_max]) + a_hi * dt / 4, v0)
+    v_lo = np.minimum(np.array([-fc.vxy_max, -fc.vxy_max, fc.vz_min]) - a_lo * dt / 4, v0)
+    tau = np.asarray(taus, float)[:, None]
+
+    def travel(v0, vcap, a):  # furthest displacement with |dv/dt| <= a and v towards vcap
+        t1 = np.abs(vcap - v0) / a
+        sgn = np.sign(vcap - v0)
+        ramp = v0 * tau + 0.5 * sgn * a * tau**2
+        capped = v0 * t1 + 0.5 * sgn * a * t1**2 + vcap * (tau - t1)
+        return np.where(tau <= t1, ramp, capped)
+
+    p0, m = np.asarray(x[models.QPOS], float), cfg.safety.selection_margin
+    lo = p0 + travel(v0, v_lo, a_lo) - m
+    hi = p0 + travel(v0, v_hi, a_hi) + m
+    lo[:, 2] = np.maximum(lo[:, 2], -m)  # p_z >= 0 in the OCP
+    return lo, hi
+
+
+def neighbour_gaps(lo: np.ndarray, hi: np.ndarray, nb_pos: np.ndarray, nb_rad: np.ndarray,
+                   c_z: float) -> np.ndarray:
+    """Per neighbour (n,): least (C-scaled distance from the reach box to its point - radius).
+
+    lo, hi: (T, 3) reach boxes at the T = N nf constraint points; nb_pos: (n, N, nf, 3),
+    nb_rad: (n, N, nf). A neighbour with a gap > 0 cannot bind: no trajectory of the OCP comes
+    within its radius at any point, so leaving it out does not change the optimum. inf: no
+    active point at all.
+    """
+    n = nb_pos.shape[0]
+    q = nb_pos.reshape(n, -1, 3)
+    e = np.maximum(np.maximum(lo[None] - q, q - hi[None]), 0.0)
+    e[..., 2] *= c_z
+    gap = np.linalg.norm(e, axis=-1) - nb_rad.reshape(n, -1)
+    gap = np.where(nb_rad.reshape(n, -1) > 0, gap, np.inf)
+    return gap.min(axis=1, initial=np.inf)
+
+
+def select_neighbours(gaps: np.ndarray, slots: int) -> tuple[list[int], bool]:
+    """(indices to constrain against, in their given order; whether they exceed `slots`).
+
+    Every neighbour that can bind (gap <= 0) is selected, closest approach first; none is ever
+    dropped: with more than `slots` of them the caller solves a larger OCP.
+    """
+    idx = [int(j) for j in np.argsort(gaps, kind="stable") if gaps[j] <= 0.0]
+    return sorted(idx), len(idx) > slots
+
+
 class FollowerAgent:
     """Follower `name` landing on spot `spot` (offset from the platform centre, (3,))."""
 
@@ -72,7 +150,14 @@ class FollowerAgent:
         self.neighbours = list(neighbours)
         sc, pr = cfg.scenario, cfg.predictor
         self.N, self.dt = sc.horizon, sc.dt
-        self.ocp = FollowerOCP(cfg, len(self.neighbours))
+        n = len(self.neighbours)
+        # up to K neighbour slots: every neighbour when they all fit (the paper's five),
+        # else the relevant ones, and the full-size OCP when more than K are relevant
+        self.slots = min(cfg.safety.neighbour_slots, n)
+        self.ocp = FollowerOCP(cfg, self.slots)
+        self._full: FollowerOCP | None = None
+        self._active: tuple = (self.slots, tuple(range(n)))  # the problem last solved
+        self.selection = SelectionStats()
         self.collection = DataCollection(name, self.N, max_age=pr.max_age)
         self.boat = BoatPredictor(sigma_p=max(pr.sigma_p, 1e-3), sigma_psi=max(pr.sigma_psi, 1e-3),
                                   q_u=pr.q_u, q_v=pr.q_v, q_r=pr.q_r)
@@ -209,17 +294,73 @@ class FollowerAgent:
         xref = follower_reference(lead.pos, lead.vel, self.spot,
                                   cfg.follower.reference_velocity == "leader")
         u_prev = self.prev[2][min(t - self.prev[0], N - 1)] if self.prev is not None else None
-        sol = self.ocp.solve(x, xref, centre, nb_pos, nb_rad, u_prev=u_prev)
-        if not sol.ok:
+        ocp, nb_pos, nb_rad, relevant = self._select(t, x, nb_pos, nb_rad)
+        sol = ocp.solve(x, xref, centre, nb_pos, nb_rad, u_prev=u_prev)
+        # On a wall clock a retry that cannot finish before the deadline only makes the
+        # step late; in lockstep the rule must not depend on time (runs are reproducible).
+        retry_budget = (RETRY_BUDGET_FRAC * self.dt if cfg.runtime.clock == "realtime"
+                        else float("inf"))
+        if not sol.ok and sol.solve_s < retry_budget:
             # A warm start can mislead the solver after the constraints moved (a cell turns,
             # a neighbour swerves): its shifted multipliers belong to another problem. One
             # cold retry recovers most of these before the fallback ladder is needed.
             first = sol
-            self.ocp.reset_warm_start()
-            sol = self.ocp.solve(x, xref, centre, nb_pos, nb_rad, u_prev=u_prev)
+            ocp.reset_warm_start()
+            sol = ocp.solve(x, xref, centre, nb_pos, nb_rad, u_prev=u_prev)
             sol = dataclasses.replace(sol, solve_s=sol.solve_s + first.solve_s,
                                       iterations=sol.iterations + first.iterations)
+        out_common.update(relevant=relevant, slots=ocp.nb)
         return self._decide(t, x, sol, err, sources, out_common)
+
+    def _select(self, t: int, x: np.ndarray, nb_pos: np.ndarray, nb_rad: np.ndarray
+                ) -> tuple[FollowerOCP, np.ndarray, np.ndarray, int]:
+        """The OCP to solve and its slots: the neighbours whose constraints can bind.
+
+        With every neighbour in a slot (n <= K) the problem is the full one, untouched.
+        Otherwise the relevant neighbours fill the K slots (unused slots: radius 0); when more
+        than K are relevant the follower solves the full-size OCP instead, logged and counted
+        (`selection.grown`): a relevant neighbour is never dropped.
+        """
+        n = nb_pos.shape[0]
+        st = self.selection
+        st.steps += 1
+        if n <= self.slots:
+            st.relevant_max = max(st.relevant_max, n)
+            return self.ocp, nb_pos, nb_rad, n
+        nf, dt = len(self.ocp.fractions), self.dt
+        taus = dt * (np.arange(self.N)[:, None] + np.asarray(self.ocp.fractions)[None, :])
+        lo, hi = reach_box(x, self.cfg, taus.ravel())
+        gaps = neighbour_gaps(lo, hi, nb_pos, nb_rad, self.cfg.safety.c_z)
+        chosen, over = select_neighbours(gaps, self.slots)
+        st.relevant_max = max(st.relevant_max, len(chosen))
+        st.skipped += n - len(chosen)
+        if over:
+            if self._full is None:
+                log.info("%s: %d neighbours can bind, more than safety.neighbour_slots = %d: "
+                         "solving the full %d-neighbour OCP", self.name, len(chosen),
+                         self.slots, n)
+                self._full = FollowerOCP(self.cfg, n)
+            st.grown += 1
+            # every neighbour keeps its own slot here, so the multipliers stay meaningful as
+            # neighbours come into reach or leave it; those out of reach get radius 0
+            rad = np.where(np.isin(np.arange(n), chosen)[:, None, None], nb_rad, 0.0)
+            self._switch(self._full, (n,))
+            return self._full, nb_pos, rad, len(chosen)
+        self._switch(self.ocp, (self.slots, tuple(chosen)))
+        pos = np.full((self.slots, self.N, nf, 3), FAR)
+        rad = np.zeros((self.slots, self.N, nf))
+        pos[: len(chosen)], rad[: len(chosen)] = nb_pos[chosen], nb_rad[chosen]
+        return self.ocp, pos, rad, len(chosen)
+
+    def _switch(self, ocp: FollowerOCP, key: tuple) -> None:
+        """Another problem than the last solve's: keep the primal plan, not the multipliers."""
+        if key == self._active:
+            return
+        prev = self.ocp if len(self._active) == 2 else self._full
+        guess = None if prev is None else getattr(prev, "_guess", None)
+        ocp.reset_warm_start()
+        getattr(ocp, "_main", ocp)._guess = guess  # a benchmark's wrapper holds the OCP
+        self._active = key
 
     def _decide(self, t: int, x: np.ndarray, sol: Solution, err: float,
                 sources: dict[str, str], common: dict) -> StepOutput:

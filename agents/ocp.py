@@ -73,11 +73,13 @@ def _solver_options(cfg: Config, equality: list[bool]) -> tuple[str, dict]:
 
 # what never enters an NLP (it reaches the solver as parameter values, or not at all)
 _NOT_IN_NLP = {
-    "scenario": ("seed", "max_steps", "name"),
-    "follower": ("eps", "eps_sigmas", "start_radius", "start_height", "reference_velocity"),
+    "scenario": ("seed", "max_steps", "name", "followers"),
+    "follower": ("eps", "eps_sigmas", "start_radius", "start_height", "reference_velocity",
+                 "start_height_step"),
     "leader": ("speed", "heading", "turn_rate"),
-    "platform": ("spot_radius", "assignment", "r_safe"),
-    "safety": ("p", "predicted_steps", "tighten", "unheard", "keep_right"),
+    "platform": ("spot_radius", "assignment", "r_safe", "rings", "landing_order"),
+    "safety": ("p", "predicted_steps", "tighten", "unheard", "keep_right", "neighbour_slots",
+               "selection_margin"),
 }
 
 

@@ -21,30 +21,100 @@ def follower_names(m: int) -> list[str]:
 
 
 def start_positions(cfg: Config) -> np.ndarray:
-    """Paper Sec. VI: p_i = [R0 cos(2 i pi / M), R0 sin(2 i pi / M), h0], i = 1..M. (M, 3)."""
+    """Paper Sec. VI: p_i = [R0 cos(2 i pi / M), R0 sin(2 i pi / M), h0], i = 1..M. (M, 3).
+
+    With `platform.landing_order = "inner_first"` a follower starts `start_height_step`
+    higher per priority rank, so followers do not reach the crowded deck together.
+    """
+    p = _start_circle(cfg)
+    if cfg.platform.landing_order == "inner_first":
+        p[:, 2] += cfg.follower.start_height_step * priorities(cfg)
+    return p
+
+
+def _start_circle(cfg: Config) -> np.ndarray:
     m, fc = cfg.scenario.followers, cfg.follower
     ang = 2 * np.pi * np.arange(1, m + 1) / m
     return np.stack([fc.start_radius * np.cos(ang), fc.start_radius * np.sin(ang),
                      np.full(m, fc.start_height)], -1)
 
 
-def landing_spots(cfg: Config) -> np.ndarray:
-    """Offsets c_i from the platform centre (M, 3), equally spaced on the spot circle.
+def spot_layout(cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+    """Every landing spot (M, 3) and its ring index (M,), before assignment.
 
-    `opposite` (paper): follower i gets the spot diagonally opposite its start, angle
-    2 i pi / M + pi. `nearest`: the spot at its own start angle (no crossing).
+    The paper's single circle of `spot_radius` (spot i at angle 2 i pi / M), or the rings of
+    `platform.rings`, inner first, each equally spaced from its `phase` (rad).
     """
     m, pc = cfg.scenario.followers, cfg.platform
+    if not pc.rings:
+        ang = 2 * np.pi * np.arange(1, m + 1) / m
+        spots = np.zeros((m, 3))
+        spots[:, 0], spots[:, 1] = pc.spot_radius * np.cos(ang), pc.spot_radius * np.sin(ang)
+        return spots, np.zeros(m, int)
+    pts, ring = [], []
+    for r_i, rg in enumerate(pc.rings):
+        n, rad, ph = int(rg["count"]), float(rg["radius"]), float(rg.get("phase", 0.0))
+        a = ph + 2 * np.pi * np.arange(n) / n
+        pts.append(np.stack([rad * np.cos(a), rad * np.sin(a), np.zeros(n)], -1))
+        ring += [r_i] * n
+    return np.vstack(pts), np.asarray(ring, int)
+
+
+def optimal_assignment(cost: np.ndarray) -> np.ndarray:
+    """col[i]: the column assigned to row i, with the least summed cost (square (n, n)).
+
+    The Hungarian method, O(n^3) (scipy's linear_sum_assignment).
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    rows, cols = linear_sum_assignment(np.asarray(cost, float))
+    out = np.empty(len(rows), int)
+    out[rows] = cols
+    return out
+
+
+def _assigned(cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+    """(spot per follower (M, 3), ring index per follower (M,))."""
+    m, pc = cfg.scenario.followers, cfg.platform
+    spots, ring = spot_layout(cfg)
+    if pc.assignment == "optimal":
+        d = _start_circle(cfg)[:, None, :2] - spots[None, :, :2]
+        col = optimal_assignment(np.einsum("ijk,ijk->ij", d, d))
+        return spots[col], ring[col]
+    if pc.rings:  # by angle: each follower as close as can be to its rule's angle
+        want = 2 * np.pi * np.arange(1, m + 1) / m + (np.pi if pc.assignment == "opposite" else 0)
+        have = np.arctan2(spots[:, 1], spots[:, 0])
+        d = np.angle(np.exp(1j * (want[:, None] - have[None, :])))
+        col = optimal_assignment(d**2)
+        return spots[col], ring[col]
     ang = 2 * np.pi * np.arange(1, m + 1) / m
     if pc.assignment == "opposite":
         ang = ang + np.pi
     spots = np.zeros((m, 3))
-    if m > 1 or pc.assignment == "opposite":
-        spots[:, 0] = pc.spot_radius * np.cos(ang)
-        spots[:, 1] = pc.spot_radius * np.sin(ang)
-    if m == 1:
-        spots[:] = 0.0  # a single follower lands on the centre (Theorem 1's setting)
-    return spots
+    spots[:, 0] = pc.spot_radius * np.cos(ang)
+    spots[:, 1] = pc.spot_radius * np.sin(ang)
+    return spots, ring
+
+
+def priorities(cfg: Config) -> np.ndarray:
+    """Priority rank per follower (M,), 0 lands first: the ring of its spot, inner first.
+
+    Inner spots are reached over the outer ones; landing them first means nobody descends
+    past a landed neighbour, and followers bound for different rings reach the deck apart.
+    """
+    return _assigned(cfg)[1].astype(float)
+
+
+def landing_spots(cfg: Config) -> np.ndarray:
+    """Offsets c_i from the platform centre (M, 3), one per follower.
+
+    `opposite` (paper): follower i gets the spot diagonally opposite its start, angle
+    2 i pi / M + pi. `nearest`: the spot at its own start angle (no crossing). `optimal`:
+    the assignment with the least summed squared horizontal start-to-spot distance.
+    """
+    if cfg.scenario.followers == 1 and not cfg.platform.rings:
+        return np.zeros((1, 3))  # a single follower lands on the centre (Theorem 1's setting)
+    return _assigned(cfg)[0]
 
 
 def follower_reference(leader_pos: np.ndarray, leader_vel: np.ndarray, spot: np.ndarray,
@@ -82,7 +152,8 @@ def theorem2(cfg: Config, lam_max: float) -> tuple[bool, float, float]:
     confidence p; the landing is p-safe when the spot plus d stays inside the platform.
     """
     pc = cfg.platform
-    bound = theorem2_bound(pc.radius, pc.spot_radius if cfg.scenario.followers > 1 else 0.0,
+    outer = max((float(r["radius"]) for r in pc.rings), default=pc.spot_radius)
+    bound = theorem2_bound(pc.radius, outer if cfg.scenario.followers > 1 else 0.0,
                            pc.r_safe, cfg.safety.p)
     d = math.sqrt(chi2_scale(cfg.safety.p) * max(lam_max, 0.0))
     return bool(lam_max < bound), bound, d

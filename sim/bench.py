@@ -51,7 +51,7 @@ def bench_solvers(cfg: Config, seeds: list[int]) -> dict:
 
     def make_follower(c, name, spot, neighbours):
         agent = runner.FollowerAgent(c, name, spot, neighbours)
-        agent.ocp = _Shadowed(agent.ocp, FollowerOCP(twin_cfg, len(neighbours)), log)
+        agent.ocp = _Shadowed(agent.ocp, FollowerOCP(twin_cfg, agent.slots), log)
         return agent
 
     for seed in seeds:

@@ -249,6 +249,12 @@ def cmd_campaign(args) -> int:
     return campaign_main(args)
 
 
+def cmd_bench_scale(args) -> int:
+    from sim.bench_scale import main as bench_main
+
+    return bench_main(args)
+
+
 def cmd_bench_autopilot(args) -> int:
     from sim.bench_autopilot import main as bench_main
 
@@ -360,6 +366,17 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     ba.add_argument("--seconds", type=float, default=5.0,
                     help="length of each stream measurement, s")
     ba.set_defaults(func=cmd_bench_autopilot)
+    bs = sub.add_parser("bench-scale",
+                        help="follower solve times for 5, 11, 23 neighbours, fatrop vs ipopt")
+    bs.add_argument("--neighbours", type=int, nargs="+", default=[5, 11, 23],
+                    choices=(5, 11, 23))
+    bs.add_argument("--seed", type=int, default=0)
+    bs.add_argument("--followers", type=int, default=2, help="followers recorded per fleet")
+    bs.add_argument("--max-steps", dest="max_steps", type=int, default=60)
+    bs.add_argument("--set", dest="overrides", action="append", default=[],
+                    metavar="KEY=VALUE")
+    bs.add_argument("--out", default="bench/scale.json")
+    bs.set_defaults(func=cmd_bench_scale)
     b = sub.add_parser("bench", help="solve-time benchmark: default solver vs ipopt")
     _config_arg(b)
     b.add_argument("--out", default="bench/solve_times.json")

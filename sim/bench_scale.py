@@ -1,0 +1,161 @@
+"""Follower solve times against 5, 11 and 23 neighbours: the default solver and ipopt side by
+side on the very same problems.
+
+Each fleet (6, 12, 24 followers) is flown closed loop once with every neighbour in a slot
+(`safety.neighbour_slots` = M - 1), recording the numbers of every solve of a few followers.
+Those sequences are then replayed, in one process, on a fresh OCP of each solver, each warm-
+starting from its own previous solution as in the loop. Writes JSON and a markdown table.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from agents.config import Config, SolverCfg, load_config
+from agents.ocp import FollowerOCP
+
+ROOT = Path(__file__).resolve().parents[1]
+FLEETS = {5: "config/paper.toml", 11: "config/scale12.toml", 23: "config/scale24.toml"}
+TARGETS = {"median_ms_5": 3.0, "p99_ms_5": 10.0, "speedup_5": 4.0, "median_ratio_23_5": 2.0}
+
+
+class _Recorder:
+    """An OCP that keeps the arguments of every solve (and solves as usual)."""
+
+    def __init__(self, main: FollowerOCP, log: list):
+        self._main, self._log = main, log
+
+    def __getattr__(self, name):
+        return getattr(self._main, name)
+
+    def solve(self, *args, **kwargs):
+        self._log.append((args, kwargs))
+        return self._main.solve(*args, **kwargs)
+
+
+def record(cfg: Config, followers: int) -> list[list]:
+    """Closed loop with all neighbours constrained; the solve arguments of f1..f`followers`."""
+    from sim import runner
+
+    logs: dict[str, list] = {}
+
+    def make(c, name, spot, neighbours):
+        agent = runner.FollowerAgent(c, name, spot, neighbours)
+        if int(name[1:]) <= followers:
+            logs[name] = []
+            agent.ocp = _Recorder(agent.ocp, logs[name])
+        return agent
+
+    runner.run_inproc(cfg, make_follower=make)
+    return list(logs.values())
+
+
+def replay(cfg: Config, n: int, seqs: list[list]) -> dict:
+    """Solve every recorded sequence on a fresh OCP; times (ms), iterations, success."""
+    ocp = FollowerOCP(cfg, n)
+    ms, its, ok, cold = [], [], [], []
+    for seq in seqs:
+        ocp.reset_warm_start()
+        for i, (args, kwargs) in enumerate(seq):
+            sol = ocp.solve(*args, **kwargs)
+            ms.append(sol.solve_s * 1e3)
+            its.append(sol.iterations)
+            ok.append(sol.ok)
+            cold.append(i == 0)
+    return {"ms": np.array(ms), "iters": np.array(its), "ok": np.array(ok),
+            "cold": np.array(cold)}
+
+
+def _stats(v: np.ndarray) -> dict[str, float]:
+    return {"median": float(np.median(v)), "p95": float(np.percentile(v, 95)),
+            "p99": float(np.percentile(v, 99)), "max": float(v.max()), "count": int(v.size)}
+
+
+def bench(neighbours: list[int], seed: int, followers: int, max_steps: int,
+          solver: str = "fatrop", overrides: tuple[str, ...] = ()) -> dict:
+    """Record each fleet's solves and replay them on `solver` and on ipopt (same numbers)."""
+    rows = {}
+    for n in neighbours:
+        over = [*overrides, f"safety.neighbour_slots={n}", f"scenario.max_steps={max_steps}",
+                f"solver.name={solver}"]
+        cfg = load_config(ROOT / FLEETS[n], over, seed=seed)
+        seqs = record(cfg, followers)
+        row = {"config": FLEETS[n], "followers_replayed": len(seqs),
+               "solves": sum(len(s) for s in seqs)}
+        for name in (solver, "ipopt"):
+            sv = dataclasses.replace(cfg.solver, name=name)
+            if name == "ipopt":  # ipopt does not use mu_init: its compiled NLP is shared
+                sv = dataclasses.replace(sv, mu_init=SolverCfg().mu_init)
+            c = dataclasses.replace(cfg, solver=sv)
+            r = replay(c, n, seqs)
+            warm = ~r["cold"]
+            row[name] = {"all": _stats(r["ms"]), "warm": _stats(r["ms"][warm]),
+                         "iterations_median": float(np.median(r["iters"])),
+                         "success": float(r["ok"].mean())}
+        row["ratio_median"] = row["ipopt"]["all"]["median"] / row[solver]["all"]["median"]
+        row["ratio_p99"] = row["ipopt"]["all"]["p99"] / row[solver]["all"]["p99"]
+        rows[str(n)] = row
+    return {"solver": solver, "reference": "ipopt", "seed": seed, "horizon": 20,
+            "overrides": list(overrides),
+            "neighbours": rows, "targets": TARGETS,
+            "machine": {"python": platform.python_version(), "processor": platform.processor(),
+                        "date": time.strftime("%Y-%m-%d")}}
+
+
+def markdown(res: dict) -> str:
+    s = res["solver"]
+    rows = ["| neighbours | solver | median ms | p95 | p99 | max | iters | success | ipopt/x |",
+            "|---|---|---|---|---|---|---|---|---|"]
+    for n, row in res["neighbours"].items():
+        for name in (s, "ipopt"):
+            v = row[name]["all"]
+            ratio = f"x{row['ratio_median']:.2f}" if name == s else ""
+            rows.append(f"| {n} | {name} | {v['median']:.2f} | {v['p95']:.2f} | "
+                        f"{v['p99']:.2f} | {v['max']:.2f} | "
+                        f"{row[name]['iterations_median']:.0f} | "
+                        f"{100 * row[name]['success']:.1f}% | {ratio} |")
+    ns = list(res["neighbours"])
+    if "5" in res["neighbours"] and ns[-1] != "5":
+        a = res["neighbours"]["5"][s]["all"]["median"]
+        b = res["neighbours"][ns[-1]][s]["all"]["median"]
+        rows.append(f"\n{s} median with {ns[-1]} neighbours / with 5: x{b / a:.2f}.")
+    rows.append(f"Every problem solved by both solvers in the same process (seed "
+                f"{res['seed']}, overrides {res.get('overrides') or 'none'}); "
+                f"N = {res['horizon']}; all solves, cold first ones included.")
+    return "\n".join(rows)
+
+
+def main(args) -> int:
+    """`rdv bench-scale`: args.neighbours (5/11/23), seed, followers, max_steps, overrides,
+    out."""
+    res = bench(list(args.neighbours), args.seed, args.followers, args.max_steps,
+                overrides=tuple(getattr(args, "overrides", ()) or ()))
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=2))
+    md = markdown(res)
+    out.with_suffix(".md").write_text(md + "\n")
+    print(md)
+    print(f"written {out} and {out.with_suffix('.md')}")
+    return 0
+
+
+if __name__ == "__main__":
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--neighbours", type=int, nargs="+", default=[5, 11, 23],
+                    choices=sorted(FLEETS))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--followers", type=int, default=2, help="followers replayed per fleet")
+    ap.add_argument("--max-steps", type=int, default=60, dest="max_steps")
+    ap.add_argument("--set", action="append", default=[], dest="overrides",
+                    metavar="KEY=VALUE", help="config override applied to every fleet")
+    ap.add_argument("--out", default="bench/scale.json")
+    raise SystemExit(main(ap.parse_args()))
