@@ -31,6 +31,9 @@ SHAPER = "shaper"
 # start-up (imports, and the first build of a compiled solver, ~20 s per problem on a loaded
 # machine) is allowed longer than a step: a run's first wait uses this, not the step timeout
 STARTUP_S = 600.0
+# realtime: at the untimed step 0 a follower waits at most this long for the plans of the
+# followers before it (the sequential first iteration; a lost one is not waited for)
+SEQUENTIAL_WAIT_S = 5.0
 # autopilot plant: how long a follower waits for its vehicle's telemetry sample of a step
 # before it steps on the sim's truth (counted in its record's state_src)
 TELEMETRY_WAIT_S = 5.0
@@ -209,7 +212,12 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
         if (use_telemetry and not realtime and tick not in telemetry and not bridge["gone"]
                 and time.monotonic() - tick_seen < TELEMETRY_WAIT_S):
             return False
-        if realtime:  # the measurements counted by the tick, or a quarter period for them
+        if realtime:
+            if (tick == 0 and cfg.comm.sequential_first and not is_leader
+                    and time.monotonic() - tick_seen < SEQUENTIAL_WAIT_S
+                    and not all(heard.get(n, -1) >= 0 for n in names[:order])):
+                return False  # the untimed first step: the followers before me plan first
+            # the measurements counted by the tick, or a quarter period for them
             return n_meas >= tick_meas or time.monotonic() - tick_seen > 0.25 * sc.dt
         if n_meas < tick_meas:
             return False
