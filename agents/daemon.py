@@ -52,14 +52,19 @@ class Inbox:
     """
 
     def __init__(self, dt: float | None = None, warmup_s: float = 0.0,
-                 manifest_sizes: dict[str, int] | None = None) -> None:
+                 manifest_sizes: dict[str, int] | None = None,
+                 targets: set[str] | None = None) -> None:
         self.q: queue.Queue = queue.Queue()
         self.rejects = wire.RejectCounter()
         self.seq = wire.SeqGuard()
         self.dt, self.warmup_s = dt, warmup_s
         self.manifest_sizes = manifest_sizes or {}
+        self.targets = targets  # the agents a measurement may be of (None: any)
 
     def _check_run(self, msg: wire.Message) -> None:
+        if (isinstance(msg, wire.Measurement) and self.targets is not None
+                and msg.target not in self.targets):
+            raise wire.WireError("range", f"measurement of unknown agent {msg.target!r}")
         if isinstance(msg, wire.Measurement) and self.dt is not None:
             t, eps = msg.header.step, 1e-6
             lo = -self.warmup_s - self.dt if t == 0 else (t - 1) * self.dt
@@ -126,7 +131,8 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
     if not is_leader and name not in names:
         raise ValueError(f"unknown agent {name!r}; expected {LEADER} or one of {names}")
     inbox = Inbox(sc.dt, cfg.predictor.warmup,
-                  {wire.WORLD: len(names) + 1, SHAPER: len(names)})
+                  {wire.WORLD: len(names) + 1, SHAPER: len(names)},
+                  targets={a for a in [LEADER, *names] if a != name})
     subs = [bus.subscribe(wire.key_manifest(run, wire.WORLD), inbox),
             bus.subscribe(wire.key_truth(run, name), inbox),
             bus.subscribe(wire.key_ack(run, wire.WORLD), inbox)]

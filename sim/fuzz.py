@@ -227,7 +227,7 @@ def main(args) -> int:
     from agents.config import load_config
     from sim.cli import DEFAULT_CONFIG, _config_argv
 
-    steps = max(30, args.messages // 400)  # the run must last long enough for the fire
+    steps = max(30, args.messages // 150)  # the run must last long enough for the fire
     over = [*args.overrides, f"scenario.max_steps={steps}", "runtime.stop_when_landed=false"]
     cfg = load_config(Path(args.config or DEFAULT_CONFIG), over, args.seed)
     argv = [*_config_argv(args), "--set", over[-2], "--set", over[-1]]

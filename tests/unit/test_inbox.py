@@ -1,0 +1,34 @@
+"""The daemons' inbox: what only a receiver of this run can check is checked too."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agents import wire
+from agents.daemon import Inbox
+
+
+def _meas(seq: int, step: int, stamp: float, target: str = "f2") -> bytes:
+    return wire.encode(wire.Measurement(wire.Header("sim", seq, step, stamp), target,
+                                        np.zeros(3)))
+
+
+def test_measurements_of_unknown_agents_or_outside_their_step_are_refused():
+    box = Inbox(0.2, 2.0, {"sim": 7, "shaper": 6}, targets={"leader", "f2", "f3"})
+    key = "rdv/r/meas/f1/f2"
+    box(key, _meas(0, 0, -1.5))           # warm-up measurement of step 0: fine
+    box(key, _meas(1, 5, 0.9))            # taken during step 4 -> 5: fine
+    box(key, _meas(2, 5, 1e9))            # a stamp far in the future
+    box(key, _meas(3, 5, 0.3))            # long before its step
+    box("rdv/r/meas/f1/x", _meas(4, 5, 1.0, target="x"))  # nobody called x
+    assert box.q.qsize() == 2
+    assert box.rejects.count("range") == 3
+
+
+def test_a_manifest_must_count_every_agent():
+    box = Inbox(0.2, 2.0, {"sim": 7, "shaper": 6})
+    good = wire.Manifest(wire.Header("sim", 0, 1, 0.2), -1, np.zeros(7))
+    bad = wire.Manifest(wire.Header("sim", 1, 2, 0.4), -1, np.zeros(9))
+    box("rdv/r/manifest/sim", wire.encode(good))
+    box("rdv/r/manifest/sim", wire.encode(bad))
+    assert box.q.qsize() == 1 and box.rejects.count("shape") == 1
