@@ -59,12 +59,15 @@ class Inbox:
         self.seq = wire.SeqGuard()
         self.dt, self.warmup_s = dt, warmup_s
         self.manifest_sizes = manifest_sizes or {}
-        self.targets = targets  # the agents a measurement may be of (None: any)
+        self.targets = targets  # the agents a measurement may be of, a plan from (None: any)
 
     def _check_run(self, msg: wire.Message) -> None:
         if (isinstance(msg, wire.Measurement) and self.targets is not None
                 and msg.target not in self.targets):
             raise wire.WireError("range", f"measurement of unknown agent {msg.target!r}")
+        if (isinstance(msg, wire.Trajectory) and self.targets is not None
+                and msg.header.sender not in self.targets):
+            raise wire.WireError("sender", f"a plan from unknown agent {msg.header.sender!r}")
         if isinstance(msg, wire.Measurement) and self.dt is not None:
             t, eps = msg.header.step, 1e-6
             lo = -self.warmup_s - self.dt if t == 0 else (t - 1) * self.dt

@@ -97,7 +97,7 @@ def run_shaper(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float 
     agents = [LEADER, *names]
     comm = CommModel(cfg.comm, _comm_rng(sc.seed), sc.dt)
     control = Control(comm)
-    inbox = Inbox()
+    inbox = Inbox(targets=set(agents))
     subs = [bus.subscribe(f"rdv/{run}/traj/*", inbox),
             bus.subscribe(wire.key_ack(run, wire.WORLD), inbox),
             bus.subscribe(wire.key_shaper_config(run), control.on_put),

@@ -32,3 +32,12 @@ def test_a_manifest_must_count_every_agent():
     box("rdv/r/manifest/sim", wire.encode(good))
     box("rdv/r/manifest/sim", wire.encode(bad))
     assert box.q.qsize() == 1 and box.rejects.count("shape") == 1
+
+
+def test_plans_from_agents_outside_the_run_are_refused():
+    box = Inbox(targets={"leader", "f2"})
+    plan = wire.Trajectory(wire.Header("zz", 0, 1, 0.2), "follower", np.zeros((21, 9)))
+    box("rdv/r/link/f1/zz/traj", wire.encode(plan))
+    ok = wire.Trajectory(wire.Header("f2", 0, 1, 0.2), "follower", np.zeros((21, 9)))
+    box("rdv/r/link/f1/f2/traj", wire.encode(ok))
+    assert box.q.qsize() == 1 and box.rejects.count("sender") == 1
