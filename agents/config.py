@@ -137,6 +137,13 @@ class SolverCfg:
     mu_init: float = _f(1e-1, lo=1e-9, hi=10.0, doc="initial barrier parameter (warm starts)")
     accept_violation: float = _f(1e-3, lo=0.0, hi=1.0,
                                  doc="largest constraint violation of an accepted iterate")
+    inject_failures: float = _f(0.0, lo=0.0, hi=1.0,
+                                doc="[test] fraction of follower solves made to fail (fault "
+                                    "injection; seeded per follower)")
+    inject_timeouts: float = _f(0.0, lo=0.0, hi=1.0,
+                                doc="[test] fraction of follower solves that overrun their "
+                                    "time (fail; on the realtime clock they also miss the "
+                                    "deadline)")
 
 
 @dataclass(frozen=True)

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import time
+import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -18,7 +20,7 @@ from agents.collection import DataCollection, ReceivedPlan, Track
 from agents.config import Config
 from agents.constraints import cell_sphere, chi2_scale, tightened_radius
 from agents.fallback import brake_plan, shifted_plan
-from agents.ocp import FAR, FollowerOCP, Solution
+from agents.ocp import FAR, STATUS_FAILED, FollowerOCP, Solution
 from agents.predictor import BoatPredictor, Prediction, QuadPredictor
 from agents.rendezvous import follower_reference, landing_error
 
@@ -158,6 +160,9 @@ class FollowerAgent:
         self._full: FollowerOCP | None = None
         self._active: tuple = (self.slots, tuple(range(n)))  # the problem last solved
         self.selection = SelectionStats()
+        # fault injection (solver.inject_*): its own stream, so the world's draws are untouched
+        self._inject = np.random.default_rng([cfg.scenario.seed, zlib.crc32(name.encode())])
+        self.injected = {"failure": 0, "timeout": 0}
         self.collection = DataCollection(name, self.N, max_age=pr.max_age)
         self.boat = BoatPredictor(sigma_p=max(pr.sigma_p, 1e-3), sigma_psi=max(pr.sigma_psi, 1e-3),
                                   q_u=pr.q_u, q_v=pr.q_v, q_r=pr.q_r)
@@ -309,8 +314,26 @@ class FollowerAgent:
             sol = ocp.solve(x, xref, centre, nb_pos, nb_rad, u_prev=u_prev)
             sol = dataclasses.replace(sol, solve_s=sol.solve_s + first.solve_s,
                                       iterations=sol.iterations + first.iterations)
+        sol = self._injected(sol)
         out_common.update(relevant=relevant, slots=ocp.nb)
         return self._decide(t, x, sol, err, sources, out_common)
+
+    def _injected(self, sol: Solution) -> Solution:
+        """solver.inject_*: turn this solve into a failure or an overrun (tests of the
+        fallback ladder); two draws per solve whatever the outcome, for reproducibility."""
+        sc = self.cfg.solver
+        u_fail, u_time = self._inject.random(2)
+        if u_time < sc.inject_timeouts:
+            self.injected["timeout"] += 1
+            if self.cfg.runtime.clock == "realtime":
+                time.sleep(self.cfg.runtime.deadline_frac * self.dt)  # the overrun is real
+            return dataclasses.replace(sol, status=STATUS_FAILED,
+                                       solver_status="injected timeout")
+        if u_fail < sc.inject_failures:
+            self.injected["failure"] += 1
+            return dataclasses.replace(sol, status=STATUS_FAILED,
+                                       solver_status="injected failure")
+        return sol
 
     def _select(self, t: int, x: np.ndarray, nb_pos: np.ndarray, nb_rad: np.ndarray
                 ) -> tuple[FollowerOCP, np.ndarray, np.ndarray, int]:
