@@ -1,13 +1,33 @@
-"""Shared fixtures of the unit tests."""
+"""Shared fixtures of the tests."""
 
 from __future__ import annotations
+
+import time
+from pathlib import Path
 
 import pytest
 
 from agents.config import Config, load_config
+
+PAPER = Path(__file__).resolve().parents[1] / "config" / "paper.toml"
 
 
 @pytest.fixture(scope="session")
 def default_cfg() -> Config:
     """The default configuration (the paper's scenario). Do not mutate its lists."""
     return load_config()
+
+
+@pytest.fixture(scope="session")
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The paper scenario run once per session (it lands in about 27 steps), without plots.
+    The directory is shared by the records, report, replay and MCAP tests."""
+    from sim.cli import write_results
+    from sim.runner import run_inproc
+
+    out = tmp_path_factory.getbasetemp() / "rdv_paper_run"
+    if not (out / "record.npz").exists():
+        t0 = time.perf_counter()
+        res = run_inproc(load_config(PAPER, ["scenario.max_steps=30"], seed=0))
+        write_results(res, out, time.perf_counter() - t0, plots=False)
+    return out

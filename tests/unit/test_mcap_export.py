@@ -5,31 +5,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from agents.config import load_config
-from sim.cli import write_results
 from sim.mcap_export import TOPIC_METRICS, TOPIC_SCENE, TOPIC_TF, export_mcap, main
-from sim.runner import run_inproc
 
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
 
 
-@pytest.fixture(scope="session")
-def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The paper scenario run once per session (it lands in about 27 steps), without plots.
-    The directory is shared by the records, report, replay and MCAP tests."""
-    out = tmp_path_factory.getbasetemp() / "rdv_paper_run"
-    if not (out / "record.npz").exists():
-        t0 = time.perf_counter()
-        res = run_inproc(load_config(PAPER, ["scenario.max_steps=30"], seed=0))
-        write_results(res, out, time.perf_counter() - t0, plots=False)
-    return out
 
 
 @pytest.fixture(scope="module")

@@ -5,30 +5,16 @@ from __future__ import annotations
 
 import json
 import re
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from agents.config import load_config
-from sim.cli import write_results
 from sim.records import RUN_FILES, RunDirError, agents_table, load_run, steps_table
-from sim.runner import run_inproc
 
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
 
 
-@pytest.fixture(scope="session")
-def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The paper scenario run once per session (it lands in about 27 steps), without plots.
-    The directory is shared by the records, report, replay and MCAP tests."""
-    out = tmp_path_factory.getbasetemp() / "rdv_paper_run"
-    if not (out / "record.npz").exists():
-        t0 = time.perf_counter()
-        res = run_inproc(load_config(PAPER, ["scenario.max_steps=30"], seed=0))
-        write_results(res, out, time.perf_counter() - t0, plots=False)
-    return out
 
 
 def test_load_run_round_trips_the_record(run_dir: Path) -> None:

@@ -13,26 +13,13 @@ import pytest
 from PIL import Image
 
 import sim.replay as replay_mod
-from agents.config import load_config
-from sim.cli import write_results
 from sim.replay import ReplayWarning, animation_frames, main, replay
-from sim.runner import run_inproc
 
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
 PLOTS = ("snapshots_3d.png", "top_view.png", "pair_distances.png", "hc_margins.png",
          "lambda_P.png", "solve_times.png")
 
 
-@pytest.fixture(scope="session")
-def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The paper scenario run once per session (it lands in about 27 steps), without plots.
-    The directory is shared by the records, report, replay and MCAP tests."""
-    out = tmp_path_factory.getbasetemp() / "rdv_paper_run"
-    if not (out / "record.npz").exists():
-        t0 = time.perf_counter()
-        res = run_inproc(load_config(PAPER, ["scenario.max_steps=30"], seed=0))
-        write_results(res, out, time.perf_counter() - t0, plots=False)
-    return out
 
 
 def _first_steps(run_dir: Path, dest: Path, steps: int) -> Path:
