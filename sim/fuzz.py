@@ -147,6 +147,18 @@ def _rss_kb(pid: int) -> int | None:
     return None
 
 
+def _sample(fz: Fuzzer, pids: dict[str, int], rss: dict[str, list[int]], last: float) -> float:
+    """Every daemon's resident memory, twice a second from the third step on (start-up:
+    imports and compiled solvers, is not growth); returns the time of the last sample."""
+    if fz.step < 3 or time.monotonic() - last <= 0.5:
+        return last
+    for name, pid in pids.items():
+        kb = _rss_kb(pid)
+        if kb is not None:
+            rss[name].append(kb)
+    return time.monotonic()
+
+
 def campaign(cfg, config_args: list[str], out: Path, n_messages: int, seed: int = 0,
              timeout_s: float = 600.0) -> dict:
     """Run the scenario through processes under fire; return the account (also written to
@@ -188,14 +200,13 @@ def campaign(cfg, config_args: list[str], out: Path, n_messages: int, seed: int 
                 if m is not None:
                     bus.put(key, m[1])
                     fz.sent[m[0]] += 1
-            # memory from the third step on: start-up (imports, compiled solvers) is not growth
-            if fz.step >= 3 and time.monotonic() - last_rss > 0.5:
-                last_rss = time.monotonic()
-                for name, pid in pids.items():
-                    kb = _rss_kb(pid)
-                    if kb is not None:
-                        rss[name].append(kb)
+            last_rss = _sample(fz, pids, rss, last_rss)
         t_done = time.monotonic()
+        while th.is_alive() and time.monotonic() - t_done < timeout_s:
+            if not pids and (out / "procs" / "pids.json").exists():
+                pids = json.loads((out / "procs" / "pids.json").read_text())
+            last_rss = _sample(fz, pids, rss, last_rss)  # on to the end of the run
+            time.sleep(0.05)
         th.join(timeout=timeout_s)
     if "err" in box:
         raise box["err"]
