@@ -103,11 +103,14 @@ def main(args) -> int:
 
     cfg = _load(args)
     res = bench_solvers(cfg, list(range(args.seeds)))
-    out = Path(args.out)
+    write_figures(res, markdown(res), Path(args.out))
+    return 0
+
+
+def write_figures(res: dict, md: str, out: Path) -> None:
+    """A benchmark's figures: JSON at `out`, the markdown table beside it, both printed."""
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=2))
-    md = markdown(res)
     out.with_suffix(".md").write_text(md + "\n")
     print(md)
     print(f"written {out} and {out.with_suffix('.md')}")
-    return 0

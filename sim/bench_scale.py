@@ -10,7 +10,6 @@ starting from its own previous solution as in the loop. Writes JSON and a markdo
 from __future__ import annotations
 
 import dataclasses
-import json
 import platform
 import time
 from pathlib import Path
@@ -136,13 +135,9 @@ def main(args) -> int:
     out."""
     res = bench(list(args.neighbours), args.seed, args.followers, args.max_steps,
                 overrides=tuple(getattr(args, "overrides", ()) or ()))
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(res, indent=2))
-    md = markdown(res)
-    out.with_suffix(".md").write_text(md + "\n")
-    print(md)
-    print(f"written {out} and {out.with_suffix('.md')}")
+    from sim.bench import write_figures
+
+    write_figures(res, markdown(res), Path(args.out))
     return 0
 
 
