@@ -140,6 +140,8 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
             bus.subscribe(wire.key_truth(run, name), inbox),
             bus.subscribe(wire.key_ack(run, wire.WORLD), inbox)]
     alive: set[str] = set()
+    ever_alive: set[str] = set()
+    gone_seen: list[tuple[str, float]] = []  # (agent, CLOCK_MONOTONIC s) tokens seen lost
     if not is_leader:
         subs.append(bus.subscribe(f"rdv/{run}/meas/{name}/*", inbox))
         if rt.shaper:
@@ -148,10 +150,18 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
         else:  # the published plans themselves (no shaper in between)
             subs.append(bus.subscribe(f"rdv/{run}/traj/*", inbox))
 
-            def on_alive(key: str, up: bool) -> None:
-                (alive.add if up else alive.discard)(key.rsplit("/", 1)[-1])
+        def on_alive(key: str, up: bool) -> None:
+            who = key.rsplit("/", 1)[-1]
+            (alive.add if up else alive.discard)(who)
+            if up:
+                ever_alive.add(who)
+            elif who in ever_alive:
+                gone_seen.append((who, time.monotonic()))
+                log.warning("%s: %s is gone (its liveliness token was lost)", name, who)
 
-            subs.append(bus.watch_liveliness(f"rdv/{run}/alive/*", on_alive))
+        # whose controller is gone (its token lost after it was seen): its vehicle is in
+        # failsafe, so its last plan is no longer what it flies
+        subs.append(bus.watch_liveliness(f"rdv/{run}/alive/*", on_alive))
     # autopilot plant: a follower's own state is its vehicle's telemetry (through the bridge),
     # the sample of the step boundary (vehicle time t·dt); the sim's truth only if the bridge
     # is gone
@@ -342,6 +352,8 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
                 usable = [p for p in plans if p.header.step < t or p.header.sender in early]
                 plans = [p for p in plans if not (p.header.step < t
                                                   or p.header.sender in early)]
+            for n in agent.neighbours:
+                agent.set_gone(n, n in ever_alive and n not in alive, t)
             for p in usable:
                 agent.receive(wire.trajectory_to_plan(p))
             out = agent.step(t, x)
@@ -378,6 +390,9 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
     arrays = {k: np.asarray(v) for k, v in rec.items() if v}
     if state_src:
         arrays["state_src"] = np.array(state_src)
+    if gone_seen:
+        arrays["gone_names"] = np.array([n for n, _ in gone_seen])
+        arrays["gone_mono_s"] = np.array([s for _, s in gone_seen])
     np.savez(out_dir / f"agent_{name}.npz", rejects=np.array(
         [inbox.rejects.count(r) for r in wire.REASONS]), skipped=np.array(skipped), **arrays)
     log.info("%s done: %d steps (%d skipped), rejected %s", name, len(rec["step"]), skipped,

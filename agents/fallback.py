@@ -41,6 +41,17 @@ def brake_plan(x: np.ndarray, N: int, dt: float, qp: models.QuadParams,
     return states, inputs
 
 
+def rollout(x: np.ndarray, inputs: np.ndarray, dt: float,
+            qp: models.QuadParams) -> np.ndarray:
+    """States (N+1, 9) of the model flown from x with `inputs` (N, 4): a plan that the
+    vehicle can actually fly, whatever produced the inputs."""
+    states = np.zeros((inputs.shape[0] + 1, models.Q_NX))
+    states[0] = x
+    for k, u in enumerate(inputs):
+        states[k + 1] = models.rk4_np(models.quad_rhs_np, states[k], u, dt, qp)
+    return states
+
+
 def shifted_plan(states: np.ndarray, inputs: np.ndarray,
                  age: int) -> tuple[np.ndarray, np.ndarray] | None:
     """The previous plan moved `age` steps ahead, last point held; None when used up."""

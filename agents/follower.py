@@ -18,8 +18,8 @@ import numpy as np
 from agents import models
 from agents.collection import DataCollection, ReceivedPlan, Track
 from agents.config import Config
-from agents.constraints import cell_sphere, chi2_scale, tightened_radius
-from agents.fallback import brake_plan, shifted_plan
+from agents.constraints import cell_sphere, chi2_scale, h_c, tightened_radius
+from agents.fallback import brake_plan, rollout, shifted_plan
 from agents.ocp import FAR, STATUS_FAILED, FollowerOCP, Solution
 from agents.predictor import BoatPredictor, Prediction, QuadPredictor
 from agents.rendezvous import follower_reference, landing_error
@@ -35,6 +35,8 @@ MODE_OPTIMAL = "optimal"
 MODE_ACCEPTABLE = "acceptable"
 MODE_SHIFTED = "fallback_shifted"
 MODE_BRAKE = "fallback_brake"
+MODE_ITERATE = "fallback_iterate"  # the failed solve's inputs, flown out: the clearest plan
+FALLBACK_MODES = (MODE_SHIFTED, MODE_BRAKE, MODE_ITERATE)
 MODE_LANDED = "landed"
 RETRY_BUDGET_FRAC = 0.15  # realtime: retry a failed solve only if it took less than this·dt
 
@@ -53,7 +55,8 @@ class StepOutput:
     lam_leader: float = 0.0  # lambda_max of the leader-prediction position covariance, max over k
     lam_leader0: float = 0.0  # the same at k = 0
     landing_error: float = float("nan")
-    sources: dict[str, str] = field(default_factory=dict)  # neighbour -> plan/shift/ekf/naive
+    # neighbour -> plan / shift / ekf / deck / brake / naive (where its track came from)
+    sources: dict[str, str] = field(default_factory=dict)
     inputs: np.ndarray | None = None  # (N, 4) planned inputs from this step on (row 0 is u)
     relevant: int = 0  # neighbours whose constraints can bind at this step
     slots: int = 0  # neighbour slots of the OCP that solved (grows past safety.neighbour_slots)
@@ -144,6 +147,20 @@ def select_neighbours(gaps: np.ndarray, slots: int) -> tuple[list[int], bool]:
     return sorted(idx), len(idx) > slots
 
 
+def clearance(states: np.ndarray, nb_pos: np.ndarray, nb_rad: np.ndarray,
+              fractions: tuple[float, ...], dt: float, c_z: float) -> float:
+    """Least (C-scaled distance - radius) of a plan (N+1, 9) to the neighbours' constraint
+    points nb_pos (n, N, nf, 3) with radii nb_rad (n, N, nf); inf when nothing constrains.
+    >= 0: the plan keeps every collision constraint of this step."""
+    if nb_pos.shape[0] == 0 or not np.any(nb_rad > 0):
+        return float("inf")
+    pts = hermite_points(states[:, models.QPOS], states[:, models.QVEL], fractions, dt)
+    e = pts[None] - nb_pos
+    e[..., 2] *= c_z
+    gap = np.linalg.norm(e, axis=-1) - nb_rad
+    return float(np.min(np.where(nb_rad > 0, gap, np.inf)))
+
+
 class FollowerAgent:
     """Follower `name` landing on spot `spot` (offset from the platform centre, (3,))."""
 
@@ -169,6 +186,8 @@ class FollowerAgent:
         self.quads = {n: QuadPredictor(sigma_p=max(pr.sigma_p, 1e-3), q_acc=pr.q_acc)
                       for n in self.neighbours}
         self.last_meas: dict[str, np.ndarray] = {}
+        self.gone: set[str] = set()  # neighbours whose controller is known dead
+        self._gone_plan: dict[str, tuple[int, ReceivedPlan | None]] = {}
         self.prev: tuple[int, np.ndarray, np.ndarray] | None = None  # (step, states, inputs)
         self.landed_step: int | None = None
         self.deck_offset: np.ndarray | None = None
@@ -186,7 +205,27 @@ class FollowerAgent:
         self.last_meas[name] = np.asarray(z, float).copy()
 
     def receive(self, plan: ReceivedPlan) -> bool:
+        """Store a neighbour's plan (not one of a neighbour whose controller is gone: a copy
+        still in flight is not what its vehicle flies)."""
+        if plan.sender in self.gone:
+            return False
         return self.collection.receive(plan)
+
+    def set_gone(self, name: str, gone: bool, t: int) -> None:
+        """Mark neighbour `name`'s controller dead at step t (its process's liveliness was
+        lost) or back.
+
+        A dead controller's last plan is no longer what its vehicle flies: the autopilot's
+        failsafe brakes it. Its plan is dropped and it is predicted braking from the state
+        that plan gave it at step t (see `_brake_track`); a restarted controller's new plans
+        are taken again.
+        """
+        if name not in self.quads:
+            raise ValueError(f"{self.name}: unknown neighbour {name!r}")
+        if gone and name not in self.gone:
+            self._gone_plan[name] = (int(t), self.collection.latest(name))
+            self.collection.forget(name)
+        (self.gone.add if gone else self.gone.discard)(name)
 
     # -- what the follower believes -----------------------------------------------------
     def _constant_track(self, pos: np.ndarray) -> Track:
@@ -209,10 +248,42 @@ class FollowerAgent:
             self._lead_cache = (t, self.boat.predict(t * self.dt, self.dt, self.N))
         return self._lead_cache[1]
 
+    def _brake_track(self, name: str, t: int) -> Track:
+        """A neighbour whose controller is dead, as its failsafe flies it: braking to a hover.
+
+        The braking starts from the state its last plan gave it when it died (velocity and
+        attitude there are the plan's, better than a constant-velocity filter's lagging
+        estimate of a vehicle that is decelerating), rolled out to now and on over the
+        horizon, and moved to where the EKF sees it now. Every point is tightened by the
+        EKF's covariance.
+        """
+        pred = self.quads[name].predict(t * self.dt, self.dt, self.N)
+        deck = self._on_deck(pred, self.leader_prediction(t))
+        if deck is not None:  # it had landed: the deck carries it
+            return Track(pos=np.asarray(deck.pos), vel=np.asarray(deck.vel),
+                         lam=np.asarray(deck.lam_max, float).copy(),
+                         predicted=np.ones(self.N + 1, bool), age=None)
+        t_gone, last = self._gone_plan.get(name, (t, None))
+        x0 = np.zeros(models.Q_NX)
+        x0[models.QPOS], x0[models.QVEL] = pred.pos[0], pred.vel[0]
+        since = 0
+        if last is not None and last.kind == "follower" and 0 <= t_gone - last.step <= self.N:
+            x0 = np.asarray(last.states, float)[t_gone - last.step].copy()
+            since = max(t - t_gone, 0)
+        states, _ = brake_plan(x0, since + self.N, self.dt, self.ocp.quad, self.cfg.follower)
+        states = states[since:]
+        pos = states[:, models.QPOS] + (pred.pos[0] - states[0, models.QPOS])
+        return Track(pos=pos, vel=states[:, models.QVEL],
+                     lam=np.asarray(pred.lam_max, float).copy(),
+                     predicted=np.ones(self.N + 1, bool), age=None)
+
     def track(self, name: str, t: int) -> tuple[Track, str]:
-        """Neighbour (or leader) track and where it came from: plan / shift / ekf / naive."""
+        """Neighbour (or leader) track and where it came from: plan / shift / ekf / deck /
+        brake / naive."""
         if not self.cfg.predictor.use_ekf:
             return self._naive_track(name, t), "naive"
+        if name in self.gone:
+            return self._brake_track(name, t), "brake"
         pred, src_pred = None, "ekf"
         if self.collection.needs_prediction(name, t):
             if name == LEADER:
@@ -316,6 +387,7 @@ class FollowerAgent:
                                       iterations=sol.iterations + first.iterations)
         sol = self._injected(sol)
         out_common.update(relevant=relevant, slots=ocp.nb)
+        self._nb = (nb_pos, nb_rad, centre)  # what a fallback plan is checked against
         return self._decide(t, x, sol, err, sources, out_common)
 
     def _injected(self, sol: Solution) -> Solution:
@@ -387,7 +459,13 @@ class FollowerAgent:
 
     def _decide(self, t: int, x: np.ndarray, sol: Solution, err: float,
                 sources: dict[str, str], common: dict) -> StepOutput:
-        """The fallback ladder: solution, else the shifted previous plan, else brake."""
+        """The fallback ladder: the solution, else the shifted previous plan, else brake.
+
+        A fallback plan is checked against this step's collision constraints: the first rung
+        that keeps them all is flown. When none does (a neighbour's vehicle has left its
+        plan: its controller died, its failsafe brakes it), the clearest of the shifted plan,
+        the braking plan and the failed solve's own inputs flown out is taken.
+        """
         stats = {"solve_ms": sol.solve_s * 1e3, "iterations": sol.iterations,
                  "solver_status": sol.solver_status, "max_slack": sol.max_slack,
                  "landing_error": err, "sources": sources, **common}
@@ -400,18 +478,43 @@ class FollowerAgent:
             # a plan is checked against a neighbour known only from measurements over its
             # first predicted_steps: past those it is not flown blind, the vehicle brakes
             limit = min(limit, self.cfg.safety.predicted_steps - 1)
+        ladder: list[tuple[str, np.ndarray, np.ndarray]] = []
         if self.prev is not None and t - self.prev[0] <= limit:
             shifted = shifted_plan(self.prev[1], self.prev[2], t - self.prev[0])
             if shifted is not None:
                 states, inputs = shifted
                 states = states.copy()
                 states[0] = x
-                return StepOutput(MODE_SHIFTED, self._clip(inputs[0]), states,
-                                  inputs=self._clip(inputs), **stats)
+                ladder.append((MODE_SHIFTED, states, self._clip(inputs)))
         states, inputs = brake_plan(x, self.N, self.dt, self.ocp.quad, self.cfg.follower)
-        self.prev = (t, states, inputs)
-        return StepOutput(MODE_BRAKE, self._clip(inputs[0]), states,
-                          inputs=self._clip(inputs), **stats)
+        ladder.append((MODE_BRAKE, states, self._clip(inputs)))
+        if np.all(np.isfinite(sol.inputs)):
+            inputs = self._clip(sol.inputs)
+            ladder.append((MODE_ITERATE, rollout(x, inputs, self.dt, self.ocp.quad), inputs))
+        gaps = [self._margin(st) for _, st, _ in ladder]
+        safe = [k for k, g in enumerate(gaps) if g >= 0.0 and ladder[k][0] != MODE_ITERATE]
+        pick = safe[0] if safe else int(np.argmax(gaps))
+        mode, states, inputs = ladder[pick]
+        if mode != MODE_SHIFTED:
+            self.prev = (t, states, inputs)
+        if not safe:
+            log.warning("%s: step %d: no fallback keeps the constraints (clearances %s m); "
+                        "flying %s", self.name, t,
+                        ", ".join(f"{m}={g:.2f}" for (m, _, _), g in zip(ladder, gaps,
+                                                                          strict=True)), mode)
+        return StepOutput(mode, inputs[0], states, inputs=inputs, **stats)
+
+    def _margin(self, states: np.ndarray) -> float:
+        """How well a plan (N+1, 9) keeps this step's constraints, m: the least of its
+        collision clearance and its funnel margin h_C (>= 0: both kept)."""
+        if not hasattr(self, "_nb"):
+            return float("inf")
+        nb_pos, nb_rad, centre = self._nb
+        fr, pc = self.ocp.fractions, self.cfg.platform
+        gap = clearance(states, nb_pos, nb_rad, fr, self.dt, self.cfg.safety.c_z)
+        pts = hermite_points(states[:, models.QPOS], states[:, models.QVEL], fr, self.dt)
+        funnel = float(np.min(h_c(pts, centre, pc.h_s, pc.beta, pc.radius)))
+        return min(gap, funnel)
 
     def _clip(self, u: np.ndarray) -> np.ndarray:
         return np.clip(u, self.ocp.ulo, self.ocp.uhi)

@@ -281,9 +281,9 @@ class Telemetry:
 @dataclass(frozen=True)
 class Status:
     """What an agent did at step ``header.step``, for live views (`rdv status`): its mode
-    (optimal, acceptable, fallback_shifted, fallback_brake, landed), the solve time in ms
-    (NaN-free: -1 when it did not solve), the iterations, and its distance to its landing
-    spot in m (-1 for the leader)."""
+    (optimal, acceptable, fallback_shifted, fallback_brake, fallback_iterate, landed), the
+    solve time in ms (NaN-free: -1 when it did not solve), the iterations, and its distance
+    to its landing spot in m (-1 for the leader)."""
 
     header: Header
     mode: str

@@ -37,12 +37,10 @@ ROWS: dict[str, tuple[str, ...]] = {
                         "{at_step=14, network={default={loss=0.0, delay_ms=300}}}]",),
 }
 
-# Known and open, per (row, seed). Two followers that hear nobody for the whole run keep to
-# buffered Voronoi cells against everyone they cannot hear (safety.unheard = "cell"); in
-# seed 5 two communicating followers squeezed between them pass at 0.925 R.
-KNOWN: dict[tuple[str, int], str] = {
-    ("9_two_silent", 5): "two followers squeezed by the silent ones pass at 0.925 R (open)",
-}
+# Known and open, per (row, seed), marked xfail (strict) by the tests. None at present: row 9
+# seed 5 (two communicating followers squeezed between two that hear nobody, 0.925 R) passes
+# since a fallback plan is checked against the constraints before it is flown.
+KNOWN: dict[tuple[str, int], str] = {}
 
 MIN_DISTANCE_R = 0.95  # true pairwise distance, between steps included, in units of R
 MIN_HC_M = -0.05       # true funnel margin h_C

@@ -233,15 +233,24 @@ def campaign(cfg, config_args: list[str], out: Path, n_messages: int, seed: int 
     return report
 
 
+def run_overrides(n_messages: int) -> list[str]:
+    """Config overrides that make a run long enough for `n_messages`: one step per 150
+    messages (30 at least), each lasting at least real time (0.2 s), so that the fire fits
+    in the run even when the machine is busy and the fuzzer slow."""
+    steps = max(30, n_messages // 150)
+    return [f"scenario.max_steps={steps}", "runtime.stop_when_landed=false",
+            "runtime.min_step_s=0.2"]
+
+
 def main(args) -> int:
     """`rdv fuzz`: the campaign; prints the account and exits non-zero on any failure."""
     from agents.config import load_config
     from sim.cli import DEFAULT_CONFIG, _config_argv
 
-    steps = max(30, args.messages // 150)  # the run must last long enough for the fire
-    over = [*args.overrides, f"scenario.max_steps={steps}", "runtime.stop_when_landed=false"]
+    over = [*args.overrides, *run_overrides(args.messages)]
     cfg = load_config(Path(args.config or DEFAULT_CONFIG), over, args.seed)
-    argv = [*_config_argv(args), "--set", over[-2], "--set", over[-1]]
+    argv = [*_config_argv(args)] + [a for o in run_overrides(args.messages)
+                                    for a in ("--set", o)]
     rep = campaign(cfg, argv, Path(args.out), args.messages, seed=args.seed or 0)
     print(json.dumps(rep, indent=1))
     ok = rep["trajectories_equal_clean_run"] and not rep["dead_processes"]

@@ -9,7 +9,14 @@ from typing import Any
 import numpy as np
 
 from agents.constraints import h_c, scaled_distance
-from agents.follower import MODE_ACCEPTABLE, MODE_BRAKE, MODE_OPTIMAL, MODE_SHIFTED
+from agents.follower import (
+    FALLBACK_MODES,
+    MODE_ACCEPTABLE,
+    MODE_BRAKE,
+    MODE_ITERATE,
+    MODE_OPTIMAL,
+    MODE_SHIFTED,
+)
 
 HOLD_SPEED = 0.5  # m/s: a follower slower than this at the end, above the funnel, is holding
 
@@ -68,7 +75,7 @@ def compute_metrics(rec: dict[str, np.ndarray], cfg_dict: dict[str, Any],
             "min_distance_m": float(np.min(d[:, [k for k, pr in enumerate(pairs) if i in pr]]))
             if M > 1 else None,
             "solve_ms": _pct(rec["solve_ms"][:, i]),
-            "fallbacks": int(np.isin(modes, [MODE_SHIFTED, MODE_BRAKE]).sum()),
+            "fallbacks": int(np.isin(modes, FALLBACK_MODES).sum()),
             "softened_steps": int((rec["max_slack"][:, i] > 1e-4).sum()),
         }
     k_min = int(np.argmin(d.min(axis=1))) if d.size else None
@@ -111,9 +118,10 @@ def compute_metrics(rec: dict[str, np.ndarray], cfg_dict: dict[str, Any],
         # without step 0, the cold sequential initialisation (the paper's remark)
         "solve_ms_steady": _pct(rec["solve_ms"][1:]),
         "leader_solve_ms": _pct(rec["leader_solve_ms"]),
-        "solver_failures": int(np.isin(all_modes, [MODE_SHIFTED, MODE_BRAKE]).sum()),
+        "solver_failures": int(np.isin(all_modes, FALLBACK_MODES).sum()),
         "modes": {m: int((all_modes == m).sum())
-                  for m in (MODE_OPTIMAL, MODE_ACCEPTABLE, MODE_SHIFTED, MODE_BRAKE, "landed")},
+                  for m in (MODE_OPTIMAL, MODE_ACCEPTABLE, MODE_SHIFTED, MODE_BRAKE,
+                            MODE_ITERATE, "landed")},
         "softened_solves": int(((rec["max_slack"] > 1e-4) & flying).sum()),
         "messages": messages,
         "links": links or {},

@@ -207,13 +207,17 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
                 world.wait_targets(t, pending, lambda i: names[i] in alive
                                    and wire.BRIDGE in alive, min(timeout_s, 10.0))
             # a gone follower's vehicle brakes to a hover where it is (its autopilot's
-            # failsafe); one that is only late flies its last plan on (realtime)
+            # failsafe) from the step after the one it was found gone in: through that step
+            # it flies out the last plan it sent, as the others, who have not yet heard of
+            # its death, believe. One that is only late flies its last plan on (realtime).
             u_f = {i: inputs[n].u if n in inputs else
-                   brake_input(world.x[i], world.qp, cfg.follower) if n in gone_now
-                   else stand_in(n, t)
+                   brake_input(world.x[i], world.qp, cfg.follower)
+                   if n in gone_now and dead.get(n, t) < t else stand_in(n, t)
                    for i, n in enumerate(names) if not landed[i]}
             u_l = inputs[LEADER].u if LEADER in inputs else stand_in(LEADER, t)
             fine_p, fine_pl, meas = world.advance(u_l, u_f, names)
+            if not realtime and rt.min_step_s > 0:  # slow motion: nothing else changes
+                time.sleep(max(0.0, tick_at + rt.min_step_s - time.monotonic()))
             step_s.append(time.monotonic() - tick_at)
             if realtime and t == 0:
                 t0 = time.monotonic() - sc.dt  # tick 1 now, then every dt

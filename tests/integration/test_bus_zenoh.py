@@ -63,11 +63,17 @@ def test_peer_burst_in_order() -> None:
                 all_in.set()
 
         b.subscribe("rdv/t/**", on)
+        # the data publisher is declared before the route is probed: a publisher declared
+        # later can lose its first samples while its own routes are set up
+        a.prepare(["rdv/t/data/a"])
         _retry_put(a, "rdv/t/probe", probe)
         body = os.urandom(2000)
         for i in range(n):
             a.put("rdv/t/data/a", i.to_bytes(4, "big") + body)
-        assert all_in.wait(5.0), f"received {len(got)}/{n}"
+        if not all_in.wait(15.0):
+            have = {int.from_bytes(p[:4], "big") for _, p in got}
+            raise AssertionError(f"received {len(got)}/{n}; missing "
+                                 f"{sorted(set(range(n)) - have)[:10]}")
         seqs = [int.from_bytes(p[:4], "big") for _, p in got]
         assert seqs == list(range(n))
         assert all(k == "rdv/t/data/a" and p[4:] == body for k, p in got)

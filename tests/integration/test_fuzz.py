@@ -6,13 +6,13 @@ from __future__ import annotations
 from pathlib import Path
 
 from agents.config import load_config
-from sim.fuzz import CLASSES, campaign
+from sim.fuzz import CLASSES, campaign, run_overrides
 
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
 
 
 def test_five_thousand_hostile_messages_change_nothing(tmp_path):
-    ov = ["scenario.max_steps=30", "runtime.stop_when_landed=false"]
+    ov = run_overrides(5000)
     cfg = load_config(PAPER, ov, seed=1)
     args = [str(PAPER), "--seed", "1"] + [a for o in ov for a in ("--set", o)]
     rep = campaign(cfg, args, tmp_path, 5000, seed=1)

@@ -23,7 +23,7 @@ def test_five_percent_injected_failures_and_timeouts_still_land_safely():
     m = compute_metrics(rec, cfg.to_dict(), res.comm.totals())
     modes = rec["modes"]
     flying = (modes != "landed") & (modes != "")
-    fallbacks = np.isin(modes, ["fallback_shifted", "fallback_brake"])
+    fallbacks = np.isin(modes, ["fallback_shifted", "fallback_brake", "fallback_iterate"])
     # about 7 % of the solves were made to fail, and each went down the ladder
     assert 0.03 <= fallbacks.sum() / flying.sum() <= 0.15
     assert m["all_landed"] and m["min_pair_distance_m"] >= 0.95 * m["R"]
