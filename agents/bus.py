@@ -36,6 +36,7 @@ import json
 import logging
 import socket
 import threading
+import time
 import weakref
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -424,6 +425,21 @@ class ZenohBus:
             self.close()
 
 
+def open_client(endpoint: str, timeout_s: float = 60.0, retry_s: float = 0.2) -> ZenohBus:
+    """A client session on the router at `endpoint` (e.g. "tcp/127.0.0.1:7447"), retried
+    until it connects: the router may still be starting (inside the sim process, whose
+    imports take a second or more on a busy machine). Raises the last error after
+    `timeout_s`."""
+    end = time.monotonic() + timeout_s
+    while True:
+        try:
+            return ZenohBus(BusConfig(mode="client", connect=(endpoint,)))
+        except Exception:
+            if time.monotonic() > end:
+                raise
+            time.sleep(retry_s)
+
+
 # --------------------------------------------------------------------------- in memory
 
 
@@ -587,5 +603,6 @@ __all__ = [
     "free_port",
     "key_matches",
     "loopback_peer",
+    "open_client",
     "validate_key",
 ]

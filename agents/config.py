@@ -221,6 +221,10 @@ class RuntimeCfg:
     stop_when_landed: bool = _f(True, doc="end the run once every follower has landed")
     shaper: bool = _f(True, doc="false: no shaper process; agents hear each other's published "
                                 "plans directly and comm.* link models are not applied")
+    restarts: int = _f(0, lo=0, hi=100,
+                       doc="the launcher starts a follower or the shaper whose process "
+                           "died during the run again, up to this many times each; it "
+                           "rejoins the run under way")
     min_step_s: float = _f(0.0, lo=0.0, hi=10.0,
                            doc="lockstep: a step lasts at least this long, s (slow motion, to "
                                "watch a run live or to fit a fuzz campaign into it)")

@@ -11,9 +11,12 @@ same core step as the one-process runner and publishes its trajectory and its in
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import time
+from collections import deque
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -24,6 +27,7 @@ from agents.follower import LEADER, MODE_LANDED, FollowerAgent
 from agents.leader import LeaderAgent
 from agents.models import QPOS, QVEL, QuadParams, quad_rhs_np
 from agents.rendezvous import follower_names, landing_spots
+from agents.steplog import StepLog
 
 log = logging.getLogger(__name__)
 
@@ -37,6 +41,11 @@ SEQUENTIAL_WAIT_S = 5.0
 # autopilot plant: how long a follower waits for its vehicle's telemetry sample of a step
 # before it steps on the sim's truth (counted in its record's state_src)
 TELEMETRY_WAIT_S = 5.0
+WAIT_REPORT_S = 10.0  # a step waited for this long is logged with what it lacks
+# a restarted follower (its first tick is past 0) waits this many steps at least, for its
+# filters to see its neighbours move, and at most this many for their fresh plans
+REJOIN_MIN_STEPS = 2
+REJOIN_MAX_STEPS = 5
 
 
 class AgentTimeoutError(RuntimeError):
@@ -95,16 +104,44 @@ class Inbox:
 
 class _Publisher:
     def __init__(self, bus: Bus, name: str):
-        self.bus, self.name, self.seq = bus, name, 0
+        self.bus, self.name, self.seq = bus, name, wire.first_seq()
+        self.last: dict[str, deque[bytes]] = {}  # key -> the last payloads put on it
 
     def put(self, key: str, make) -> None:
         msg = make(wire.Header(self.name, self.seq, self._step, float(self._stamp)))
         self.seq += 1
-        self.bus.put(key, wire.encode(msg))
+        data = wire.encode(msg)
+        self.last.setdefault(key, deque(maxlen=2)).append(data)
+        self.bus.put(key, data)
+
+    def again(self, key: str) -> int:
+        """Put the last two payloads of `key` once more, in order (a restarted shaper missed
+        them; two, because the leader, which waits for no copies, may be a step ahead)."""
+        sent = list(self.last.get(key, ()))
+        for data in sent:
+            self.bus.put(key, data)
+        return len(sent)
 
     def at(self, step: int, stamp: float) -> _Publisher:
         self._step, self._stamp = step, stamp
         return self
+
+
+def watch_alive(bus: Bus, run: str, inbox: Inbox) -> tuple[set[str], Any]:
+    """The run's live processes, by their liveliness tokens (a set kept current), and the
+    watch's handle. A process whose token comes back was restarted: `inbox` forgets its seq,
+    since its new life numbers anew."""
+    alive: set[str] = set()
+    seen: set[str] = set()
+
+    def on_alive(key: str, up: bool) -> None:
+        who = key.rsplit("/", 1)[-1]
+        if up and who in seen:
+            inbox.seq.forget(who)
+        (alive.add if up else alive.discard)(who)
+        seen.add(who)
+
+    return alive, bus.watch_liveliness(f"rdv/{run}/alive/*", on_alive)
 
 
 def setpoint_of(plan: np.ndarray, u_plan: np.ndarray, qp: QuadParams) -> tuple:
@@ -139,29 +176,42 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
     subs = [bus.subscribe(wire.key_manifest(run, wire.WORLD), inbox),
             bus.subscribe(wire.key_truth(run, name), inbox),
             bus.subscribe(wire.key_ack(run, wire.WORLD), inbox)]
+    # a restart: the first tick heard is past 0. The sim's and the shaper's counts run from
+    # the start of the run, so they are taken from the first manifests heard on (and again
+    # from a restarted shaper's first).
+    rejoin: dict[str, int | None] = {"t0": None, "meas": None, "copies": None,
+                                     "shaper_life": None}
     alive: set[str] = set()
     ever_alive: set[str] = set()
     gone_seen: list[tuple[str, float]] = []  # (agent, CLOCK_MONOTONIC s) tokens seen lost
+    back_pending: set[str] = set()  # restarted neighbours not heard from since
+    if rt.shaper:  # the leader only to learn of a restarted shaper, which needs its plan
+        subs.append(bus.subscribe(wire.key_manifest(run, SHAPER), inbox))
     if not is_leader:
         subs.append(bus.subscribe(f"rdv/{run}/meas/{name}/*", inbox))
         if rt.shaper:
-            subs += [bus.subscribe(f"rdv/{run}/link/{name}/*/traj", inbox),
-                     bus.subscribe(wire.key_manifest(run, SHAPER), inbox)]
+            subs.append(bus.subscribe(f"rdv/{run}/link/{name}/*/traj", inbox))
         else:  # the published plans themselves (no shaper in between)
             subs.append(bus.subscribe(f"rdv/{run}/traj/*", inbox))
 
-        def on_alive(key: str, up: bool) -> None:
-            who = key.rsplit("/", 1)[-1]
-            (alive.add if up else alive.discard)(who)
-            if up:
-                ever_alive.add(who)
-            elif who in ever_alive:
-                gone_seen.append((who, time.monotonic()))
-                log.warning("%s: %s is gone (its liveliness token was lost)", name, who)
+    # every agent: who is gone (its token lost after it was seen), and who came back
+    def on_alive(key: str, up: bool) -> None:
+        who = key.rsplit("/", 1)[-1]
+        (alive.add if up else alive.discard)(who)
+        if up and who in ever_alive:  # restarted: a new life numbers anew, and it is
+            inbox.seq.forget(who)     # not waited for before it is heard again
+            back_pending.add(who)
+            if who == SHAPER:  # its counts start again from 0
+                rejoin["shaper_life"] = 1
+        if up:
+            ever_alive.add(who)
+        elif who in ever_alive:
+            gone_seen.append((who, time.monotonic()))
+            log.warning("%s: %s is gone (its liveliness token was lost)", name, who)
 
-        # whose controller is gone (its token lost after it was seen): its vehicle is in
-        # failsafe, so its last plan is no longer what it flies
-        subs.append(bus.watch_liveliness(f"rdv/{run}/alive/*", on_alive))
+    # whose controller is gone (its token lost after it was seen): its vehicle is in
+    # failsafe, so its last plan is no longer what it flies
+    subs.append(bus.watch_liveliness(f"rdv/{run}/alive/*", on_alive))
     # autopilot plant: a follower's own state is its vehicle's telemetry (through the bridge),
     # the sample of the step boundary (vehicle time t·dt); the sim's truth only if the bridge
     # is gone
@@ -198,6 +248,9 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
     rec: dict[str, list] = {k: [] for k in ("step", "plan", "u", "mode", "solve_ms",
                                             "iterations", "max_slack", "lam_P", "lam_P0",
                                             "landing_error_est", "sources", "busy_ms")}
+    # a follower's decisions also go to disk as they are made: a killed process's record
+    # survives it (its .npz is written on a clean exit only)
+    steplog = None if is_leader else StepLog(out_dir / f"agent_{name}.{os.getpid()}.steps")
     truth: dict[int, np.ndarray] = {}
     meas: list[wire.Measurement] = []
     plans: list[wire.Trajectory] = []
@@ -210,12 +263,15 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
     tick: int | None = None
     tick_seen = 0.0
     last_step, skipped = -1, 0
+    waiting_since = time.monotonic()
+    first_heard = False
+    rejoined = False
     order = names.index(name) if not is_leader else -1
     others = [a for a in [LEADER, *names] if a != name]
 
     def lockstep_ready(t: int) -> bool:
         if rt.shaper:  # everything the shaper says it sent for this step has arrived
-            if t not in ready or received < ready[t]:
+            if t not in ready or received + (rejoin["copies"] or 0) < ready[t]:
                 return False
             return not (t == 0 and cfg.comm.sequential_first) or (
                 all(j in hs_done for j in range(order))
@@ -223,7 +279,8 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
         if t == 0:  # the sequential first iteration: the followers before me
             return not cfg.comm.sequential_first or all(
                 heard.get(n, -1) >= 0 for n in names[:order])
-        return all(heard.get(a, -1) >= t - 1 for a in others if a in alive)
+        return all(heard.get(a, -1) >= t - 1 for a in others
+                   if a in alive and a not in back_pending)
 
     def ready_now() -> bool:
         if tick is None or tick not in truth:
@@ -237,8 +294,9 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
                     and not all(heard.get(n, -1) >= 0 for n in names[:order])):
                 return False  # the untimed first step: the followers before me plan first
             # the measurements counted by the tick, or a quarter period for them
-            return n_meas >= tick_meas or time.monotonic() - tick_seen > 0.25 * sc.dt
-        if n_meas < tick_meas:
+            return (n_meas + (rejoin["meas"] or 0) >= tick_meas
+                    or time.monotonic() - tick_seen > 0.25 * sc.dt)
+        if n_meas + (rejoin["meas"] or 0) < tick_meas:
             return False
         return is_leader or lockstep_ready(tick)
 
@@ -263,6 +321,12 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
                     break
             stop = False
             for _key, msg in batch:
+                if isinstance(msg, wire.Manifest) and not first_heard:
+                    first_heard = True
+                    if msg.header.step > 0:
+                        rejoin["t0"] = msg.header.step
+                        log.warning("%s: joining a run under way at step %d (restarted)",
+                                    name, msg.header.step)
                 if isinstance(msg, wire.Truth):
                     truth[msg.header.step] = msg.state
                 elif isinstance(msg, wire.Measurement):
@@ -279,15 +343,29 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
                         continue
                     plans.append(msg)
                     received += 1
+                    back_pending.discard(msg.header.sender)
                     heard[msg.header.sender] = max(heard.get(msg.header.sender, -1),
                                                    msg.header.step)
                 elif isinstance(msg, wire.Manifest) and msg.header.sender == wire.WORLD:
                     if tick is None or msg.header.step > tick:
                         tick_seen = time.monotonic()
                     tick, tick_meas = msg.header.step, int(msg.totals[order + 1])
+                    if rejoin["t0"] is not None and rejoin["meas"] is None:
+                        rejoin["meas"] = tick_meas - n_meas  # those sent before I was here
                 elif isinstance(msg, wire.Manifest):
-                    mine = int(msg.totals[order])
-                    if msg.handshake < 0:
+                    mine = 0 if is_leader else int(msg.totals[order])
+                    if (rejoin["t0"] is not None and rejoin["copies"] is None) \
+                            or rejoin["shaper_life"]:
+                        rejoin["copies"] = mine - received
+                        if rejoin["shaper_life"]:
+                            rejoin["shaper_life"] = None
+                            # it lost the plans of the step under way: mine, once more
+                            again = pub.again(wire.key_traj(run, name))
+                            log.warning("%s: the shaper was restarted; counting its copies "
+                                        "anew, my last %d plans sent again", name, again)
+                    if is_leader:
+                        pass  # it waits for no copies
+                    elif msg.handshake < 0:
                         ready[msg.header.step] = mine
                     else:
                         hs_done[msg.handshake] = mine
@@ -298,7 +376,14 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
             if tick is not None and tick <= last_step:
                 tick = None  # an old tick heard again after a reconnect
             if not ready_now():
+                if tick is not None and time.monotonic() - waiting_since > WAIT_REPORT_S:
+                    waiting_since = time.monotonic()  # what a stalled step is waiting for
+                    log.warning("%s: step %d still waiting: truth %s, measurements %d/%d, "
+                                "copies %d/%s", name, tick, tick in truth,
+                                n_meas + (rejoin["meas"] or 0), tick_meas,
+                                received + (rejoin["copies"] or 0), ready.get(tick))
                 continue
+            waiting_since = time.monotonic()
             t = tick
             tick = None
             if last_step >= 0 and t > last_step + 1:
@@ -356,6 +441,18 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
                 agent.set_gone(n, n in ever_alive and n not in alive, t)
             for p in usable:
                 agent.receive(wire.trajectory_to_plan(p))
+            if rejoin["t0"] is not None and not rejoined:
+                # restarted: the vehicle is in its failsafe meanwhile; plan only once the
+                # filters have seen the neighbours move and their fresh plans are here
+                waited = t - rejoin["t0"]
+                stale = [n for n in agent.neighbours if n in alive and n not in agent.gone
+                         and (agent.collection.latest(n) is None
+                              or agent.collection.latest(n).step < t - 1)]
+                if waited < REJOIN_MIN_STEPS or (stale and waited < REJOIN_MAX_STEPS):
+                    continue
+                rejoined = True
+                log.warning("%s: rejoined at step %d after %d steps (no fresh plan from: %s)",
+                            name, t, waited, ", ".join(stale) or "none")
             out = agent.step(t, x)
             landed = out.mode == MODE_LANDED
             u = np.zeros(4) if out.u is None else out.u
@@ -382,6 +479,8 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
                 pub.at(t, (t + 1) * sc.dt).put(wire.key_setpoint(run, name),
                                                lambda h, sp=sp: wire.Setpoint(h, *sp))
             rec["busy_ms"].append((time.perf_counter() - busy0) * 1e3)
+            if steplog is not None:
+                steplog.append({k: v[-1] for k, v in rec.items()})
     finally:
         for s in subs:
             s.undeclare()
@@ -395,6 +494,8 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
         arrays["gone_mono_s"] = np.array([s for _, s in gone_seen])
     np.savez(out_dir / f"agent_{name}.npz", rejects=np.array(
         [inbox.rejects.count(r) for r in wire.REASONS]), skipped=np.array(skipped), **arrays)
+    if steplog is not None:
+        steplog.close(remove=True)
     log.info("%s done: %d steps (%d skipped), rejected %s", name, len(rec["step"]), skipped,
              {k: v for k, v in inbox.rejects.as_dict().items() if v})
     return 0

@@ -38,6 +38,12 @@ MODE_BRAKE = "fallback_brake"
 MODE_ITERATE = "fallback_iterate"  # the failed solve's inputs, flown out: the clearest plan
 FALLBACK_MODES = (MODE_SHIFTED, MODE_BRAKE, MODE_ITERATE)
 MODE_LANDED = "landed"
+# a dead controller's vehicle under an autopilot (the emulated autopilot's defaults, those of
+# ArduCopter): it reaches its last target in about this time constant, s; BRAKE holds this
+# long after the setpoint-loss failsafe, s, then LAND descends at this speed, m/s
+FAILSAFE_APPROACH_S = 0.5
+FAILSAFE_BRAKE_HOLD_S = 2.0
+FAILSAFE_LAND_SPEED = 0.5
 RETRY_BUDGET_FRAC = 0.15  # realtime: retry a failed solve only if it took less than this·dt
 
 
@@ -161,6 +167,22 @@ def clearance(states: np.ndarray, nb_pos: np.ndarray, nb_rad: np.ndarray,
     return float(np.min(np.where(nb_rad > 0, gap, np.inf)))
 
 
+SETTLED_SPEED = 0.2  # m/s: a failsafe's vehicle this slow has settled into its hover
+
+
+def _settled_lam(lam: np.ndarray, vel: np.ndarray, vz_known: float = 0.0) -> np.ndarray:
+    """Tightening for a vehicle flown by its failsafe: the EKF's constant-velocity spread
+    while it still moves, then held once it has settled (its failsafe holds it there; a
+    descent at the known land speed `vz_known` is not a motion of unknown course)."""
+    lam = np.asarray(lam, float).copy()
+    v = np.array(vel, float)
+    v[:, 2] = np.where(np.abs(v[:, 2] + vz_known) < SETTLED_SPEED, 0.0, v[:, 2])
+    settled = np.flatnonzero(np.linalg.norm(v, axis=1) < SETTLED_SPEED)
+    if settled.size:
+        lam[settled[0]:] = lam[settled[0]]
+    return lam
+
+
 class FollowerAgent:
     """Follower `name` landing on spot `spot` (offset from the platform centre, (3,))."""
 
@@ -264,6 +286,8 @@ class FollowerAgent:
                          lam=np.asarray(deck.lam_max, float).copy(),
                          predicted=np.ones(self.N + 1, bool), age=None)
         t_gone, last = self._gone_plan.get(name, (t, None))
+        if self.cfg.plant.kind == "autopilot" and last is not None and last.kind == "follower":
+            return self._failsafe_track(pred, t - t_gone, np.asarray(last.states)[1, :3])
         x0 = np.zeros(models.Q_NX)
         x0[models.QPOS], x0[models.QVEL] = pred.pos[0], pred.vel[0]
         since = 0
@@ -273,9 +297,24 @@ class FollowerAgent:
         states, _ = brake_plan(x0, since + self.N, self.dt, self.ocp.quad, self.cfg.follower)
         states = states[since:]
         pos = states[:, models.QPOS] + (pred.pos[0] - states[0, models.QPOS])
-        return Track(pos=pos, vel=states[:, models.QVEL],
-                     lam=np.asarray(pred.lam_max, float).copy(),
+        vel = states[:, models.QVEL]
+        return Track(pos=pos, vel=vel, lam=_settled_lam(pred.lam_max, vel),
                      predicted=np.ones(self.N + 1, bool), age=None)
+
+    def _failsafe_track(self, pred: Prediction, since: int, target: np.ndarray) -> Track:
+        """A dead controller's vehicle under an autopilot: it flies to the last setpoint it
+        was sent (x̂*(1|t) of the last plan) and holds there; the setpoint-loss failsafe
+        brakes it where it is and, after the BRAKE hold, lands it at the land speed."""
+        ap = self.cfg.autopilot
+        n1 = self.N + 1
+        el = self.dt * (since + np.arange(n1))  # time since its stream stopped, s
+        approach = np.exp(-self.dt * np.arange(n1) / FAILSAFE_APPROACH_S)[:, None]
+        pos = target + (pred.pos[0] - target) * approach
+        sink = np.maximum(el - ap.setpoint_timeout_s - FAILSAFE_BRAKE_HOLD_S, 0.0)
+        pos[:, 2] = np.maximum(pos[:, 2] - FAILSAFE_LAND_SPEED * sink, DECK_HEIGHT)
+        vel = np.gradient(pos, self.dt, axis=0)
+        return Track(pos=pos, vel=vel, lam=_settled_lam(pred.lam_max, vel, FAILSAFE_LAND_SPEED),
+                     predicted=np.ones(n1, bool), age=None)
 
     def track(self, name: str, t: int) -> tuple[Track, str]:
         """Neighbour (or leader) track and where it came from: plan / shift / ekf / deck /

@@ -28,7 +28,9 @@ Key space (Zenoh key expressions; ``run`` and agent names must match :data:`NAME
 from __future__ import annotations
 
 import math
+import os
 import re
+import time
 from collections import Counter
 from dataclasses import dataclass
 from typing import Any
@@ -40,6 +42,7 @@ from agents.collection import PLAN_DIMS, ReceivedPlan
 
 __all__ = [
     "AGENT_KINDS",
+    "CLOCK_OFFSET_ENV",
     "KIND_TAGS",
     "NAME_RE",
     "REASONS",
@@ -63,6 +66,7 @@ __all__ = [
     "decode",
     "decode_for_key",
     "encode",
+    "first_seq",
     "key_ack",
     "key_alive",
     "key_clock",
@@ -77,6 +81,7 @@ __all__ = [
     "kind_of_key",
     "trajectory_to_plan",
     "validate",
+    "wallclock",
 ]
 
 SCHEMA_VERSION = 1
@@ -604,6 +609,30 @@ def validate(msg: Message, limits: Limits | None = None) -> None:
 # ----------------------------------------------------------------------------- guards
 
 
+CLOCK_OFFSET_ENV = "RDV_CLOCK_OFFSET_S"
+
+
+def wallclock() -> float:
+    """This process's wall clock, s since the epoch, plus ``$RDV_CLOCK_OFFSET_S`` (default 0):
+    the one place the project reads the wall clock, so tests can give a process a skewed
+    clock. Nothing judges staleness by it; it seeds message numbering and MAVLink signing."""
+    try:
+        offset = float(os.environ.get(CLOCK_OFFSET_ENV, "0") or 0.0)
+    except ValueError as exc:
+        raise ValueError(f"{CLOCK_OFFSET_ENV} must be a number of seconds, got "
+                         f"{os.environ[CLOCK_OFFSET_ENV]!r}") from exc
+    return time.time() + offset
+
+
+def first_seq() -> int:
+    """Where a process starts numbering its messages: its wall clock in microseconds. A
+    restarted process so carries on above its earlier life's seq (receivers keep their
+    replay guards) with no state kept between the two; 2**53 is reached in the year 2255.
+    (A clock set back between the two lives is covered by receivers forgetting a sender's
+    seq when its liveliness token comes back.)"""
+    return int(wallclock() * 1e6)
+
+
 class SeqGuard:
     """Receiver-side replay filter: remembers the highest seq per (sender, kind tag)."""
 
@@ -620,6 +649,11 @@ class SeqGuard:
 
     def last(self, sender: str, kind: str) -> int | None:
         return self._last.get((sender, kind))
+
+    def forget(self, sender: str) -> None:
+        """Drop what is known of ``sender`` (it was restarted: a new life numbers anew)."""
+        for key in [k for k in self._last if k[0] == sender]:
+            del self._last[key]
 
 
 def check_age(msg: Message, now_step: int, max_age_steps: int) -> None:

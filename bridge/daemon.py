@@ -216,7 +216,7 @@ def _summary_ms(xs: list[float]) -> dict[str, float]:
 class _TelemetrySeq:
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._seq = 0
+        self._seq = wire.first_seq()
 
     def next(self) -> int:
         with self._lock:
@@ -455,6 +455,8 @@ class _Vehicle:
             "link_rejects": dict(self.link.rejects),
             "mavlink_sent": dict(self.link.sent),
             "mavlink_sent_total": sum(self.link.sent.values()),
+            # the vehicle's signing clock minus ours, s, from its first signed packet
+            "peer_clock_offset_s": self.link.peer_clock_offset_s,
             "telemetry_published": self.telemetry_published,
             "telemetry_rejected": self.telemetry_rejected,
             "info_published": self.info_published,

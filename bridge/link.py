@@ -11,6 +11,11 @@ Signing: pymavlink 2.4.50's ``check_signature`` stores a stream's timestamp *bef
 the signature, so one forged packet with a huge timestamp makes every later real packet of that
 stream "old" (REFERENCE §5). :class:`VehicleLink` replaces it, per connection, with a check that
 verifies the signature first and only then compares and stores the timestamp.
+
+Clock skew: a link's signing clock starts at ``wire.wallclock()`` (so ``$RDV_CLOCK_OFFSET_S``
+skews it) and advances with ``time.monotonic()`` (:class:`SigningClock`). The first validly
+signed packet of a new stream gives the peer's apparent clock offset (its timestamp minus ours,
+s), kept in ``peer_clock_offset_s`` and logged as a warning above 0.25 s (docs/SECURITY.md).
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ from typing import Any
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from agents import wire
 from bridge.setpoints import (
     PX4_OFFBOARD_MAIN,
     NonFiniteError,
@@ -44,12 +50,17 @@ log = logging.getLogger(__name__)
 __all__ = [
     "GCS_SYSID",
     "LINK_REJECTS",
+    "MAVLINK_EPOCH_S",
+    "SKEW_WARN_S",
     "STATES",
+    "SigningClock",
     "Startup",
     "StartupConfig",
     "VehicleLink",
     "VehicleStatus",
+    "check_stream_timestamp",
     "load_signing_key",
+    "signing_timestamp_now",
 ]
 
 GCS_SYSID = 255
@@ -64,6 +75,79 @@ _CMD_NAMES = {mavlink2.MAV_CMD_DO_SET_MODE: "DO_SET_MODE",
               mavlink2.MAV_CMD_COMPONENT_ARM_DISARM: "ARM",
               mavlink2.MAV_CMD_NAV_TAKEOFF: "TAKEOFF",
               mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL: "SET_MESSAGE_INTERVAL"}
+
+
+#: MAVLink 2 signing timestamps count 10 us units from 2015-01-01 00:00:00 UTC
+MAVLINK_EPOCH_S = 1420070400
+#: a new stream more than 1 min (in 10 us units) behind our timestamp is rejected
+NEW_STREAM_WINDOW = 6_000_000
+#: a peer clock offset above this (s) is logged as a warning
+SKEW_WARN_S = 0.25
+
+
+def signing_timestamp_now() -> int:
+    """``wire.wallclock()`` as a MAVLink 2 signing timestamp (10 us units since 2015-01-01
+    UTC), so a process's ``$RDV_CLOCK_OFFSET_S`` skews its signing clock too."""
+    return max(0, int((wire.wallclock() - MAVLINK_EPOCH_S) * 100_000))
+
+
+class SigningClock:
+    """The signing clock of one link: :func:`signing_timestamp_now` when the link is made,
+    then advanced by ``time.monotonic()`` (never backwards, whatever the wall clock does).
+
+    pymavlink's link timestamp only moves by +1 per packet sent and to the largest accepted
+    peer timestamp, so after minutes it lags the clock and a peer's "offset" against it would
+    be meaningless. :meth:`advance` applies the MAVLink rule "the link timestamp is the larger
+    of the stored one and the clock" before every send and every timestamp check.
+    """
+
+    def __init__(self) -> None:
+        self.start = signing_timestamp_now()
+        self._mono0 = time.monotonic()
+
+    def now(self) -> int:
+        return self.start + int((time.monotonic() - self._mono0) * 100_000)
+
+    def advance(self, signing: Any) -> int:
+        """``signing.timestamp = max(signing.timestamp, now())``; returns it."""
+        signing.timestamp = max(int(signing.timestamp), self.now())
+        return int(signing.timestamp)
+
+    def install(self, mav: Any) -> None:
+        """Advance ``mav``'s link timestamp before each packet it sends (``mav.send``)."""
+        send = mav.send
+
+        def _send(*args: Any, **kw: Any) -> None:
+            self.advance(mav.signing)
+            send(*args, **kw)
+
+        mav.send = _send
+
+
+def check_stream_timestamp(signing: Any, clock: SigningClock, stream: tuple[int, int, int],
+                           stamp: int) -> tuple[bool, float | None]:
+    """The MAVLink 2 timestamp rules for a packet whose signature was verified: ``(accepted,
+    offset_s)``; ``offset_s`` (the packet's timestamp minus our link timestamp, s: positive when
+    the peer's clock is ahead of ours) is given for a stream not accepted before, else None.
+
+    Rejected: a timestamp <= the stream's last, or a new stream > 1 min behind us. The stream
+    then stays "new" (nothing stored), so once the peer has accepted one of our packets and
+    adopted our larger timestamp (the rule below, on its side) its next packets are accepted:
+    the protocol heals a skew in either direction after one accepted packet.
+    """
+    own = clock.advance(signing)
+    last = signing.stream_timestamps.get(stream)
+    if last is not None:
+        if stamp <= last:
+            return False, None
+        offset = None
+    else:
+        offset = (stamp - own) / 100_000
+        if stamp + NEW_STREAM_WINDOW < own:
+            return False, offset
+    signing.stream_timestamps[stream] = stamp
+    signing.timestamp = max(own, stamp)
+    return True, offset
 
 
 def load_signing_key(path: str | os.PathLike[str]) -> bytes:
@@ -83,6 +167,30 @@ def load_signing_key(path: str | os.PathLike[str]) -> bytes:
             pass
     raise ValueError(f"signing key file {str(p)!r} must hold 32 raw bytes or 64 hex digits, "
                      f"got {len(data)} bytes")
+
+
+def note_stream_offset(offsets: dict, rejected: set, stream: tuple[int, int, int],
+                       offset: float, ok: bool, who: str) -> bool:
+    """A validly signed packet of a new stream: keep the peer's clock offset (`offsets`, once
+    per stream: the first packet accepted after a rejection keeps the first value) and log
+    the skew and the heal (`rejected`: the streams refused as > 1 min behind so far).
+    True when this was the stream's first offset."""
+    first = stream not in offsets
+    if first:
+        offsets[stream] = offset
+        if ok and abs(offset) > SKEW_WARN_S:
+            log.warning("%s: signed stream %s: peer clock offset %+.3f s (its signing clock "
+                        "minus ours)", who, stream, offset)
+    if not ok and stream not in rejected:
+        rejected.add(stream)
+        log.warning("%s: new signed stream %s rejected: its timestamp is %+.3f s from ours "
+                    "(more than 60 s behind); accepted once it adopts our timestamp",
+                    who, stream, offset)
+    elif ok and stream in rejected:
+        rejected.discard(stream)
+        log.info("%s: signed stream %s accepted after adopting our timestamp (%+.3f s from "
+                 "ours now)", who, stream, offset)
+    return first
 
 
 class VehicleLink:
@@ -124,11 +232,17 @@ class VehicleLink:
             self.conn.handle_disconnect = self._on_eof
         self.signing = signing_key is not None
         self._sig_failed = False
+        self.peer_clock_offset_s: float | None = None
+        self.peer_clock_offsets: dict[tuple[int, int, int], float] = {}
+        self._rejected_streams: set[tuple[int, int, int]] = set()
+        self.clock = SigningClock()
         if signing_key is not None:
             self.conn.setup_signing(signing_key, sign_outgoing=True,
                                     allow_unsigned_callback=self._allow_unsigned,
+                                    initial_timestamp=self.clock.start,
                                     link_id=link_id & 0xFF)
             mav.check_signature = self._check_signature
+            self.clock.install(mav)
 
     def _on_eof(self) -> None:
         if not self.dead:
@@ -151,16 +265,18 @@ class VehicleLink:
         tlow, thigh = struct.unpack("<IH", bytes(msgbuf[-12:-6]))
         stamp = tlow + (thigh << 32)
         stream = (link_id, src_system, src_component)
-        last = signing.stream_timestamps.get(stream)
-        if last is not None and stamp <= last:
+        ok, offset = check_stream_timestamp(signing, self.clock, stream, stamp)
+        if offset is not None:
+            self._note_offset(stream, offset, ok)
+        if not ok:
             self._reject_sig("old_timestamp")
-            return False
-        if last is None and stamp + 6_000_000 < signing.timestamp:  # > 1 min behind us
-            self._reject_sig("old_timestamp")
-            return False
-        signing.stream_timestamps[stream] = stamp
-        signing.timestamp = max(signing.timestamp, stamp)
-        return True
+        return ok
+
+    def _note_offset(self, stream: tuple[int, int, int], offset: float, ok: bool) -> None:
+        first = note_stream_offset(self.peer_clock_offsets, self._rejected_streams, stream,
+                                   offset, ok, self.name)
+        if first:
+            self.peer_clock_offset_s = offset
 
     def _reject_sig(self, reason: str) -> None:
         self.rejects[reason] += 1

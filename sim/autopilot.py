@@ -14,9 +14,9 @@ yaw_ned = pi/2 - yaw_enu.
 from __future__ import annotations
 
 import hashlib
+import hmac
 import logging
 import math
-import types
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -25,6 +25,7 @@ import numpy as np
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from bridge.link import SigningClock, check_stream_timestamp, note_stream_offset
 from sim.flightcontrol import ControlGains, FlightController, Setpoint
 from sim.quadrotor import Deck, Home, JSBSimQuad, QuadParams, wrap_pi
 
@@ -145,33 +146,15 @@ class Counters:
     setpoints_ignored_mode: int = 0  # valid, but not in GUIDED (dropped, as ArduCopter)
     setpoints_refused: int = 0  # unsupported frame or type_mask
     setpoints_invalid: int = 0  # non-finite or out of range
-    unsigned_rejected: int = 0
+    unsigned_rejected: int = 0  # unsigned, or signed but refused (bad signature or timestamp)
+    signing_old_rejected: int = 0  # valid signature, timestamp refused as old (replay, skew)
     bad_packets: int = 0
     commands: int = 0
     failsafes: int = 0
     control_faults: int = 0  # non-finite controller output (kept the previous thrusts)
-
-
-def _safe_check_signature(self: Any, msgbuf: bytearray, src_system: int,
-                          src_component: int) -> bool:
-    """pymavlink's check with the order fixed: verify the signature before storing the
-    stream timestamp, so one forged packet with a huge timestamp cannot block the stream."""
-    h = hashlib.new("sha256")
-    h.update(self.signing.secret_key)
-    h.update(msgbuf[:-6])
-    if h.digest()[:6] != msgbuf[-6:]:
-        return False
-    tlow, thigh = self.mav_sign_unpacker.unpack(msgbuf[-12:-6])
-    timestamp = tlow + (thigh << 32)
-    key = (msgbuf[-13], src_system, src_component)
-    last = self.signing.stream_timestamps.get(key)
-    if last is not None and timestamp <= last:
-        return False
-    if last is None and timestamp + 6000 * 1000 < self.signing.timestamp:
-        return False
-    self.signing.stream_timestamps[key] = timestamp
-    self.signing.timestamp = max(self.signing.timestamp, timestamp)
-    return True
+    # the GCS's signing clock minus ours (s, positive when the GCS's is ahead), from the
+    # first validly signed packet of its latest new stream (None: none yet, or unsigned)
+    peer_clock_offset_s: float | None = None
 
 
 def _finite(*vals: float) -> bool:
@@ -210,11 +193,15 @@ class EmulatedAutopilot:
         self.conn.mav = mavlink2.MAVLink(self.conn, srcSystem=self.sysid, srcComponent=1)
         self.conn.WIRE_PROTOCOL_VERSION = "2.0"
         self.conn.first_byte = False
+        self._sign_clock = SigningClock()  # wire.wallclock() at start, then monotonic
+        self.peer_clock_offsets: dict[tuple[int, int, int], float] = {}
+        self._rejected_streams: set[tuple[int, int, int]] = set()
         if s.signing_key is not None:
             self.conn.setup_signing(s.signing_key, sign_outgoing=True,
-                                    allow_unsigned_callback=self._allow_unsigned)
-            self.conn.mav.check_signature = types.MethodType(_safe_check_signature,
-                                                             self.conn.mav)
+                                    allow_unsigned_callback=self._allow_unsigned,
+                                    initial_timestamp=self._sign_clock.start)
+            self.conn.mav.check_signature = self._check_signature
+            self._sign_clock.install(self.conn.mav)
         self._t = 0.0
         self._step = 0
         self._accum = 0.0
@@ -525,6 +512,26 @@ class EmulatedAutopilot:
         self._send_heartbeat()
 
     # ------------------------------------------------------------------ receiving
+    def _check_signature(self, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+        """pymavlink's check with the order fixed: verify the signature before storing the
+        stream timestamp, so one forged packet with a huge timestamp cannot block the stream;
+        the timestamp rules (and the skew heal) are bridge.link's ``check_stream_timestamp``."""
+        signing = self.conn.mav.signing
+        digest = hashlib.sha256(signing.secret_key + bytes(msgbuf[:-6])).digest()[:6]
+        if not hmac.compare_digest(digest, bytes(msgbuf[-6:])):
+            return False
+        tlow, thigh = self.conn.mav.mav_sign_unpacker.unpack(msgbuf[-12:-6])
+        stream = (msgbuf[-13], src_system, src_component)
+        ok, offset = check_stream_timestamp(signing, self._sign_clock, stream,
+                                            tlow + (thigh << 32))
+        if not ok:
+            self.counters.signing_old_rejected += 1
+        if offset is not None and note_stream_offset(
+                self.peer_clock_offsets, self._rejected_streams, stream, offset, ok,
+                f"vehicle {self.sysid}"):
+            self.counters.peer_clock_offset_s = offset
+        return ok
+
     def _allow_unsigned(self, _mav: Any, _msg_id: int) -> bool:
         self.counters.unsigned_rejected += 1
         return False

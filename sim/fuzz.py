@@ -163,7 +163,7 @@ def campaign(cfg, config_args: list[str], out: Path, n_messages: int, seed: int 
              timeout_s: float = 600.0) -> dict:
     """Run the scenario through processes under fire; return the account (also written to
     out/fuzz.json). The run is slowed down where needed so that `n_messages` fit in it."""
-    from agents.bus import BusConfig, ZenohBus, free_port
+    from agents.bus import free_port, open_client
     from sim.launch import launch
     from sim.runner import run_inproc
 
@@ -181,8 +181,7 @@ def campaign(cfg, config_args: list[str], out: Path, n_messages: int, seed: int 
     fz = Fuzzer(run, seed)
     rss: dict[str, list[int]] = defaultdict(list)
     t0 = time.monotonic()
-    time.sleep(1.0)  # the router (inside the sim process) is up
-    with ZenohBus(BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))) as bus:
+    with open_client(f"tcp/127.0.0.1:{port}") as bus:
         bus.subscribe(f"rdv/{run}/**", fz.capture)
         pids: dict[str, int] = {}
         last_rss = 0.0

@@ -21,10 +21,16 @@ import numpy as np
 from agents import wire
 from agents.bus import free_port
 from agents.config import Config
+from agents.daemon import SHAPER
 from agents.follower import LEADER
 from agents.rendezvous import follower_names, landing_spots, theorem2
+from agents.steplog import read_steps
+from sim.shaperd import merge_accounts
 
 log = logging.getLogger(__name__)
+
+
+END_GRACE_S = 15.0  # after the sim has ended the run, how long the others have to stop
 
 
 class LaunchError(RuntimeError):
@@ -112,6 +118,7 @@ def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 60
     roles = [["sim"], *([["shaper"]] if cfg.runtime.shaper else []), ["agent", LEADER]] + \
         [["agent", n] for n in follower_names(cfg.scenario.followers)]
     procs: dict[str, subprocess.Popen] = {}
+    lives: dict[str, list[int]] = {}  # role -> exit codes of its earlier, restarted lives
     logs = []
     extra = ["--step-timeout", str(step_timeout_s)]
     autopilot = cfg.plant.kind == "autopilot"
@@ -148,14 +155,43 @@ def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 60
         # follower as silent; the autopilots' failsafes handle a dead bridge), not the run's
         followers = set(follower_names(cfg.scenario.followers)) | {wire.BRIDGE}
         # the bridge serves until stopped: the run is over when every other process is
+        restarts = dict.fromkeys([*follower_names(cfg.scenario.followers),
+                                  *([SHAPER] if cfg.runtime.shaper else [])], 0)
+        sim_done: float | None = None
         while any(p.poll() is None for k, p in procs.items() if k != wire.BRIDGE):
             failed = {k: p.returncode for k, p in procs.items()
                       if p.poll() is not None and p.returncode != 0}
-            # the sim, the shaper or the leader dying ends the run
+            sim_up = procs["sim"].poll() is None  # no restart once the run is over
+            for k in [k for k in failed if sim_up and restarts.get(k, -1) in
+                      range(cfg.runtime.restarts)]:
+                restarts[k] += 1  # a supervisor's restart: it rejoins the run under way
+                log.warning("%s exited with %s: restarting it (%d of %d)", k,
+                            failed.pop(k), restarts[k], cfg.runtime.restarts)
+                logf = open(work / f"{k}.log", "a")  # noqa: SIM115 (closed below)
+                logs.append(logf)
+                lives.setdefault(k, []).append(procs[k].returncode)
+                procs[k] = subprocess.Popen(_cmd(cmds[k], config_args + extra, run, port, work),
+                                            stdout=logf, stderr=subprocess.STDOUT,
+                                            start_new_session=True)
+                (work / "pids.json").write_text(json.dumps({n: p.pid for n, p in
+                                                            procs.items()}))
+            # the sim, the leader or the shaper (beyond its restarts) dying ends the run
             if set(failed) - followers:
                 raise LaunchError(f"process failed: {failed}; logs in {work}")
             if time.monotonic() > end:
                 raise LaunchError(f"run did not finish within {timeout_s} s; logs in {work}")
+            if procs["sim"].poll() is not None:  # the run is over: the rest stop soon
+                sim_done = sim_done or time.monotonic()
+                if time.monotonic() - sim_done > END_GRACE_S:
+                    late = [k for k, p in procs.items() if p.poll() is None
+                            and k != wire.BRIDGE]
+                    log.warning("still running %.0f s after the sim ended: %s; stopping "
+                                "them", END_GRACE_S, ", ".join(late))
+                    for k in late:
+                        os.killpg(procs[k].pid, signal.SIGTERM)
+                        procs[k].wait(timeout=5)
+                        if k in lives:  # a restart that came too late: not a failure
+                            procs[k].returncode = 0
             time.sleep(0.05)
         bridge = procs.get(wire.BRIDGE)
         if bridge is not None and bridge.poll() is None:  # stop it so it writes its stats
@@ -175,6 +211,10 @@ def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 60
             what = "the bridge" if k == wire.BRIDGE else f"follower {k}"
             log.warning("%s exited with %s during the run", what, rc)
             print(f"rdv: {what} exited with code {rc} during the run", file=sys.stderr)
+        for k, rcs in lives.items():
+            print(f"rdv: {k} was restarted {len(rcs)} time(s) (exit codes "
+                  f"{', '.join(map(str, rcs))}) and rejoined", file=sys.stderr)
+        (work / "restarts.json").write_text(json.dumps(lives))
     finally:
         for p in procs.values():
             if p.poll() is None:
@@ -188,6 +228,36 @@ def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 60
         for f in logs:
             f.close()
     return _merge(cfg, work)
+
+
+_STEP_KEYS = ("step", "plan", "u", "mode", "solve_ms", "iterations", "max_slack", "lam_P",
+              "lam_P0", "landing_error_est", "sources")
+
+
+def _agent_record(work: Path, name: str) -> dict[str, np.ndarray] | None:
+    """A follower's record: its clean exit's .npz, completed by the step logs of any of its
+    lives that were killed (a restarted follower's first life); None if there is neither."""
+    f = work / f"agent_{name}.npz"
+    a = dict(np.load(f)) if f.exists() else None
+    logged = read_steps(sorted(work.glob(f"agent_{name}.*.steps")))
+    if not logged:
+        return a
+    if a is None:
+        a = {"rejects": np.zeros(len(wire.REASONS), int)}
+        have = np.zeros(0, int)
+    else:
+        have = a["step"]
+    extra = ~np.isin(logged["step"], have)
+    if not extra.any():
+        return a
+    for k in _STEP_KEYS:
+        new = logged[k][extra]
+        a[k] = new if k not in a else np.concatenate([new, a[k]]).astype(
+            np.result_type(new, a[k]))
+    order = np.argsort(a["step"], kind="stable")
+    for k in _STEP_KEYS:
+        a[k] = a[k][order]
+    return a
 
 
 def _merge(cfg: Config, work: Path) -> LaunchResult:
@@ -209,11 +279,20 @@ def _merge(cfg: Config, work: Path) -> LaunchResult:
     }
     rejects = {"sim": _rejects(sim["rejects"])}
     dead = {s.split(":")[0]: int(s.split(":")[1]) for s in sim["dead"]}
+    gone_at: dict[str, list[tuple[int, int]]] = {}  # follower -> [(gone, back or end)]
+    for ev in sim["events"]:
+        who, what, at = str(ev).split(":")
+        if what == "gone":
+            gone_at.setdefault(who, []).append((int(at), steps))
+        elif what == "back" and gone_at.get(who):
+            gone_at[who][-1] = (gone_at[who][-1][0], int(at))
     for i, n in enumerate(names):
-        if not (work / f"agent_{n}.npz").exists():  # the process died: no record of its own
+        for lo, hi in gone_at.get(n, []):  # no decision while its process was gone
+            rec["modes"][lo:hi, i] = "dead"
+        a = _agent_record(work, n)
+        if a is None:  # the process died before it decided anything
             rec["modes"][:, i] = "dead"
             continue
-        a = dict(np.load(work / f"agent_{n}.npz"))
         rejects[n] = _rejects(a["rejects"])
         k = a["step"][a["step"] < steps]
         landed = a["mode"][: len(k)] == "landed"
@@ -230,10 +309,12 @@ def _merge(cfg: Config, work: Path) -> LaunchResult:
     rec["leader_plans"], rec["ul"] = lead["plan"][k], lead["u"][k]
     rec["leader_solve_ms"] = lead["solve_ms"][k]
     rejects[LEADER] = _rejects(lead["rejects"])
-    sj = work / "shaper.json"
-    shaper = json.loads(sj.read_text()) if sj.exists() else {
+    # the shaper's account: its last life's, plus those of lives that were killed
+    lives = [work / "shaper.json", *sorted(work.glob("shaper.*.partial.json"))]
+    accounts = [json.loads(f.read_text()) for f in lives if f.exists()]
+    shaper = merge_accounts(accounts) if accounts else {
         "totals": {"sent": 0, "delivered": 0, "dropped": 0}, "links": {}, "rejects": {}}
-    if sj.exists():
+    if accounts:
         rejects["shaper"] = shaper["rejects"]
     _, bound, _ = theorem2(cfg, 0.0)
     rec.update({

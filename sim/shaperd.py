@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import queue
+import threading
 import time
 from pathlib import Path
 
@@ -19,7 +21,7 @@ import numpy as np
 from agents import wire
 from agents.bus import Bus
 from agents.config import Config
-from agents.daemon import SHAPER, STARTUP_S, AgentTimeoutError, Inbox, wait_for
+from agents.daemon import SHAPER, STARTUP_S, AgentTimeoutError, Inbox, wait_for, watch_alive
 from agents.follower import LEADER
 from agents.links import CommModel, arrival_step
 from agents.rendezvous import follower_names
@@ -100,10 +102,11 @@ def run_shaper(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float 
     inbox = Inbox(targets=set(agents))
     subs = [bus.subscribe(f"rdv/{run}/traj/*", inbox),
             bus.subscribe(wire.key_ack(run, wire.WORLD), inbox),
+            bus.subscribe(wire.key_manifest(run, wire.WORLD), inbox),
             bus.subscribe(wire.key_shaper_config(run), control.on_put),
             bus.declare_queryable(wire.key_shaper_config(run), control)]
     token = bus.declare_token(wire.key_alive(run, SHAPER))
-    seq = {"n": 0}
+    seq = {"n": wire.first_seq()}
     sent = np.zeros(len(names))  # plan copies sent to each follower so far
 
     def forward(dst: str, src: str, data: bytes) -> None:
@@ -125,22 +128,30 @@ def run_shaper(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float 
             return
         for at in sorted(k for k in inflight if k <= t + 1):
             for dst, s, d in inflight.pop(at):
-                if dst not in gone:
+                if dst in alive:  # a restarted follower is delivered to again at once
                     forward(dst, s, d)
         marker(t + 1, -1)
         del got[t]
     applied = -1
     bus.prepare([wire.key_link(run, d, s) for s in agents for d in names if d != s]
                 + [wire.key_manifest(run, SHAPER)])
-    alive: set[str] = set()
+    alive, watch = watch_alive(bus, run, inbox)
+    subs.append(watch)
+    # the world ticks only once the shaper is up: a tick heard now means this is a restart
+    # into a run under way, where some agents may be gone for good
+    under_way = threading.Event()
 
-    def on_alive(key: str, up: bool) -> None:
-        (alive.add if up else alive.discard)(key.rsplit("/", 1)[-1])
+    def on_tick(key: str, payload: bytes) -> None:
+        try:  # only a well-formed tick of the world counts (garbage is the inbox's to count)
+            if isinstance(wire.decode_for_key(key, payload), wire.Manifest):
+                under_way.set()
+        except wire.WireError:
+            pass
 
-    subs.append(bus.watch_liveliness(f"rdv/{run}/alive/*", on_alive))
+    subs.append(bus.subscribe(wire.key_manifest(run, wire.WORLD), on_tick))
     try:
-        wait_for(lambda: set(agents) <= alive, max(timeout_s, STARTUP_S),
-                 "every agent to come up")
+        wait_for(lambda: set(agents) <= alive or under_way.is_set(),
+                 max(timeout_s, STARTUP_S), "every agent to come up")
     except AgentTimeoutError:
         for s in subs:
             s.undeclare()
@@ -156,6 +167,11 @@ def run_shaper(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float 
         _write(out_dir, comm, inbox, control)
         return 0
     marker(0, -1)  # nothing is due at step 0 but the handshake
+    # a restarted shaper joins a run under way: the world's first tick it hears is past 0.
+    # It missed some plans of the step it joined in, so a step it has not seen whole is
+    # closed when the world's next tick shows that every plan of it has been published
+    joined: dict[str, int | None] = {"first_tick": None}
+    partial = out_dir / f"shaper.{os.getpid()}.partial.json"
     try:
         last_heard = time.monotonic()
         while True:
@@ -169,11 +185,28 @@ def run_shaper(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float 
             gone |= {a for a in names if a not in alive}  # dead followers send no more plans
             if isinstance(msg, wire.StepAck):
                 break  # the sim ended the run
+            if isinstance(msg, wire.Manifest):  # the world's tick
+                tick = msg.header.step
+                if joined["first_tick"] is None:
+                    joined["first_tick"] = tick
+                    if tick > 0:
+                        log.warning("shaper: joining a run under way at step %d (restarted)",
+                                    tick)
+                if joined["first_tick"] > 0:
+                    for t_open in [k for k in sorted(got) if k < tick]:
+                        log.warning("shaper: step %d closed with the plans of %s only "
+                                    "(joined during it)", t_open, ", ".join(sorted(got[t_open])))
+                        got[t_open] |= set(agents)
+                        complete(t_open)
+                _write(out_dir, comm, inbox, control, partial)  # a killed life's account
+                continue
             for t_open in sorted(got):
                 complete(t_open)
             if msg is None:
                 continue
             src, t = msg.header.sender, msg.header.step
+            if src in gone and src in alive:
+                gone.discard(src)  # restarted and planning again: its plans are waited for
             control.drain()
             while applied < t:  # network changes of every step up to t, once, in order
                 applied += 1
@@ -200,6 +233,7 @@ def run_shaper(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float 
             s.undeclare()
         token.undeclare()
     _write(out_dir, comm, inbox, control)
+    partial.unlink(missing_ok=True)
     return 0
 
 
@@ -224,6 +258,8 @@ def _serve_realtime(cfg: Config, comm: CommModel, control: Control, inbox: Inbox
             continue
         if isinstance(msg, wire.StepAck):
             return
+        if isinstance(msg, wire.Manifest):  # the world's tick: nothing to relay
+            continue
         src, t = msg.header.sender, msg.header.step
         control.drain()
         while applied < t:
@@ -238,9 +274,40 @@ def _serve_realtime(cfg: Config, comm: CommModel, control: Control, inbox: Inbox
                     due.push(sent_at + delay, (dst, src, data))
 
 
-def _write(out_dir: Path, comm: CommModel, inbox: Inbox, control: Control) -> None:
+def _write(out_dir: Path, comm: CommModel, inbox: Inbox, control: Control,
+           path: Path | None = None) -> None:
+    """The shaper's account (shaper.json; `path`: a life's running account, replaced whole
+    so that a kill never leaves half a file)."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "shaper.json").write_text(json.dumps({
+    path = path or out_dir / "shaper.json"
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps({
         "totals": comm.totals(), "links": comm.link_report(),
         "rejects": inbox.rejects.as_dict(), "changes": comm.applied,
         "control_refused": control.refused}))
+    tmp.replace(path)
+
+
+def merge_accounts(accounts: list[dict]) -> dict:
+    """The shaper's lives' accounts as one: counts summed per link and reason, the longest
+    delay kept and the mean delay recomputed."""
+    if len(accounts) == 1:
+        return accounts[0]
+    out: dict = {"totals": {}, "links": {}, "rejects": {}, "changes": [], "control_refused": 0}
+    for a in accounts:
+        for k, v in a.get("totals", {}).items():
+            out["totals"][k] = out["totals"].get(k, 0) + v
+        for link, st in a.get("links", {}).items():
+            m = out["links"].setdefault(link, {})
+            for k, v in st.items():
+                if not isinstance(v, int | float) or k == "delay_mean_s":
+                    continue
+                m[k] = max(m.get(k, v), v) if k.endswith("_max_s") else m.get(k, 0) + v
+        for k, v in a.get("rejects", {}).items():
+            out["rejects"][k] = out["rejects"].get(k, 0) + v
+        out["changes"] += list(a.get("changes", []))
+        out["control_refused"] += int(a.get("control_refused", 0))
+    for m in out["links"].values():
+        m["delay_mean_s"] = m.get("delay_sum_s", 0.0) / m["delivered"] if m.get(
+            "delivered") else 0.0
+    return out

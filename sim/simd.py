@@ -19,7 +19,7 @@ import numpy as np
 from agents import wire
 from agents.bus import Bus
 from agents.config import Config
-from agents.daemon import SHAPER, STARTUP_S, AgentTimeoutError, Inbox, wait_for
+from agents.daemon import SHAPER, STARTUP_S, AgentTimeoutError, Inbox, wait_for, watch_alive
 from agents.fallback import brake_input
 from agents.follower import LEADER
 from agents.rendezvous import follower_names
@@ -54,18 +54,14 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
     world = _make_world(cfg, out_dir) if autopilot else World(cfg, _world_rng(sc.seed))
     inbox = Inbox()
     subs = [bus.subscribe(f"rdv/{run}/input/*", inbox)]
-    alive: set[str] = set()
-
-    def on_alive(key: str, up: bool) -> None:
-        (alive.add if up else alive.discard)(key.rsplit("/", 1)[-1])
-
-    subs.append(bus.watch_liveliness(f"rdv/{run}/alive/*", on_alive))
+    alive, watch = watch_alive(bus, run, inbox)
+    subs.append(watch)
     bus.prepare([wire.key_meas(run, o, g) for o in names for g in agents if g != o]
                 + [wire.key_truth(run, a) for a in agents]
                 + [wire.key_clock(run), wire.key_ack(run, wire.WORLD),
                    wire.key_manifest(run, wire.WORLD)])
     token = bus.declare_token(wire.key_alive(run, wire.WORLD))
-    seq = {"n": 0}
+    seq = {"n": wire.first_seq()}
 
     def put(key: str, msg_of_header, step: int, stamp: float) -> None:
         bus.put(key, wire.encode(msg_of_header(wire.Header(wire.WORLD, seq["n"], step,
@@ -137,7 +133,8 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
         first.extend(world.measure(names))
         meas = first
         landed = np.zeros(len(names), bool)
-        dead: dict[str, int] = {}  # follower -> step its process was seen gone
+        dead: dict[str, int] = {}  # follower -> step its process was first seen gone
+        gone_step: dict[str, int] = {}  # follower -> step it was last seen gone
         gone_now: set[str] = set()
         t0 = time.monotonic() + 0.1
         for t in range(S):
@@ -165,10 +162,16 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
                     if n not in alive and n not in gone_now and n not in inputs:
                         gone_now.add(n)
                         dead.setdefault(n, t)
+                        gone_step[n] = t
                         events.append(f"{n}:gone:{t}")
                         log.warning("sim: %s is gone at step %d; its vehicle holds", n, t)
-                    elif realtime and n in alive and n in gone_now:
-                        gone_now.discard(n)  # back (a realtime clock does not wait for it)
+                    elif n in alive and n in gone_now and (
+                            realtime or (last_plan.get(n, (-1, None))[0] >= max(t - 1, 0)
+                                         and gone_step[n] < t)):
+                        # back: a realtime clock does not wait for it; in lockstep a
+                        # restarted agent is waited for again once it keeps up (it sent
+                        # an input of the last step: it has rejoined and planned)
+                        gone_now.discard(n)
                         events.append(f"{n}:back:{t}")
                         log.warning("sim: %s is back at step %d", n, t)
                 if set(agents) - gone_now <= set(inputs):
@@ -212,7 +215,7 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
             # its death, believe. One that is only late flies its last plan on (realtime).
             u_f = {i: inputs[n].u if n in inputs else
                    brake_input(world.x[i], world.qp, cfg.follower)
-                   if n in gone_now and dead.get(n, t) < t else stand_in(n, t)
+                   if n in gone_now and gone_step[n] < t else stand_in(n, t)
                    for i, n in enumerate(names) if not landed[i]}
             u_l = inputs[LEADER].u if LEADER in inputs else stand_in(LEADER, t)
             fine_p, fine_pl, meas = world.advance(u_l, u_f, names)

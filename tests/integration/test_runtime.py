@@ -53,7 +53,7 @@ def test_bad_messages_on_every_key_are_dropped_and_counted(tmp_path):
     import msgpack
 
     from agents import wire
-    from agents.bus import BusConfig, ZenohBus, free_port
+    from agents.bus import free_port, open_client
     from sim.launch import launch
 
     cfg = load_config(PAPER, ["scenario.max_steps=8"], seed=1)
@@ -84,8 +84,7 @@ def test_bad_messages_on_every_key_are_dropped_and_counted(tmp_path):
             wire.key_manifest(run, "shaper"), wire.key_input(run, "f5"),
             wire.key_traj(run, "f6")]
     sent = 0
-    time.sleep(1.0)  # the router (inside the sim process) is up
-    with ZenohBus(BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))) as bus:
+    with open_client(f"tcp/127.0.0.1:{port}") as bus:
         end = time.monotonic() + 240
         while th.is_alive() and time.monotonic() < end:
             for key in keys:
@@ -119,7 +118,7 @@ def test_a_killed_follower_is_treated_as_silent_and_the_run_goes_on(tmp_path):
     import time
 
     from agents import wire
-    from agents.bus import BusConfig, ZenohBus, free_port
+    from agents.bus import free_port, open_client
     from sim.launch import launch
     from sim.metrics import compute_metrics
 
@@ -131,8 +130,7 @@ def test_a_killed_follower_is_treated_as_silent_and_the_run_goes_on(tmp_path):
         cfg, args, tmp_path / "run", run=run, port=port, timeout_s=240)))
     th.start()
     steps: list[int] = []
-    time.sleep(1.0)
-    with ZenohBus(BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))) as bus:
+    with open_client(f"tcp/127.0.0.1:{port}") as bus:
         bus.subscribe(wire.key_clock(run), lambda k, p: steps.append(wire.decode(p).header.step))
         end = time.monotonic() + 120
         while (not steps or steps[-1] < 14) and time.monotonic() < end and th.is_alive():
@@ -225,7 +223,7 @@ def test_a_frozen_follower_rejoins_on_the_realtime_clock_without_stale_steps(tmp
     import time
 
     from agents import wire
-    from agents.bus import BusConfig, ZenohBus, free_port
+    from agents.bus import free_port, open_client
     from sim.metrics import compute_metrics
 
     ov = ["runtime.clock='realtime'", "scenario.max_steps=70"]
@@ -234,8 +232,7 @@ def test_a_frozen_follower_rejoins_on_the_realtime_clock_without_stale_steps(tmp
     port, run = free_port(), "freeze"
     th, box = _launch_in_thread(cfg, args, tmp_path, run, port)
     steps: list[int] = []
-    time.sleep(1.0)
-    with ZenohBus(BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))) as bus:
+    with open_client(f"tcp/127.0.0.1:{port}") as bus:
         bus.subscribe(wire.key_clock(run), lambda k, p: steps.append(wire.decode(p).header.step))
         end = time.monotonic() + 120
         while (not steps or steps[-1] < 8) and time.monotonic() < end and th.is_alive():
@@ -308,18 +305,20 @@ def test_rdv_status_shows_the_running_fleet(tmp_path, capsys):
     age, and the links' recent delivery (the leader is never heard: 0 %)."""
     import time
 
-    from agents.bus import free_port
+    from agents import wire
+    from agents.bus import free_port, open_client
 
     ov = ["runtime.clock='realtime'", "scenario.max_steps=40"]
     cfg = load_config(PAPER, ov, seed=0)
     args = [str(PAPER), "--seed", "0"] + [a for o in ov for a in ("--set", o)]
     port, run = free_port(), "watch"
     th, box = _launch_in_thread(cfg, args, tmp_path, run, port)
-    time.sleep(1.0)
-    deadline = time.monotonic() + 120
-    while not (tmp_path / "procs" / "pids.json").exists() and time.monotonic() < deadline:
-        time.sleep(0.1)
-    time.sleep(4.0)  # the clock is running: step 10 is past after 2 s
+    steps: list[int] = []
+    with open_client(f"tcp/127.0.0.1:{port}") as bus:  # wait until the clock runs
+        bus.subscribe(wire.key_clock(run), lambda k, p: steps.append(wire.decode(p).header.step))
+        deadline = time.monotonic() + 180
+        while (not steps or steps[-1] < 5) and time.monotonic() < deadline and th.is_alive():
+            time.sleep(0.05)
     capsys.readouterr()
     assert main(["status", "--run-id", run, "--connect", f"tcp/127.0.0.1:{port}", "--once",
                  "--duration", "2.5"]) == 0

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from agents import wire
-from agents.bus import BusConfig, ZenohBus, free_port
+from agents.bus import free_port, open_client
 from agents.config import load_config
 from sim.cli import main
 from sim.launch import launch
@@ -87,8 +87,7 @@ def _kill_during(cfg, args, out: Path, run: str, label: str, at_step: int):
     th = threading.Thread(target=target)
     th.start()
     steps: list[int] = []
-    time.sleep(1.0)
-    with ZenohBus(BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))) as bus:
+    with open_client(f"tcp/127.0.0.1:{port}") as bus:
         bus.subscribe(wire.key_clock(run), lambda k, p: steps.append(wire.decode(p).header.step))
         end = time.monotonic() + 300
         while (not steps or steps[-1] < at_step) and time.monotonic() < end and th.is_alive():

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from agents import wire
-from agents.bus import BusConfig, ZenohBus, free_port
+from agents.bus import BusConfig, ZenohBus, free_port, open_client
 from agents.config import load_config
 from sim.faults import KNOWN, LIVE_CHANGES, ROWS, violations
 from sim.launch import launch
@@ -105,8 +105,7 @@ def test_a_bad_control_request_is_refused_with_the_reason(tmp_path) -> None:
         cfg, args, tmp_path, timeout_s=240, run=run, port=port)))
     th.start()
     answers = []
-    time.sleep(1.0)  # the router (inside the sim process) is up
-    with ZenohBus(BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))) as bus:
+    with open_client(f"tcp/127.0.0.1:{port}") as bus:
         end = time.monotonic() + 60
         while not answers and time.monotonic() < end and th.is_alive():
             answers = bus.get(wire.key_shaper_config(run), json.dumps(

@@ -72,6 +72,11 @@ def test_a_gone_neighbour_is_predicted_braking_and_its_plans_are_refused(agent):
     # it stops well short of where its plan would have taken it
     assert np.linalg.norm(tr.pos[-1] - p) < 0.5 * np.linalg.norm(v) * N * DT
     assert tr.predicted.all() and np.all(tr.lam > 0)  # tightened by the EKF's covariance
+    # ... as the EKF spreads while it still moves, then held once its failsafe has it hover
+    free = agent.quads["f2"].predict(t * DT, DT, N).lam_max
+    k = int(np.argmax(speed < 0.2))
+    assert 0 < k < N and np.all(tr.lam[:k + 1] == free[:k + 1])
+    assert np.all(tr.lam[k:] == tr.lam[k]) and tr.lam[-1] < free[-1]
     assert not agent.receive(_plan_of(p, v, t + 1, N))  # a copy still in flight is refused
     agent.set_gone("f2", False, t + 2)  # restarted: its new plans count again
     assert agent.receive(_plan_of(p, v, t + 2, N))
@@ -174,3 +179,27 @@ def test_a_fallback_does_not_dive_through_the_funnel(agent):
     braking, _ = brake_plan(x, N, DT, agent.ocp.quad, agent.cfg.follower)
     assert agent._margin(braking) < agent._margin(out.plan)  # the clearest is flown
     assert agent._margin(braking) < -0.5  # braking alone would sink well below the funnel
+
+
+def test_under_an_autopilot_a_dead_controllers_vehicle_holds_its_last_setpoint_then_lands():
+    cfg = load_config(overrides=["solver.codegen=false", "plant.kind=autopilot"])
+    names = [f"f{i + 1}" for i in range(cfg.scenario.followers)]
+    agent = FollowerAgent(cfg, "f1", landing_spots(cfg)[0], names[1:])
+    t, N = 10, agent.N
+    p = _fly_f2(agent, t)
+    v = np.array([2.0, 0.0, -1.0])
+    plan = _plan_of(p, v, t - 1, N)
+    assert agent.receive(plan)
+    agent.set_gone("f2", True, t)
+    tr, src = agent.track("f2", t)
+    assert src == "brake"
+    target = plan.states[1, :3]  # the last setpoint it was sent
+    assert np.linalg.norm(tr.pos[0] - p) < 0.3  # from where the EKF has it now
+    assert np.linalg.norm(tr.pos[5] - target) < 0.2  # at its last setpoint within a second
+    # still hovering there at the setpoint-loss timeout + the BRAKE hold: 3 s after
+    ap = cfg.autopilot
+    k_land = int(np.ceil((ap.setpoint_timeout_s + 2.0) / DT))
+    assert abs(tr.pos[k_land, 2] - target[2]) < 0.05
+    # then it descends at the land speed
+    assert tr.pos[N, 2] == pytest.approx(target[2] - 0.5 * (N * DT - 3.0), abs=0.05)
+    assert np.all(np.isfinite(tr.vel))
