@@ -225,6 +225,9 @@ class RuntimeCfg:
                        doc="the launcher starts a follower or the shaper whose process "
                            "died during the run again, up to this many times each; it "
                            "rejoins the run under way")
+    secure: bool = _f(False, doc="the secure Zenoh profile: mutual TLS with the run's own "
+                                 "certificate authority (made with openssl) and the router's "
+                                 "access control, each process publishing on its own keys only")
     min_step_s: float = _f(0.0, lo=0.0, hi=10.0,
                            doc="lockstep: a step lasts at least this long, s (slow motion, to "
                                "watch a run live or to fit a fuzz campaign into it)")
@@ -380,6 +383,10 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"predictor.max_age: {cfg.predictor.max_age} is outside the allowed "
                           f"range [0, scenario.horizon={cfg.scenario.horizon}]")
     _validate_network(cfg)
+    if cfg.runtime.secure and cfg.plant.kind == "autopilot":
+        raise ConfigError("runtime.secure: true is not available with plant.kind = "
+                          "'autopilot' (the bridge has no TLS identity yet); use "
+                          "autopilot.signing for its MAVLink links")
     per_step = cfg.scenario.dt * cfg.predictor.meas_rate
     if abs(per_step - round(per_step)) > 1e-9 or round(per_step) < 1 \
             or cfg.plant.substeps % round(per_step):

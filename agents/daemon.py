@@ -254,7 +254,8 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
     truth: dict[int, np.ndarray] = {}
     meas: list[wire.Measurement] = []
     plans: list[wire.Trajectory] = []
-    heard: dict[str, int] = {}  # shaper off: the newest plan step heard from each agent
+    heard: dict[str, int] = {}  # the newest plan step heard from each agent
+    down_since: dict[str, int] = {}  # neighbour -> my step at which its token was seen down
     # the shaper's manifests: step -> copies sent to me by then; handshake j -> the same
     ready: dict[int, int] = {}
     hs_done: dict[int, int] = {}
@@ -438,7 +439,14 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
                 plans = [p for p in plans if not (p.header.step < t
                                                   or p.header.sender in early)]
             for n in agent.neighbours:
-                agent.set_gone(n, n in ever_alive and n not in alive, t)
+                down = n in ever_alive and n not in alive
+                if not down:
+                    down_since.pop(n, None)
+                elif n not in down_since:
+                    down_since[n] = t
+                # a plan computed after its token went down proves its process runs (a token
+                # can flap while a session reconnects); a copy in flight from before does not
+                agent.set_gone(n, down and heard.get(n, -1) < down_since.get(n, t), t)
             for p in usable:
                 agent.receive(wire.trajectory_to_plan(p))
             if rejoin["t0"] is not None and not rejoined:

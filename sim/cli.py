@@ -122,7 +122,7 @@ def cmd_run(args) -> int:
     return 0 if metrics["all_landed"] else 3
 
 
-def _bus_config(args):
+def _bus_config(args, cfg):
     """Loopback by default: the sim's session is the router on 127.0.0.1:PORT and every
     other process its client. `--connect` makes any role (the sim too) a client of a router
     elsewhere (`rdv router`), so the processes of a run can sit on several machines."""
@@ -132,8 +132,19 @@ def _bus_config(args):
         return BusConfig(mode="client", connect=tuple(args.connect))
     if args.router_port is None:
         raise SystemExit("rdv: give --router-port (loopback) or --connect ENDPOINT")
+    router = args.cmd == "sim"
+    if getattr(args, "pki", None):  # the secure profile: mTLS, and the router's access control
+        from agents.security import access_control, tls_extra
+
+        ep = f"tls/127.0.0.1:{args.router_port}"
+        me = {"sim": "sim", "shaper": "shaper"}.get(args.cmd) or args.name
+        extra = tls_extra(Path(args.pki), me, listen=router)
+        if router:
+            extra["access_control"] = access_control(cfg.scenario.followers, args.run_id)
+        return (BusConfig(mode="router", listen=(ep,), extra=extra) if router
+                else BusConfig(mode="client", connect=(ep,), extra=extra))
     ep = f"tcp/127.0.0.1:{args.router_port}"
-    if args.cmd == "sim":
+    if router:
         return BusConfig(mode="router", listen=(ep,))
     return BusConfig(mode="client", connect=(ep,))
 
@@ -151,7 +162,7 @@ def cmd_role(args) -> int:
 
     signal.signal(signal.SIGTERM, stop)
     work = Path(args.work)
-    with ZenohBus(_bus_config(args)) as bus:
+    with ZenohBus(_bus_config(args, cfg)) as bus:
         try:
             if args.cmd == "sim":
                 from sim.simd import run_sim
@@ -249,6 +260,12 @@ def cmd_campaign(args) -> int:
     return campaign_main(args)
 
 
+def cmd_reliability(args) -> int:
+    from sim.reliability import main as reliability_main
+
+    return reliability_main(args)
+
+
 def cmd_bench_scale(args) -> int:
     from sim.bench_scale import main as bench_main
 
@@ -299,6 +316,9 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
         r.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                        help="instead: a router elsewhere, e.g. tcp/10.0.0.1:7447 (repeatable)")
         r.add_argument("--work", required=True, help="directory for this process's record")
+        r.add_argument("--pki", default=None, metavar="DIR",
+                       help="the secure profile: the run's CA and certificates (runtime.secure;"
+                            " the launcher makes them)")
         r.add_argument("--step-timeout", type=float, default=60.0,
                        help="seconds to wait for a step's data before failing")
         r.set_defaults(func=cmd_role)
@@ -344,6 +364,20 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     cp.add_argument("--out", default="runs/campaign")
     cp.add_argument("-q", "--quiet", action="store_true")
     cp.set_defaults(func=cmd_campaign)
+    rb = sub.add_parser("reliability",
+                        help="every fault and attack class; writes the reliability document")
+    _config_arg(rb)
+    rb.add_argument("--profile", choices=("quick", "full"), default="quick",
+                    help="quick: CI's subset; full: the whole campaign (default %(default)s)")
+    rb.add_argument("--out", default="runs/reliability",
+                    help="directory of reliability.json and RELIABILITY.md")
+    rb.add_argument("--doc", default=None, metavar="PATH",
+                    help="also write the document here (default: docs/RELIABILITY.md for "
+                         "--profile full, none for quick)")
+    rb.add_argument("--only", default=None, metavar="KEY,KEY",
+                    help="run only these classes (keys of sim/reliability.py REGISTRY)")
+    rb.add_argument("--jobs", type=int, default=0, help="parallel runs (default: cores)")
+    rb.set_defaults(func=cmd_reliability)
     sc = sub.add_parser("shaper-config", help="read or change a running shaper's link model")
     sc.add_argument("--run-id", required=True)
     sc.add_argument("--connect", default="tcp/127.0.0.1:7447",

@@ -57,3 +57,25 @@ def violations(m: dict) -> list[str]:
     if m["min_hc"] < MIN_HC_M:
         out.append(f"min h_C {m['min_hc']:+.3f} m < {MIN_HC_M} m")
     return out
+
+
+def send_live_changes(port: int, run: str, replies: list, stop) -> None:
+    """Row 10's changes, sent to the running shaper's control key (on the router at
+    127.0.0.1:`port`) as soon as it answers; its replies are appended to `replies`. Returns
+    when all are sent or `stop` (a threading.Event) is set."""
+    import json
+    import time
+
+    from agents import wire
+    from agents.bus import open_client
+
+    with open_client(f"tcp/127.0.0.1:{port}") as bus:
+        for at, network in LIVE_CHANGES:
+            req = json.dumps({"network": network, "at_step": at}).encode()
+            end = time.monotonic() + 60
+            while not stop.is_set() and time.monotonic() < end:
+                got = bus.get(wire.key_shaper_config(run), req, timeout_s=1.0)
+                if got:
+                    replies.append(json.loads(got[0]))
+                    break
+                time.sleep(0.1)

@@ -121,6 +121,11 @@ def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 60
     lives: dict[str, list[int]] = {}  # role -> exit codes of its earlier, restarted lives
     logs = []
     extra = ["--step-timeout", str(step_timeout_s)]
+    if cfg.runtime.secure:  # the run's own CA and one certificate per process
+        from agents.security import make_pki, process_names
+
+        pki = make_pki(work / "pki", process_names(cfg.scenario.followers))
+        extra += ["--pki", str(pki)]
     autopilot = cfg.plant.kind == "autopilot"
     cmds = {role[-1]: role for role in roles}
     base, key_file = 0, None
@@ -148,8 +153,11 @@ def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 60
                 time.sleep(0.3)  # the router listens before its clients connect
         (work / "pids.json").write_text(json.dumps({k: p.pid for k, p in procs.items()}))
         if announce:
-            print(f"rdv: run {run} on tcp/127.0.0.1:{port}; watch it with: rdv status "
-                  f"--run-id {run} --connect tcp/127.0.0.1:{port}", file=sys.stderr)
+            scheme = "tls" if cfg.runtime.secure else "tcp"
+            print(f"rdv: run {run} on {scheme}/127.0.0.1:{port}; watch it with: rdv status "
+                  f"--run-id {run} --connect {scheme}/127.0.0.1:{port}"
+                  + (f" (with the operator's certificate in {work / 'pki'})"
+                     if cfg.runtime.secure else ""), file=sys.stderr)
         end = time.monotonic() + timeout_s
         # a follower or the bridge that dies is the fleet's problem (the others treat the
         # follower as silent; the autopilots' failsafes handle a dead bridge), not the run's
@@ -258,6 +266,26 @@ def _agent_record(work: Path, name: str) -> dict[str, np.ndarray] | None:
     for k in _STEP_KEYS:
         a[k] = a[k][order]
     return a
+
+
+def launch_in_thread(cfg: Config, config_args: list[str], out: Path, run: str, port: int,
+                     timeout_s: float = 300.0):
+    """`launch` on a thread, for a caller that watches or disturbs the run while it goes
+    (tests, campaigns): (the thread, a dict that gets "res" the result or "err" the
+    exception)."""
+    import threading
+
+    box: dict = {}
+
+    def target() -> None:
+        try:
+            box["res"] = launch(cfg, config_args, out, run=run, port=port, timeout_s=timeout_s)
+        except Exception as exc:  # the caller reports it
+            box["err"] = exc
+
+    th = threading.Thread(target=target, name=f"launch-{run}")
+    th.start()
+    return th, box
 
 
 def _merge(cfg: Config, work: Path) -> LaunchResult:

@@ -159,15 +159,20 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
             end = tick_at + (rt.deadline_frac * sc.dt if realtime and t > 0 else timeout_s)
             while True:
                 for n in names:  # a follower whose liveliness is gone is held
-                    if n not in alive and n not in gone_now and n not in inputs:
+                    # on a wall clock an input of the last step proves the process runs,
+                    # whatever its token says (a token can flap as a session reconnects)
+                    running = realtime and last_plan.get(n, (-1, None))[0] >= t - 1
+                    if n not in alive and n not in gone_now and n not in inputs \
+                            and not running:
                         gone_now.add(n)
                         dead.setdefault(n, t)
                         gone_step[n] = t
                         events.append(f"{n}:gone:{t}")
                         log.warning("sim: %s is gone at step %d; its vehicle holds", n, t)
-                    elif n in alive and n in gone_now and (
-                            realtime or (last_plan.get(n, (-1, None))[0] >= max(t - 1, 0)
-                                         and gone_step[n] < t)):
+                    elif n in gone_now and (
+                            (realtime and (n in alive or running))
+                            or (n in alive and last_plan.get(n, (-1, None))[0] >= max(t - 1, 0)
+                                and gone_step[n] < t)):
                         # back: a realtime clock does not wait for it; in lockstep a
                         # restarted agent is waited for again once it keeps up (it sent
                         # an input of the last step: it has rejoined and planned)

@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import threading
 import time
 from pathlib import Path
 
@@ -16,7 +15,7 @@ import numpy as np
 from agents import wire
 from agents.bus import free_port, open_client
 from agents.config import load_config
-from sim.launch import launch
+from sim.launch import launch_in_thread
 from sim.metrics import compute_metrics
 
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
@@ -31,16 +30,7 @@ def _kill_and_wait(tmp_path: Path, run: str, who: str, at_step: int):
     cfg = load_config(PAPER, OVERRIDES, seed=2)
     args = [str(PAPER), "--seed", "2"] + [a for o in OVERRIDES for a in ("--set", o)]
     port = free_port()
-    box: dict = {}
-
-    def target() -> None:
-        try:
-            box["res"] = launch(cfg, args, tmp_path / "run", run=run, port=port, timeout_s=300)
-        except Exception as exc:  # reported below
-            box["err"] = exc
-
-    th = threading.Thread(target=target)
-    th.start()
+    th, box = launch_in_thread(cfg, args, tmp_path / "run", run, port)
     steps: list[int] = []
     procs = tmp_path / "run" / "procs"
     with open_client(f"tcp/127.0.0.1:{port}") as bus:

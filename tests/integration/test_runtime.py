@@ -197,21 +197,9 @@ def test_rdv_router_serves_two_clients_and_stops_on_sigterm():
 
 
 def _launch_in_thread(cfg, args, out, run, port):
-    import threading
+    from sim.launch import launch_in_thread
 
-    from sim.launch import launch
-
-    box: dict = {}
-
-    def target():
-        try:
-            box["res"] = launch(cfg, args, out, run=run, port=port, timeout_s=240)
-        except Exception as exc:  # reported by the caller's assertion
-            box["err"] = exc
-
-    th = threading.Thread(target=target)
-    th.start()
-    return th, box
+    return launch_in_thread(cfg, args, out, run, port, timeout_s=240)
 
 
 def test_a_frozen_follower_rejoins_on_the_realtime_clock_without_stale_steps(tmp_path):

@@ -15,30 +15,15 @@ import numpy as np
 import pytest
 
 from agents import wire
-from agents.bus import BusConfig, ZenohBus, free_port, open_client
+from agents.bus import free_port, open_client
 from agents.config import load_config
-from sim.faults import KNOWN, LIVE_CHANGES, ROWS, violations
+from sim.faults import KNOWN, LIVE_CHANGES, ROWS, send_live_changes, violations
 from sim.launch import launch
 from sim.metrics import compute_metrics
 from sim.runner import run_inproc
 
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
 LIVE = "10_changed_live"
-
-
-def _send_changes(port: int, run: str, replies: list, stop: threading.Event) -> None:
-    """Send row 10's changes to the shaper as soon as it answers; keep its replies."""
-    stop.wait(1.0)  # the router (inside the sim process) is up
-    with ZenohBus(BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))) as bus:
-        for at, network in LIVE_CHANGES:
-            req = json.dumps({"network": network, "at_step": at}).encode()
-            end = time.monotonic() + 60
-            while not stop.is_set() and time.monotonic() < end:
-                got = bus.get(wire.key_shaper_config(run), req, timeout_s=1.0)
-                if got:
-                    replies.append(json.loads(got[0]))
-                    break
-                time.sleep(0.1)
 
 
 def run_row(row: str, seed: int, out: Path):
@@ -48,7 +33,7 @@ def run_row(row: str, seed: int, out: Path):
     port, run = free_port(), f"row{row.split('_')[0]}s{seed}"
     replies: list = []
     stop = threading.Event()
-    sender = threading.Thread(target=_send_changes, args=(port, run, replies, stop))
+    sender = threading.Thread(target=send_live_changes, args=(port, run, replies, stop))
     if row == LIVE:
         sender.start()
     try:
