@@ -132,6 +132,11 @@ class SolverCfg:
     max_shift_steps: int = _f(20, lo=0, hi=1000,
                               doc="failed solves in a row flown on the shifted previous plan "
                                   "before braking to a hover")
+    max_fallback_steps: int = _f(10, lo=0, hi=1000,
+                                 doc="after this many steps in a row on the fallback ladder "
+                                     "a follower stops publishing setpoints, so that its "
+                                     "autopilot's setpoint-loss failsafe takes over (0: "
+                                     "never)")
     codegen: bool = _f(False, doc="compile the NLP functions to C (cached on disk; "
                                  "the first build of a problem takes ~20 s)")
     mu_init: float = _f(1e-1, lo=1e-9, hi=10.0, doc="initial barrier parameter (warm starts)")

@@ -23,7 +23,7 @@ import numpy as np
 from agents import wire
 from agents.bus import Bus
 from agents.config import Config
-from agents.follower import LEADER, MODE_LANDED, FollowerAgent
+from agents.follower import FALLBACK_MODES, LEADER, MODE_LANDED, FollowerAgent
 from agents.leader import LeaderAgent
 from agents.models import QPOS, QVEL, QuadParams, quad_rhs_np
 from agents.rendezvous import follower_names, landing_spots
@@ -180,7 +180,7 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
     # the start of the run, so they are taken from the first manifests heard on (and again
     # from a restarted shaper's first).
     rejoin: dict[str, int | None] = {"t0": None, "meas": None, "copies": None,
-                                     "shaper_life": None}
+                                     "shaper_life": None, "sim_life": None}
     alive: set[str] = set()
     ever_alive: set[str] = set()
     gone_seen: list[tuple[str, float]] = []  # (agent, CLOCK_MONOTONIC s) tokens seen lost
@@ -203,6 +203,8 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
             back_pending.add(who)
             if who == SHAPER:  # its counts start again from 0
                 rejoin["shaper_life"] = 1
+            if who == wire.WORLD:  # it resumes from its checkpoint: my last inputs again
+                rejoin["sim_life"] = 1
         if up:
             ever_alive.add(who)
         elif who in ever_alive:
@@ -264,6 +266,9 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
     tick: int | None = None
     tick_seen = 0.0
     last_step, skipped = -1, 0
+    in_fallback, withheld = 0, 0  # fallbacks in a row; steps whose setpoint was withheld
+    fused: dict[str, float] = {}  # target -> stamp of the newest measurement fused
+    dup_meas = 0
     waiting_since = time.monotonic()
     first_heard = False
     rejoined = False
@@ -351,6 +356,11 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
                     if tick is None or msg.header.step > tick:
                         tick_seen = time.monotonic()
                     tick, tick_meas = msg.header.step, int(msg.totals[order + 1])
+                    if rejoin["sim_life"]:
+                        rejoin["sim_life"] = None
+                        again = pub.again(wire.key_input(run, name))
+                        log.warning("%s: the sim was restarted (resuming at step %d); my "
+                                    "last %d inputs sent again", name, tick, again)
                     if rejoin["t0"] is not None and rejoin["meas"] is None:
                         rejoin["meas"] = tick_meas - n_meas  # those sent before I was here
                 elif isinstance(msg, wire.Manifest):
@@ -425,7 +435,11 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
                                                      max(o.iterations, -1), -1.0))
                 rec["busy_ms"].append((time.perf_counter() - busy0) * 1e3)
                 continue
-            for m in meas:
+            for m in sorted(meas, key=lambda m: m.header.stamp):
+                if m.header.stamp <= fused.get(m.target, -np.inf):
+                    dup_meas += 1  # a restarted sim publishes the step it resumes again
+                    continue
+                fused[m.target] = m.header.stamp
                 if m.target == LEADER:
                     agent.observe_leader(m.header.stamp, m.z)
                 else:
@@ -482,7 +496,16 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
                                                  _ms(o.landing_error)))
             if autopilot and out.plan is not None and not landed:
                 att_plan = np.asarray(out.plan[1, 6:9], float).copy()
-            if not landed:  # the bridge's reference: x̂*(1|t), due at t+1
+            # the ladder's last rung: after max_fallback_steps fallbacks in a row no more
+            # setpoints, so that the autopilot's own failsafe acts (the bridge goes stale)
+            in_fallback = in_fallback + 1 if out.mode in FALLBACK_MODES else 0
+            limit = cfg.solver.max_fallback_steps
+            withhold = 0 < limit < in_fallback
+            if withhold and in_fallback == limit + 1:
+                log.warning("%s: step %d: %d fallbacks in a row; setpoints withheld so that "
+                            "the autopilot's failsafe acts", name, t, limit)
+            withheld += int(withhold and not landed)
+            if not landed and not withhold:  # the bridge's reference: x̂*(1|t), due at t+1
                 sp = setpoint_of(out.plan, u_plan, agent.ocp.quad)
                 pub.at(t, (t + 1) * sc.dt).put(wire.key_setpoint(run, name),
                                                lambda h, sp=sp: wire.Setpoint(h, *sp))
@@ -501,9 +524,12 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
         arrays["gone_names"] = np.array([n for n, _ in gone_seen])
         arrays["gone_mono_s"] = np.array([s for _, s in gone_seen])
     np.savez(out_dir / f"agent_{name}.npz", rejects=np.array(
-        [inbox.rejects.count(r) for r in wire.REASONS]), skipped=np.array(skipped), **arrays)
+        [inbox.rejects.count(r) for r in wire.REASONS]), skipped=np.array(skipped),
+        setpoints_withheld=np.array(withheld), **arrays)
     if steplog is not None:
         steplog.close(remove=True)
+    if dup_meas:
+        log.info("%s: %d measurements seen twice were not fused again", name, dup_meas)
     log.info("%s done: %d steps (%d skipped), rejected %s", name, len(rec["step"]), skipped,
              {k: v for k, v in inbox.rejects.as_dict().items() if v})
     return 0

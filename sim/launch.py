@@ -26,6 +26,7 @@ from agents.follower import LEADER
 from agents.rendezvous import follower_names, landing_spots, theorem2
 from agents.steplog import read_steps
 from sim.shaperd import merge_accounts
+from sim.simd import CHECKPOINT
 
 log = logging.getLogger(__name__)
 
@@ -113,6 +114,7 @@ def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 60
     """
     work = out / "procs"
     work.mkdir(parents=True, exist_ok=True)
+    (work / CHECKPOINT).unlink(missing_ok=True)  # a fresh run resumes nothing
     run = run or f"r{os.getpid()}"
     port = port or free_port()
     roles = [["sim"], *([["shaper"]] if cfg.runtime.shaper else []), ["agent", LEADER]] + \
@@ -163,14 +165,17 @@ def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 60
         # follower as silent; the autopilots' failsafes handle a dead bridge), not the run's
         followers = set(follower_names(cfg.scenario.followers)) | {wire.BRIDGE}
         # the bridge serves until stopped: the run is over when every other process is
+        # the sim resumes from its checkpoint (direct plant: the autopilots' JSBSim state is
+        # not checkpointed)
         restarts = dict.fromkeys([*follower_names(cfg.scenario.followers),
-                                  *([SHAPER] if cfg.runtime.shaper else [])], 0)
+                                  *([SHAPER] if cfg.runtime.shaper else []),
+                                  *([] if autopilot else ["sim"])], 0)
         sim_done: float | None = None
         while any(p.poll() is None for k, p in procs.items() if k != wire.BRIDGE):
             failed = {k: p.returncode for k, p in procs.items()
                       if p.poll() is not None and p.returncode != 0}
             sim_up = procs["sim"].poll() is None  # no restart once the run is over
-            for k in [k for k in failed if sim_up and restarts.get(k, -1) in
+            for k in [k for k in failed if (sim_up or k == "sim") and restarts.get(k, -1) in
                       range(cfg.runtime.restarts)]:
                 restarts[k] += 1  # a supervisor's restart: it rejoins the run under way
                 log.warning("%s exited with %s: restarting it (%d of %d)", k,
@@ -382,6 +387,7 @@ def _runtime_report(cfg: Config, sim: dict, work: Path, shaper: dict) -> dict:
             "missed": int(np.isnan(col).sum()) if out["clock"] == "realtime" else 0,
             "late_inputs": int(sim["late"][j]),
             "skipped_steps": int(ag.get("skipped", 0)),
+            "setpoints_withheld": int(ag.get("setpoints_withheld", 0)),
             "input_latency_ms_p50": float(np.median(ok) * 1e3) if ok.size else float("nan"),
             "input_latency_ms_max": float(ok.max() * 1e3) if ok.size else float("nan"),
             "busy_ms_p50": float(np.median(busy)) if busy.size else float("nan"),

@@ -383,6 +383,11 @@ PROCESS_FAULTS: dict[str, ProcessFault] = {
         description="f3's process killed and started again by the launcher "
                     "(runtime.restarts): it joins the run under way, waits for fresh plans, "
                     "plans and lands; caught = it decided again and landed"),
+    "SIGKILL sim + restart": ProcessFault(
+        victim="sim", overrides=_RESTART, caught=_all_landed,
+        description="the sim (world, clock and the run's router) killed and started again: "
+                    "it resumes from the checkpoint of its last step, the others reconnect "
+                    "and send their last inputs again; caught = every follower landed"),
     "SIGKILL shaper + restart": ProcessFault(
         victim="shaper", overrides=_RESTART, caught=_all_landed,
         description="the shaper killed and started again: every agent sends its last two "
@@ -395,8 +400,8 @@ KNOWN_LIMITS = (
     "can make two live followers that swerve round its braking vehicle, each planning on "
     "the other's one-step-old plan, pass at 0.92-0.97 R (seeds 1-3, kill at step 8; "
     "seed 2, kills at steps 5-18: at least 0.917 R). The kills here are at steps 14-20.",
-    "The sim (the world and the run's router) is not restarted: a killed sim ends the run "
-    "with an error; every other process's record up to then stays in procs/.",
+    "The sim resumes from its checkpoint with the direct plant only: under the autopilot "
+    "plant (JSBSim state not checkpointed) a killed sim ends the run with an error.",
 )
 
 

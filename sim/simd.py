@@ -10,6 +10,7 @@ same trajectories.
 from __future__ import annotations
 
 import logging
+import pickle
 import queue
 import time
 from pathlib import Path
@@ -26,6 +27,25 @@ from agents.rendezvous import follower_names
 from sim.world import Measurements, World
 
 log = logging.getLogger(__name__)
+
+
+CHECKPOINT = "sim.ckpt"  # the world and the record so far, after every step (direct plant)
+
+
+def _save_checkpoint(path: Path, state: dict) -> None:
+    """Replace the checkpoint whole (a kill never leaves half of one)."""
+    tmp = path.with_suffix(".tmp")
+    tmp.write_bytes(pickle.dumps(state, protocol=pickle.HIGHEST_PROTOCOL))
+    tmp.replace(path)
+
+
+def _load_checkpoint(path: Path, run: str) -> dict | None:
+    """The checkpoint a killed sim of this run left (the run's own file: pickle is trusted
+    here as the process's own memory is), or None."""
+    if not path.exists():
+        return None
+    state = pickle.loads(path.read_bytes())
+    return state if isinstance(state, dict) and state.get("run") == run else None
 
 
 def _world_rng(seed: int) -> np.random.Generator:
@@ -129,15 +149,33 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
         else:
             wait_for(lambda: need <= alive, max(timeout_s, STARTUP_S),
                      "every process to come up")
-        first = world.warmup_measurements(names)
-        first.extend(world.measure(names))
-        meas = first
-        landed = np.zeros(len(names), bool)
-        dead: dict[str, int] = {}  # follower -> step its process was first seen gone
-        gone_step: dict[str, int] = {}  # follower -> step it was last seen gone
-        gone_now: set[str] = set()
-        t0 = time.monotonic() + 0.1
-        for t in range(S):
+        ckpt = out_dir / CHECKPOINT
+        resume = None if autopilot else _load_checkpoint(ckpt, run)
+        if resume is None:
+            first = world.warmup_measurements(names)
+            first.extend(world.measure(names))
+            meas = first
+            landed = np.zeros(len(names), bool)
+            dead: dict[str, int] = {}  # follower -> step its process was first seen gone
+            gone_step: dict[str, int] = {}  # follower -> step it was last seen gone
+            gone_now: set[str] = set()
+            t_start = 0
+        else:  # a restarted sim: on from the last step its killed life completed
+            world, meas, landed = resume["world"], resume["meas"], resume["landed"]
+            dead, gone_step, gone_now = resume["dead"], resume["gone_step"], resume["gone_now"]
+            for mine, theirs in ((xs, "xs"), (xls, "xls"), (fps, "fps"), (fpls, "fpls"),
+                                 (landed_rec, "landed_rec"), (latency, "latency"),
+                                 (tick_late, "tick_late"), (step_s, "step_s"),
+                                 (events, "events")):
+                mine[:] = resume[theirs]
+            last_plan.update(resume["last_plan"])
+            late.update(resume["late"])
+            sent[:] = resume["sent"]
+            t_start = steps = resume["t_next"]
+            events.append(f"sim:resumed:{t_start}")
+            log.warning("sim: resuming the run at step %d from its checkpoint", t_start)
+        t0 = time.monotonic() + 0.1 - t_start * sc.dt
+        for t in range(t_start, S):
             if realtime:
                 tick_at = t0 + t * sc.dt
                 time.sleep(max(0.0, tick_at - time.monotonic()))
@@ -234,10 +272,20 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
             fps.extend(fine_p)
             fpls.extend(fine_pl)
             steps = t + 1
+            if not autopilot:  # what a restarted sim goes on from
+                _save_checkpoint(ckpt, {
+                    "run": run, "t_next": steps, "world": world, "meas": meas,
+                    "landed": landed, "dead": dead, "gone_step": gone_step,
+                    "gone_now": gone_now, "xs": xs, "xls": xls, "fps": fps, "fpls": fpls,
+                    "landed_rec": landed_rec, "latency": latency, "tick_late": tick_late,
+                    "step_s": step_s, "events": events, "last_plan": last_plan, "late": late,
+                    "sent": sent})
             if progress is not None:
                 progress(steps, S)
             if (landed.all() and rt.stop_when_landed) or steps == S:
                 break
+        if not autopilot:
+            ckpt.unlink(missing_ok=True)  # the run is over: nothing to resume
     finally:
         try:
             put(wire.key_ack(run, wire.WORLD), lambda h: wire.StepAck(h, steps), steps,

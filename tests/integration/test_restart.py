@@ -102,3 +102,30 @@ def test_a_killed_shaper_is_restarted_and_the_run_goes_on(tmp_path):
     assert all(a["landed"] for a in m["agents"].values()), m["agents"]
     assert m["min_pair_distance_m"] >= 0.95 * m["R"]
     assert m["min_hc"] >= -0.05
+
+
+def test_a_killed_sim_is_restarted_and_resumes_from_its_checkpoint(tmp_path):
+    """The sim (the world, the clock and the run's router) killed mid-run: the launcher starts
+    it again, it resumes from the checkpoint of the last step it completed, the others
+    reconnect to its router and send their last inputs again, and the record is whole."""
+    res, killed_at, first_pid, procs = _kill_and_wait(tmp_path, "rsim", "sim", 10)
+    assert json.loads((procs / "restarts.json").read_text()) == {"sim": [-signal.SIGKILL]}
+    assert json.loads((procs / "pids.json").read_text())["sim"] != first_pid
+    assert not (procs / "sim.ckpt").exists()  # the finished run leaves none behind
+    events = [str(e) for e in np.load(procs / "sim.npz")["events"]]
+    resumed = [int(e.split(":")[2]) for e in events if e.startswith("sim:resumed")]
+    assert len(resumed) == 1 and killed_at - 1 <= resumed[0] <= killed_at + 1
+    for n in ("leader", "f1", "f6"):
+        assert "the sim was restarted" in (procs / f"{n}.log").read_text(), n
+    # one state per step from 0 to the end, the world continuous across the restart
+    x = res.record["x"]
+    steps = res.record["modes"].shape[0]
+    assert x.shape[0] == steps + 1
+    # every step's displacement is its velocities' (trapezoid): no jump at the resume
+    dt = float(res.record["dt"])
+    flown = np.diff(x[:, :, :3], axis=0) - 0.5 * dt * (x[:-1, :, 3:6] + x[1:, :, 3:6])
+    assert np.abs(flown).max() < 0.1
+    m = compute_metrics(res.record, res.config.to_dict(), res.comm.totals())
+    assert all(a["landed"] for a in m["agents"].values()), m["agents"]
+    assert m["min_pair_distance_m"] >= 0.95 * m["R"]
+    assert m["min_hc"] >= -0.05

@@ -153,3 +153,27 @@ def test_killing_one_follower_its_stream_stops_and_its_vehicle_fails_safe(tmp_pa
     assert all(a["landed"] for a in others.values()), others
     assert not m["agents"]["f3"]["landed"]
     assert m["min_pair_distance_m"] >= 0.9 * cfg.safety.R
+
+
+def test_when_every_solve_fails_setpoints_stop_and_the_autopilots_fail_safe(tmp_path) -> None:
+    """The fallback ladder to its last rung: every solve fails (injected), each follower
+    brakes, and after solver.max_fallback_steps fallbacks in a row it withholds its
+    setpoints, so the bridge goes stale and each autopilot's setpoint-loss failsafe (BRAKE,
+    then LAND) takes the vehicle; nobody comes near anybody."""
+    limit, steps = 5, 30
+    sets = (f"scenario.max_steps={steps}", "solver.inject_failures=1.0",
+            f"solver.max_fallback_steps={limit}")
+    cfg, res, m = _run(0, tmp_path / "run", sets)
+    modes = res.record["modes"]
+    assert np.all(np.isin(modes, ["fallback_shifted", "fallback_brake", "fallback_iterate"]))
+    ap = res.runtime["autopilot"]["vehicles"]
+    for n, a in res.runtime["agents"].items():
+        if n == "leader":
+            continue
+        assert a["setpoints_withheld"] == steps - limit, (n, a)
+        brake = _mode_times(ap[n]["mode_log"], "BRAKE")
+        assert brake, (n, ap[n]["mode_log"])
+        # its setpoints stopped after step `limit`; the failsafe followed within its timeout
+        assert brake[0] <= (limit + 1) * cfg.scenario.dt + cfg.autopilot.setpoint_timeout_s \
+            + 0.5, (n, brake)
+    assert m["min_pair_distance_m"] >= 0.9 * cfg.safety.R
