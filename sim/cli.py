@@ -128,8 +128,14 @@ def _bus_config(args, cfg):
     elsewhere (`rdv router`), so the processes of a run can sit on several machines."""
     from agents.bus import BusConfig
 
-    if args.connect:
-        return BusConfig(mode="client", connect=tuple(args.connect))
+    if args.connect:  # a router elsewhere (`rdv router`), with this process's certificate
+        extra = {}
+        if getattr(args, "pki", None):
+            from agents.security import tls_extra
+
+            me = {"sim": "sim", "shaper": "shaper"}.get(args.cmd) or args.name
+            extra = tls_extra(Path(args.pki), me, listen=False)
+        return BusConfig(mode="client", connect=tuple(args.connect), extra=extra)
     if args.router_port is None:
         raise SystemExit("rdv: give --router-port (loopback) or --connect ENDPOINT")
     router = args.cmd == "sim"
@@ -187,13 +193,37 @@ def cmd_router(args) -> int:
 
     from agents.bus import BusConfig, ZenohBus
 
+    extra = {}
+    if args.pki:  # the secure profile: mTLS with the fleet's CA, and its access control
+        from agents.security import access_control, tls_extra
+
+        if not all(ep.startswith("tls/") for ep in args.listen):
+            raise SystemExit("rdv router: with --pki every --listen endpoint must be tls/...")
+        extra = {**tls_extra(Path(args.pki), "router", listen=True),
+                 "access_control": access_control(args.followers, args.run_id)}
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    with ZenohBus(BusConfig(mode="router", listen=tuple(args.listen))):
+    with ZenohBus(BusConfig(mode="router", listen=tuple(args.listen), extra=extra)):
         log.warning("router listening on %s", ", ".join(args.listen))
         while not stop.wait(0.5):
             pass
+    return 0
+
+
+def cmd_pki(args) -> int:
+    """`rdv pki DIR`: the CA and a certificate per process of a fleet (router, sim, shaper,
+    bridge, operator, leader, f1..fN), for the secure profile across machines."""
+    from agents.security import PKIError, make_pki, process_names
+
+    try:
+        out = make_pki(Path(args.dir), ["router", *process_names(args.followers)],
+                       days=args.days)
+    except PKIError as exc:
+        print(f"rdv pki: {exc}", file=sys.stderr)
+        return 2
+    print(f"CA and certificates in {out}/ (keys mode 0600): give each machine ca.pem and "
+          "its processes' <name>.pem/.key, and pass --pki DIR to `rdv router` and the roles")
     return 0
 
 
@@ -325,7 +355,18 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     rt = sub.add_parser("router", help="a Zenoh router (agents on several machines)")
     rt.add_argument("--listen", action="append", default=[], required=True,
                     metavar="ENDPOINT", help="e.g. tcp/0.0.0.0:7447 (repeatable)")
+    rt.add_argument("--pki", default=None, metavar="DIR",
+                    help="the secure profile: the fleet's CA and certificates (`rdv pki`)")
+    rt.add_argument("--followers", type=int, default=6,
+                    help="with --pki: the fleet's size, for its access control")
+    rt.add_argument("--run-id", default="*",
+                    help="with --pki: the run whose keys the access control covers")
     rt.set_defaults(func=cmd_router)
+    pk = sub.add_parser("pki", help="a fleet's CA and one certificate per process (openssl)")
+    pk.add_argument("dir", help="where the CA and the certificates go")
+    pk.add_argument("--followers", type=int, default=6)
+    pk.add_argument("--days", type=int, default=30, help="validity of the certificates")
+    pk.set_defaults(func=cmd_pki)
     sub.add_parser("bridge", add_help=False,
                    help="the MAVLink bridge (a daemon; `rdv bridge --help`)")
     rp = sub.add_parser("report", help="a run's summary table (landing, distances, links...)")

@@ -92,3 +92,47 @@ def test_a_peer_without_a_valid_certificate_cannot_connect(router, pki):
         ZenohBus(BusConfig(mode="client", connect=(router,)))  # no certificate
     with pytest.raises(Exception, match="connect"):
         _client(router, rogue, "f1")  # a certificate from another CA, same name
+
+
+def test_rdv_pki_and_a_secure_rdv_router_for_a_fleet_on_several_machines(tmp_path):
+    """`rdv pki` makes a fleet's certificates; `rdv router --pki` (its own process, as on a
+    ground station) enforces mTLS and the fleet's access control for clients elsewhere."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    d = tmp_path / "pki"
+    rc = subprocess.run([sys.executable, "-m", "sim.cli", "pki", str(d), "--followers", "2"],
+                        capture_output=True, text=True, timeout=120)
+    assert rc.returncode == 0, rc.stderr
+    assert {"router.pem", "sim.pem", "f1.key", "operator.pem"} <= {p.name for p in d.iterdir()}
+    ep = f"tls/127.0.0.1:{free_port()}"
+    refused = subprocess.run([sys.executable, "-m", "sim.cli", "router", "--listen",
+                              ep.replace("tls/", "tcp/"), "--pki", str(d)],
+                             capture_output=True, text=True, timeout=60)
+    assert refused.returncode != 0 and "tls/" in refused.stderr
+    router = subprocess.Popen([sys.executable, "-m", "sim.cli", "router", "--listen", ep,
+                               "--pki", str(d), "--followers", "2", "--run-id", "r9"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              start_new_session=True)
+    try:
+        f1 = f2 = None
+        end = time.monotonic() + 60
+        while f1 is None and time.monotonic() < end and router.poll() is None:
+            try:
+                f1 = _client(ep, d, "f1")
+            except Exception:
+                time.sleep(0.2)
+        assert f1 is not None, "could not connect to the router"
+        f2 = _client(ep, d, "f2")
+        with f1, f2:
+            got = Got()
+            f2.subscribe("rdv/r9/**", got)
+            time.sleep(0.5)
+            _fire(f1, ["rdv/r9/traj/f1", "rdv/r9/traj/f2", "rdv/r9/clock"])
+        assert "rdv/r9/traj/f1" in got.keys
+        assert not {"rdv/r9/traj/f2", "rdv/r9/clock"} & set(got.keys)
+    finally:
+        os.killpg(router.pid, signal.SIGTERM)
+        router.wait(timeout=10)
