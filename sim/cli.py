@@ -302,6 +302,12 @@ def cmd_bench_scale(args) -> int:
     return bench_main(args)
 
 
+def cmd_bench_startup(args) -> int:
+    from sim.bench_startup import main as bench_main
+
+    return bench_main(args)
+
+
 def cmd_bench_autopilot(args) -> int:
     from sim.bench_autopilot import main as bench_main
 
@@ -441,6 +447,11 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     ba.add_argument("--seconds", type=float, default=5.0,
                     help="length of each stream measurement, s")
     ba.set_defaults(func=cmd_bench_autopilot)
+    bu = sub.add_parser("bench-startup",
+                        help="agent process start-up time and resident memory per fleet")
+    bu.add_argument("--repeats", type=int, default=3, help="starts per fleet")
+    bu.add_argument("--out", default="bench/startup.json")
+    bu.set_defaults(func=cmd_bench_startup)
     bs = sub.add_parser("bench-scale",
                         help="follower solve times for 5, 11, 23 neighbours, fatrop vs ipopt")
     bs.add_argument("--neighbours", type=int, nargs="+", default=[5, 11, 23],
