@@ -27,7 +27,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter
 
 __all__ = [
     "BOAT_NU",
@@ -265,21 +264,35 @@ def cv_matrices(dt: float, q_acc: float) -> tuple[np.ndarray, np.ndarray]:
 # --- filters --------------------------------------------------------------------------------
 
 
-class _ModelEKF(ExtendedKalmanFilter):
-    """filterpy EKF whose state propagation is a model callback with an explicit step dt."""
+def _model_ekf(dim_x: int, dim_z: int, fx):
+    """A filterpy EKF whose state propagation is a model callback with an explicit step dt.
 
-    def __init__(self, dim_x: int, dim_z: int, fx) -> None:
-        super().__init__(dim_x, dim_z)
-        self._fx = fx  # (x (n,), dt) -> x_next (n,)
-        self._dt = 0.0
+    filterpy (with scipy behind it) is imported on first use, not with this module: the wire
+    codec imports the plan layout from here, and the sim, the shaper, the bridge and the
+    tools would otherwise pay over half a second of imports they never use."""
+    global _MODEL_EKF
+    if _MODEL_EKF is None:
+        from filterpy.kalman import ExtendedKalmanFilter
 
-    def predict_x(self, u=0) -> None:  # filterpy signature; no control input
-        self.x = self._fx(self.x[:, 0], self._dt).reshape(-1, 1)
+        class _ModelEKF(ExtendedKalmanFilter):
+            def __init__(self, dim_x: int, dim_z: int, fx) -> None:
+                super().__init__(dim_x, dim_z)
+                self._fx = fx  # (x (n,), dt) -> x_next (n,)
+                self._dt = 0.0
 
-    def propagate(self, dt: float, F: np.ndarray, Q: np.ndarray) -> None:
-        """One prediction step: F must be the Jacobian at the current (pre-step) state."""
-        self.F, self.Q, self._dt = F, Q, dt
-        self.predict()
+            def predict_x(self, u=0) -> None:  # filterpy signature; no control input
+                self.x = self._fx(self.x[:, 0], self._dt).reshape(-1, 1)
+
+            def propagate(self, dt: float, F: np.ndarray, Q: np.ndarray) -> None:
+                """One prediction step: F is the Jacobian at the current (pre-step) state."""
+                self.F, self.Q, self._dt = F, Q, dt
+                self.predict()
+
+        _MODEL_EKF = _ModelEKF
+    return _MODEL_EKF(dim_x, dim_z, fx)
+
+
+_MODEL_EKF = None
 
 
 def _check_time(t: float, what: str) -> float:
@@ -302,7 +315,7 @@ class _PredictorBase:
     _dim_z: int
 
     def __init__(self) -> None:
-        self._ekf = _ModelEKF(self._dim_x, self._dim_z, self._fx)
+        self._ekf = _model_ekf(self._dim_x, self._dim_z, self._fx)
         self._ekf.H = np.eye(self._dim_z, self._dim_x)
         self._t: float | None = None
 
