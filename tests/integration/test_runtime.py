@@ -245,8 +245,10 @@ def test_a_frozen_follower_rejoins_on_the_realtime_clock_without_stale_steps(tmp
     f3 = np.load(tmp_path / "procs" / "agent_f3.npz")
     k = np.asarray(f3["step"])
     gap = np.flatnonzero(np.diff(k) > 1)
-    assert len(gap) == 1 and k[gap[0] + 1] >= back[0] - 1  # first step after: a current tick
-    assert int(f3["skipped"]) == k[gap[0] + 1] - k[gap[0]] - 1 >= 10
+    # it skips what it slept through: waking, it may still take one tick of the backlog its
+    # transport hands over first, then a current one
+    assert 1 <= len(gap) <= 2 and k[gap[-1] + 1] >= back[0] - 1
+    assert int(f3["skipped"]) == int(np.sum(k[gap + 1] - k[gap] - 1)) >= 10
     assert res.runtime["agents"]["f3"]["missed"] >= 10
     m = compute_metrics(res.record, cfg.to_dict(), res.comm.totals())
     assert m["agents"]["f3"]["landed"] and m["all_landed"]
