@@ -46,7 +46,8 @@ def _start(argv: list[str], log: Path) -> subprocess.Popen:
                             stderr=subprocess.STDOUT, start_new_session=True)
 
 
-def _stop(p: subprocess.Popen) -> None:
+def stop_process(p: subprocess.Popen) -> None:
+    """SIGTERM a process group started by us, SIGKILL after 10 s; reaped either way."""
     if p.poll() is None:
         os.killpg(p.pid, signal.SIGTERM)
         try:
@@ -121,7 +122,7 @@ def latency(config: str, work: Path, n: int = 1000, rate_hz: float = 200.0) -> d
                         tok.undeclare()
     finally:
         for p in reversed(procs):
-            _stop(p)
+            stop_process(p)
     return out
 
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 import platform
-import signal
 import subprocess
 import sys
 import tempfile
@@ -20,6 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
+from sim.bench_runtime import stop_process
+from sim.fuzz import _rss_kb
+
 ROOT = Path(__file__).resolve().parents[1]
 FLEETS = {"paper (6 followers)": "config/paper.toml",
           "scale12 (12 followers)": "config/scale12.toml",
@@ -28,13 +30,8 @@ TARGETS = {"startup_s": 3.0, "rss_mb": 250.0}
 
 
 def _rss_mb(pid: int) -> float | None:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    except OSError:
-        return None
-    return None
+    kb = _rss_kb(pid)
+    return None if kb is None else kb / 1024.0
 
 
 def measure(config: str, agent: str, repeats: int, hold_s: float = 2.0) -> dict:
@@ -68,12 +65,7 @@ def measure(config: str, agent: str, repeats: int, hold_s: float = 2.0) -> dict:
                 rss_up.append(rss[0])
                 rss_max.append(max(rss))
             finally:
-                os.killpg(p.pid, signal.SIGTERM)
-                try:
-                    p.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    os.killpg(p.pid, signal.SIGKILL)
-                    p.wait()
+                stop_process(p)
     return {"startup_s": {"median": float(np.median(startup)), "max": float(max(startup)),
                           "all": [round(v, 3) for v in startup]},
             "rss_mb_at_up": float(np.median(rss_up)), "rss_mb_max": float(max(rss_max))}
