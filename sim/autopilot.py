@@ -227,6 +227,8 @@ class EmulatedAutopilot:
         self._intervals[mav.MAVLINK_MSG_ID_HOME_POSITION] = 1.0
         self._next = {mid: 0.0 for mid in self._intervals}
         self._next_hb = 0.0
+        self._due_t = 0.0  # earliest of _next_hb and the finite streams' _next: before it,
+        # _emit_due has nothing to do (it runs at the control rate, the streams at <= 50 Hz)
         self._refusal = ("", -math.inf)
         self._closed = False
         self.last_target_ms: int | None = None  # time_boot_ms of the last accepted target
@@ -367,7 +369,7 @@ class EmulatedAutopilot:
             self.ctrl.reset()
             return
         out = self.ctrl.update(x, q.rates_flu(), sp, dt, integrate=not q.landed)
-        if not np.all(np.isfinite(out.thrusts_n)):  # never hand JSBSim a non-finite force
+        if not all(map(math.isfinite, out.thrusts_n.tolist())):  # never hand JSBSim NaN/inf
             self.counters.control_faults += 1
             self.ctrl.reset()
             return
@@ -663,6 +665,7 @@ class EmulatedAutopilot:
             else:
                 self._intervals[mid] = max(us * 1e-6, 0.02)
             self._next[mid] = self._t
+            self._due_t = -math.inf  # re-plan at the next control step
             return c.MAV_RESULT_ACCEPTED
         if cmd == c.MAV_CMD_GET_MESSAGE_INTERVAL:
             mid = int(p[0])
@@ -798,13 +801,20 @@ class EmulatedAutopilot:
 
     def _emit_due(self) -> None:
         t = self._t
+        if t < self._due_t:
+            return
         if t >= self._next_hb:
             self._next_hb = t + 1.0 / self.settings.heartbeat_hz
             self._send_heartbeat()
+        due = self._next_hb
         for mid, iv in self._intervals.items():
-            if t >= self._next[mid] and not math.isinf(iv):
+            if math.isinf(iv):
+                continue
+            if t >= self._next[mid]:
                 self._next[mid] = max(self._next[mid] + iv, t)
                 self._send_by_id(mid)
+            due = min(due, self._next[mid])
+        self._due_t = due
 
     def _send_heartbeat(self) -> None:
         base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav.MAV_MODE_FLAG_STABILIZE_ENABLED

@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import select
 import socket
 import threading
@@ -177,6 +178,7 @@ def _physics(n: int = 6, seconds: float = 5.0, decimation: int = 2) -> dict:
     s = AutopilotSettings(rate_hz=400.0, control_decimation=decimation)
     with AutopilotFleet(n, base, s, start_enu=starts, airborne=True) as fleet:
         fleet.advance(0.5)  # settle
+        load = os.getloadavg()[0]  # a shared 2-core machine: the figure depends on it
         t0 = time.perf_counter()
         for _ in range(round(seconds / 0.02)):
             fleet.advance(0.02)
@@ -186,7 +188,8 @@ def _physics(n: int = 6, seconds: float = 5.0, decimation: int = 2) -> dict:
     return {"vehicles": n, "rate_hz": s.rate_hz, "control_hz": s.rate_hz / s.control_decimation,
             "sim_s": seconds, "wall_s": wall, "vehicle_steps_per_s": steps / wall,
             "steps_per_s_per_vehicle": steps / wall / n, "realtime_factor": seconds / wall,
-            "target_realtime_factor": 10.0, "hover_max_z_error_m": drift}
+            "target_realtime_factor": 10.0, "hover_max_z_error_m": drift,
+            "load_avg_1min_before": load}
 
 
 def main(args: Any) -> int:

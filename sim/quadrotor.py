@@ -180,6 +180,14 @@ class JSBSimQuad:
             "external_reactions/yaw/magnitude-lbsft", "external_reactions/drag/x",
             "external_reactions/drag/y", "external_reactions/drag/z",
             "external_reactions/drag/magnitude")]
+        self._rotor_nodes = tuple(self._nodes[:4])
+        # the per-step reads as bound getters of cached nodes: no name lookup per call
+        self._getters = tuple(pm.get_node(n).get_double_value for n in (
+            "position/long-gc-deg", "position/lat-geod-deg", "position/h-sl-meters",
+            "velocities/v-east-fps", "velocities/v-north-fps", "velocities/v-down-fps",
+            "attitude/phi-rad", "attitude/theta-rad", "attitude/psi-rad",
+            "velocities/p-rad_sec", "velocities/q-rad_sec", "velocities/r-rad_sec"))
+        self._alpha = min(1.0, self.dt / self.params.motor_tau_s)  # motor lag per step
         self._radii = self.home.radii()
         xml_mass = self._fdm["inertia/mass-slugs"] * 14.593903
         if abs(xml_mass - self.params.mass_kg) > 1e-3:
@@ -188,6 +196,7 @@ class JSBSimQuad:
         self._thrust = np.zeros(4)
         self._yaw_moment_cmd: float | None = None
         self._wind = np.zeros(3)
+        self._wind_l = [0.0, 0.0, 0.0]
         self._x = np.zeros(9)
         self._rates = np.zeros(3)
         self._t = 0.0
@@ -200,12 +209,13 @@ class JSBSimQuad:
     def set_inputs(self, thrusts_n: np.ndarray, yaw_moment_nm: float | None = None) -> None:
         """Command rotor thrusts (4,) N (clipped to the rotor range); a yaw moment of None
         means the propellers' reaction torque `yaw_coeff_m * sum(sign_i T_i)`."""
-        t = np.asarray(thrusts_n, dtype=float).reshape(4)
-        if not np.all(np.isfinite(t)):
+        t = np.asarray(thrusts_n, dtype=float).reshape(4).tolist()
+        if not all(map(math.isfinite, t)):
             raise ValueError("rotor thrusts must be finite")
         if yaw_moment_nm is not None and not math.isfinite(yaw_moment_nm):
             raise ValueError("yaw moment must be finite")
-        self._cmd = np.clip(t, self.params.rotor_min_n, self.params.rotor_max_n)
+        lo, hi = self.params.rotor_min_n, self.params.rotor_max_n
+        self._cmd = np.array([min(max(v, lo), hi) for v in t])  # np.clip, without its overhead
         self._yaw_moment_cmd = yaw_moment_nm
 
     def spin_up(self, thrusts_n: np.ndarray) -> None:
@@ -219,6 +229,7 @@ class JSBSimQuad:
         if not np.all(np.isfinite(w)):
             raise ValueError("wind must be finite")
         self._wind = w
+        self._wind_l = w.tolist()
 
     def set_deck(self, deck: Deck | None) -> None:
         """The moving platform for the next steps (None: only the ground at `ground_z_m`)."""
@@ -278,32 +289,40 @@ class JSBSimQuad:
 
     def run(self, n: int = 1) -> None:
         """Advance n steps of `dt`."""
-        p = self.params
-        alpha = min(1.0, self.dt / p.motor_tau_s)
+        alpha = self._alpha
         for _ in range(n):
-            self._thrust += alpha * (self._cmd - self._thrust)
+            # motor lag on floats (four numpy ufunc calls cost more than the arithmetic)
+            t0, t1, t2, t3 = self._thrust.tolist()
+            c0, c1, c2, c3 = self._cmd.tolist()
+            thrust = [t0 + alpha * (c0 - t0), t1 + alpha * (c1 - t1),
+                      t2 + alpha * (c2 - t2), t3 + alpha * (c3 - t3)]
+            self._thrust[:] = thrust
             if self._contact.landed:
                 self._step_landed()
             else:
-                self._step_airborne()
+                self._step_airborne(thrust)
             self._t += self.dt
 
-    def _yaw_moment(self) -> float:
+    def _yaw_moment(self, thrust: list[float]) -> float:
         if self._yaw_moment_cmd is not None:
             return self._yaw_moment_cmd
-        return self.params.yaw_coeff_m * float(ROTOR_YAW_SIGN @ self._thrust)
+        # ROTOR_YAW_SIGN @ thrust, written out
+        return self.params.yaw_coeff_m * (thrust[2] + thrust[3] - thrust[0] - thrust[1])
 
-    def _apply_forces(self) -> None:
+    def _apply_forces(self, thrust: list[float] | None = None) -> None:
+        """Rotor, yaw and drag forces into JSBSim; `thrust` is `self._thrust` as floats."""
         nodes = self._nodes
-        thrust = self._thrust.tolist()
-        for i in range(4):
-            nodes[i].set_double_value(thrust[i] / LBF)
-        nodes[4].set_double_value(self._yaw_moment() / LBFFT)
+        if thrust is None:
+            thrust = self._thrust.tolist()
+        for node, t in zip(self._rotor_nodes, thrust, strict=True):
+            node.set_double_value(t / LBF)
+        nodes[4].set_double_value(self._yaw_moment(thrust) / LBFFT)
         c = self.params.drag_n_per_mps
-        x = self._x
-        de = -c * (x[3] - self._wind[0])
-        dn = -c * (x[4] - self._wind[1])
-        du = -c * (x[5] - self._wind[2])
+        ve, vn, vu = self._x[3:6].tolist()
+        we, wn, wu = self._wind_l
+        de = -c * (ve - we)
+        dn = -c * (vn - wn)
+        du = -c * (vu - wu)
         mag = math.sqrt(de * de + dn * dn + du * du)
         if mag > 1e-9:
             nodes[5].set_double_value(dn / mag)  # NED north
@@ -311,15 +330,17 @@ class JSBSimQuad:
             nodes[7].set_double_value(-du / mag)
         nodes[8].set_double_value(mag / LBF)
 
-    def _step_airborne(self) -> None:
-        self._apply_forces()
+    def _step_airborne(self, thrust: list[float] | None = None) -> None:
+        self._apply_forces(thrust)
         self._fdm.run()
-        self._read_fdm()
-        x = self._x
-        h, deck = self.surface_height(x[0], x[1])
+        xe, yn, zu, vu = self._read_fdm()
+        if self.deck is None:  # the common case, without surface_height's tuple
+            h, deck = self.ground_z_m, False
+        else:
+            h, deck = self.surface_height(xe, yn)
         surf_vz = self.deck.vel_enu[2] if (deck and self.deck is not None) else 0.0
-        if x[2] <= h and x[5] <= surf_vz + 1e-9:
-            self._land_on(x, h, deck)
+        if zu <= h and vu <= surf_vz + 1e-9:
+            self._land_on(self._x, h, deck)
 
     def _step_landed(self) -> None:
         x = self._x
@@ -372,20 +393,21 @@ class JSBSimQuad:
         self._gravity = f["accelerations/gravity-ft_sec2"] * FT
         self._read_fdm()
 
-    def _read_fdm(self) -> None:
-        f = self._fdm
+    def _read_fdm(self) -> tuple[float, float, float, float]:
+        """JSBSim's state into `_x` and `_rates`; returns (x, y, z, vz) ENU for the contact
+        check."""
+        (lon, lat, alt, ve, vn, vd, phi, theta, psi, p, q, r) = [g() for g in self._getters]
         m, n = self._radii
         h = self.home
-        phi, theta, psi = ned_euler_to_enu(f["attitude/phi-rad"], f["attitude/theta-rad"],
-                                           f["attitude/psi-rad"])
-        self._x = np.array([
-            math.radians(f["position/long-gc-deg"] - h.lon_deg) * n,
-            math.radians(f["position/lat-geod-deg"] - h.lat_deg) * m,
-            f["position/h-sl-meters"] - h.alt_m,
-            f["velocities/v-east-fps"] * FT, f["velocities/v-north-fps"] * FT,
-            -f["velocities/v-down-fps"] * FT, phi, theta, psi])
-        self._rates = np.array([f["velocities/p-rad_sec"], -f["velocities/q-rad_sec"],
-                                -f["velocities/r-rad_sec"]])
+        xe = math.radians(lon - h.lon_deg) * n
+        yn = math.radians(lat - h.lat_deg) * m
+        zu = alt - h.alt_m
+        vu = -vd * FT
+        # ned_euler_to_enu, inline
+        self._x = np.array([xe, yn, zu, ve * FT, vn * FT, vu, phi, -theta,
+                            (math.pi / 2.0 - psi + math.pi) % (2.0 * math.pi) - math.pi])
+        self._rates = np.array([p, -q, -r])
+        return xe, yn, zu, vu
 
     @property
     def fdm(self) -> jsbsim.FGFDMExec:

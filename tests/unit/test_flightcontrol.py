@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import numpy as np
 import pytest
 
 from sim.flightcontrol import ControlGains, FlightController, Mixer, Setpoint
-from sim.quadrotor import Home, JSBSimQuad, QuadParams
+from sim.quadrotor import Home, JSBSimQuad, QuadParams, euler_enu_to_rot
 
 DT = 1.0 / 400.0
 DECIMATION = 2  # control at 200 Hz, as the autopilot runs it
@@ -122,3 +123,35 @@ def test_gains_are_validated() -> None:
         ControlGains(kp_pos=(1.0, -1.0, 1.0))
     with pytest.raises(ValueError, match="max_tilt_rad"):
         ControlGains(max_tilt_rad=2.0)
+
+
+def _reference_rate_command(c: FlightController, x: np.ndarray, a: np.ndarray,
+                            yaw_d: float) -> tuple[float, np.ndarray]:
+    """Collective and body-rate command in matrix form, as the scalar `update` expands it."""
+    f = c.params.mass_kg * (a + np.array([0.0, 0.0, c.gravity]))
+    f[2] = max(f[2], 0.1 * c.params.mass_kg * c.gravity)
+    f[0:2] *= min(1.0, f[2] * math.tan(c.gains.max_tilt_rad) / np.linalg.norm(f[0:2]))
+    zd = f / np.linalg.norm(f)
+    yd = np.cross(zd, [math.cos(yaw_d), math.sin(yaw_d), 0.0])
+    yd /= np.linalg.norm(yd)
+    rd = np.column_stack([np.cross(yd, zd), yd, zd])
+    r = euler_enu_to_rot(*x[6:9])
+    e = rd.T @ r - r.T @ rd
+    w = -np.array(c.gains.kp_att) * 0.5 * np.array([e[2, 1], e[0, 2], e[1, 0]])
+    return float(f @ r[:, 2]), np.clip(w, -np.array(c.gains.max_rate), c.gains.max_rate)
+
+
+def test_scalar_cascade_matches_the_matrix_form() -> None:
+    """The hand-expanded SO(3) attitude loop against its matrix form."""
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        c = FlightController(QuadParams())
+        x = rng.normal(size=9) * [2, 2, 2, 0.5, 0.5, 0.5, 0.3, 0.3, 2]
+        yaw = float(rng.uniform(-3, 3))
+        out = c.update(x, np.zeros(3), Setpoint(pos_enu=x[0:3] + rng.normal(size=3) * 0.5,
+                                                yaw_rad=yaw), 0.005)
+        col, w = _reference_rate_command(c, x, out.acc_cmd_enu, yaw)
+        assert out.collective_n == pytest.approx(col, rel=1e-12, abs=1e-12)
+        np.testing.assert_allclose(out.rate_cmd_flu, w, atol=1e-12)
+        if not out.saturated:
+            np.testing.assert_allclose(c.mixer.alloc[0] @ out.thrusts_n, col, atol=1e-9)

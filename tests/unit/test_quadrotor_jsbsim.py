@@ -174,3 +174,15 @@ def test_non_finite_inputs_are_refused(quad: JSBSimQuad) -> None:
         quad.teleport(np.full(9, np.inf))
     with pytest.raises(ValueError):
         Deck(float("nan"))
+
+
+def test_commands_are_clipped_to_the_rotor_range() -> None:
+    q = JSBSimQuad(Home(), DT, start_enu=_state(z=10.0))
+    p = q.params
+    q.spin_up([-1.0, 2.0, 100.0, p.rotor_max_n])
+    np.testing.assert_array_equal(q.rotor_thrusts, [p.rotor_min_n, 2.0, p.rotor_max_n,
+                                                    p.rotor_max_n])
+    q.set_inputs(np.zeros(4))
+    q.run(1)  # first-order lag towards the command
+    a = min(1.0, DT / p.motor_tau_s)
+    np.testing.assert_allclose(q.rotor_thrusts, (1.0 - a) * np.array([0.0, 2.0, 7.5, 7.5]))
