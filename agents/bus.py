@@ -173,6 +173,10 @@ class BusConfig:
             ("scouting/gossip/enabled", self.gossip),
             ("transport/link/tx/lease", int(self.lease_ms)),
         ]
+        if self.mode == "router" and not self.multicast_scouting:
+            # with nothing to scout, a router's open would still wait out the scouting
+            # delay (500 ms): half a second off every run's start
+            items.append(("scouting/delay", 0))
         items += [(k.replace(".", "/"), v) for k, v in self.extra.items()]
         return items
 
@@ -425,7 +429,7 @@ class ZenohBus:
             self.close()
 
 
-def open_client(endpoint: str, timeout_s: float = 60.0, retry_s: float = 0.2) -> ZenohBus:
+def open_client(endpoint: str, timeout_s: float = 60.0, retry_s: float = 0.05) -> ZenohBus:
     """A client session on the router at `endpoint` (e.g. "tcp/127.0.0.1:7447"), retried
     until it connects: the router may still be starting (inside the sim process, whose
     imports take a second or more on a busy machine). Raises the last error after

@@ -154,6 +154,9 @@ class SolverCfg:
 @dataclass(frozen=True)
 class PredictorCfg:
     use_ekf: bool = _f(True, doc="false: naive baseline, last received plan used unshifted")
+    ekf: str = _f("native", choices=("native", "filterpy"),
+                  doc="EKF implementation: native (numpy, filterpy's equations, fast) or "
+                      "filterpy's ExtendedKalmanFilter itself (reference; equal to 1e-12)")
     meas_rate: float = _f(25.0, lo=1.0, hi=1000.0, doc="measurement rate, Hz")
     sigma_p: float = _f(0.1, lo=0.0, hi=10.0, doc="position measurement noise, m")
     sigma_psi: float = _f(0.05, lo=0.0, hi=3.0, doc="heading measurement noise, rad")
@@ -388,10 +391,6 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"predictor.max_age: {cfg.predictor.max_age} is outside the allowed "
                           f"range [0, scenario.horizon={cfg.scenario.horizon}]")
     _validate_network(cfg)
-    if cfg.runtime.secure and cfg.plant.kind == "autopilot":
-        raise ConfigError("runtime.secure: true is not available with plant.kind = "
-                          "'autopilot' (the bridge has no TLS identity yet); use "
-                          "autopilot.signing for its MAVLink links")
     per_step = cfg.scenario.dt * cfg.predictor.meas_rate
     if abs(per_step - round(per_step)) > 1e-9 or round(per_step) < 1 \
             or cfg.plant.substeps % round(per_step):

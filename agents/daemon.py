@@ -80,8 +80,9 @@ class Inbox:
         if isinstance(msg, wire.Measurement) and self.dt is not None:
             t, eps = msg.header.step, 1e-6
             lo = -self.warmup_s - self.dt if t == 0 else (t - 1) * self.dt
-            if not lo - eps <= msg.header.stamp <= t * self.dt + eps:
-                raise wire.WireError("range", f"measurement stamp {msg.header.stamp} s "
+            first, last = float(msg.stamps_s[0]), float(msg.stamps_s[-1])
+            if not (lo - eps <= first and last <= t * self.dt + eps):
+                raise wire.WireError("range", f"measurement stamps {first}..{last} s "
                                      f"outside step {t}")
         elif isinstance(msg, wire.Manifest):
             n = self.manifest_sizes.get(msg.header.sender)
@@ -435,15 +436,16 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
                                                      max(o.iterations, -1), -1.0))
                 rec["busy_ms"].append((time.perf_counter() - busy0) * 1e3)
                 continue
-            for m in sorted(meas, key=lambda m: m.header.stamp):
-                if m.header.stamp <= fused.get(m.target, -np.inf):
-                    dup_meas += 1  # a restarted sim publishes the step it resumes again
-                    continue
-                fused[m.target] = m.header.stamp
-                if m.target == LEADER:
-                    agent.observe_leader(m.header.stamp, m.z)
-                else:
-                    agent.observe(m.target, m.header.stamp, m.z)
+            for m in sorted(meas, key=lambda m: m.stamps_s[0]):  # samples in time order
+                for ts, z in zip(m.stamps_s.tolist(), m.z, strict=True):
+                    if ts <= fused.get(m.target, -np.inf):
+                        dup_meas += 1  # a restarted sim publishes the step it resumes again
+                        continue
+                    fused[m.target] = ts
+                    if m.target == LEADER:
+                        agent.observe_leader(ts, z)
+                    else:
+                        agent.observe(m.target, ts, z)
             meas.clear()
             if rt.shaper or realtime:
                 usable, plans = plans, []

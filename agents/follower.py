@@ -204,8 +204,8 @@ class FollowerAgent:
         self.injected = {"failure": 0, "timeout": 0}
         self.collection = DataCollection(name, self.N, max_age=pr.max_age)
         self.boat = BoatPredictor(sigma_p=max(pr.sigma_p, 1e-3), sigma_psi=max(pr.sigma_psi, 1e-3),
-                                  q_u=pr.q_u, q_v=pr.q_v, q_r=pr.q_r)
-        self.quads = {n: QuadPredictor(sigma_p=max(pr.sigma_p, 1e-3), q_acc=pr.q_acc)
+                                  q_u=pr.q_u, q_v=pr.q_v, q_r=pr.q_r, ekf=pr.ekf)
+        self.quads = {n: QuadPredictor(sigma_p=max(pr.sigma_p, 1e-3), q_acc=pr.q_acc, ekf=pr.ekf)
                       for n in self.neighbours}
         self.last_meas: dict[str, np.ndarray] = {}
         self.gone: set[str] = set()  # neighbours whose controller is known dead

@@ -13,8 +13,9 @@ Two models share one interface (``update`` / ``predict`` / ``state`` / ``cov``):
   to zero makes the predicted boat stop within ~1 s, a poor predictor.)
 * :class:`QuadPredictor` -- 3-D constant velocity with white-acceleration noise.
 
-Filtering uses :class:`filterpy.kalman.ExtendedKalmanFilter` with the state propagation
-overridden and ``F`` / ``Q`` set from the model before each ``predict``. The N-step prediction
+Filtering runs filterpy's ``ExtendedKalmanFilter`` equations (on bare numpy by default, or
+filterpy itself with ``ekf="filterpy"``) with the state propagation a model callback and ``F`` /
+``Q`` set from the model before each prediction. The N-step prediction
 runs the *same* model functions on local copies (``P <- F P F^T + Q`` per step, as filterpy does),
 so it never touches the filter and avoids copying filter objects in the control loop.
 
@@ -37,6 +38,7 @@ __all__ = [
     "BOAT_V",
     "BOAT_X",
     "BOAT_Y",
+    "EKF_BACKENDS",
     "QUAD_POS",
     "QUAD_VEL",
     "BoatPredictor",
@@ -264,12 +266,52 @@ def cv_matrices(dt: float, q_acc: float) -> tuple[np.ndarray, np.ndarray]:
 # --- filters --------------------------------------------------------------------------------
 
 
-def _model_ekf(dim_x: int, dim_z: int, fx):
-    """A filterpy EKF whose state propagation is a model callback with an explicit step dt.
+EKF_BACKENDS = ("native", "filterpy")
+
+
+class _NativeEKF:
+    """The extended Kalman filter of filterpy's ``ExtendedKalmanFilter``, on bare numpy.
+
+    Same attributes (``x`` (n, 1), ``P``, ``H``, ``R``) and the same equations: ``P <- F P F^T
+    + Q`` on prediction and the Joseph-form update ``(I - K H) P (I - K H)^T + K R K^T``. It
+    exists for speed: filterpy's update pays for bookkeeping we never read (likelihoods,
+    priors, deep copies) and its import pulls in scipy.stats, over half a second per agent
+    process. ``predictor.ekf = "filterpy"`` runs filterpy itself (equal to 1e-12 in the tests).
+    """
+
+    def __init__(self, dim_x: int, dim_z: int, fx) -> None:
+        self._fx = fx  # (x (n,), dt) -> x_next (n,)
+        self.x = np.zeros((dim_x, 1))
+        self.P = np.eye(dim_x)
+        self.H = np.zeros((dim_z, dim_x))
+        self.R = np.eye(dim_z)
+        self._I = np.eye(dim_x)
+
+    def propagate(self, dt: float, F: np.ndarray, Q: np.ndarray) -> None:
+        """One prediction step: F is the Jacobian at the current (pre-step) state."""
+        self.x = self._fx(self.x[:, 0], dt).reshape(-1, 1)
+        self.P = F @ self.P @ F.T + Q
+
+    def update(self, z: np.ndarray, HJacobian, Hx, residual=np.subtract) -> None:
+        """Fuse z (m, 1); the callables follow filterpy's signature."""
+        H, P, R = HJacobian(self.x), self.P, self.R
+        PHT = P @ H.T
+        K = np.linalg.solve(H @ PHT + R, PHT.T).T  # P H^T S^-1 (S symmetric)
+        self.x = self.x + K @ residual(z, Hx(self.x))
+        I_KH = self._I - K @ H
+        self.P = I_KH @ P @ I_KH.T + K @ R @ K.T
+
+
+def _model_ekf(dim_x: int, dim_z: int, fx, backend: str = "native"):
+    """An EKF whose state propagation is a model callback with an explicit step dt.
 
     filterpy (with scipy behind it) is imported on first use, not with this module: the wire
     codec imports the plan layout from here, and the sim, the shaper, the bridge and the
     tools would otherwise pay over half a second of imports they never use."""
+    if backend == "native":
+        return _NativeEKF(dim_x, dim_z, fx)
+    if backend != "filterpy":
+        raise ValueError(f"EKF backend must be one of {EKF_BACKENDS}, got {backend!r}")
     global _MODEL_EKF
     if _MODEL_EKF is None:
         from filterpy.kalman import ExtendedKalmanFilter
@@ -314,8 +356,8 @@ class _PredictorBase:
     _dim_x: int
     _dim_z: int
 
-    def __init__(self) -> None:
-        self._ekf = _model_ekf(self._dim_x, self._dim_z, self._fx)
+    def __init__(self, ekf: str = "native") -> None:
+        self._ekf = _model_ekf(self._dim_x, self._dim_z, self._fx, ekf)
         self._ekf.H = np.eye(self._dim_z, self._dim_x)
         self._t: float | None = None
 
@@ -448,7 +490,7 @@ class BoatPredictor(_PredictorBase):
 
     def __init__(self, sigma_p: float = 0.1, sigma_psi: float = 0.05, q_u: float = 5e-4,
                  q_v: float = 5e-4, q_r: float = 5e-5, deck_height: float = 0.0,
-                 p0_var: float = 1.0) -> None:
+                 p0_var: float = 1.0, ekf: str = "native") -> None:
         for name, val in (("sigma_p", sigma_p), ("sigma_psi", sigma_psi), ("p0_var", p0_var)):
             if not (math.isfinite(val) and val > 0.0):
                 raise ValueError(f"{name} must be positive, got {val}")
@@ -460,7 +502,7 @@ class BoatPredictor(_PredictorBase):
         self.qc = (float(q_u), float(q_v), float(q_r))
         self.deck_height = float(deck_height)
         self.p0_var = float(p0_var)
-        super().__init__()
+        super().__init__(ekf)
         self._ekf.R = np.diag([sigma_p**2, sigma_p**2, sigma_psi**2])
 
     def _fx(self, x: np.ndarray, dt: float) -> np.ndarray:
@@ -483,7 +525,8 @@ class BoatPredictor(_PredictorBase):
 
     def _post_update(self) -> None:
         self._ekf.x[BOAT_PSI, 0] = wrap_angle(self._ekf.x[BOAT_PSI, 0])
-        self._ekf.x_post = self._ekf.x.copy()
+        if hasattr(self._ekf, "x_post"):  # filterpy keeps a posterior copy
+            self._ekf.x_post = self._ekf.x.copy()
 
     def _build(self, xs: np.ndarray, Ps: np.ndarray) -> Prediction:
         n1 = xs.shape[0]
@@ -507,7 +550,8 @@ class QuadPredictor(_PredictorBase):
     _dim_x = _QUAD_DIM
     _dim_z = 3
 
-    def __init__(self, sigma_p: float = 0.1, q_acc: float = 0.5, p0_var: float = 1.0) -> None:
+    def __init__(self, sigma_p: float = 0.1, q_acc: float = 0.5, p0_var: float = 1.0,
+                 ekf: str = "native") -> None:
         for name, val in (("sigma_p", sigma_p), ("p0_var", p0_var)):
             if not (math.isfinite(val) and val > 0.0):
                 raise ValueError(f"{name} must be positive, got {val}")
@@ -517,7 +561,7 @@ class QuadPredictor(_PredictorBase):
         self.q_acc = float(q_acc)
         self.p0_var = float(p0_var)
         self._cv_cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
-        super().__init__()
+        super().__init__(ekf)
         self._ekf.R = sigma_p**2 * np.eye(3)
 
     def _matrices(self, dt: float) -> tuple[np.ndarray, np.ndarray]:

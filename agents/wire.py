@@ -3,7 +3,7 @@
 Pure: no I/O, no Zenoh, no clocks. Frame: ENU everywhere (NED only at the MAVLink edge).
 Units: SI, stated in field names (``_m``, ``_mps``, ``_mps2``, ``_rad``, ``_s``) or docstrings.
 
-Encoding (``SCHEMA_VERSION`` 1): a msgpack map
+Encoding (``SCHEMA_VERSION`` 2): a msgpack map
 ``{"k": <kind tag>, "h": [version, sender, seq, step, stamp], <fields>...}``; numpy arrays as
 ``{"shape": [...], "data": <raw little-endian float64 bytes>}``. :func:`decode` never raises
 anything but :class:`WireError`, whose ``reason`` is one of :data:`REASONS`, so a daemon can
@@ -17,7 +17,7 @@ Key space (Zenoh key expressions; ``run`` and agent names must match :data:`NAME
     rdv/<run>/setpoint/<agent>          Setpoint for the bridge of <agent> (sent by <agent>)
     rdv/<run>/telemetry/<agent>         Telemetry of <agent>'s vehicle (sent by the bridge)
     rdv/<run>/status/<agent>            Status of <agent>'s last step (for live views)
-    rdv/<run>/meas/<observer>/<target>  Measurement of <target> made by <observer>
+    rdv/<run>/meas/<observer>/<target>  Measurement(s) of <target> made by <observer>
     rdv/<run>/truth/<agent>             Truth (simulator state) of <agent>
     rdv/<run>/clock                     Clock (the step master)
     rdv/<run>/ack/<process>             StepAck from <process>
@@ -84,7 +84,8 @@ __all__ = [
     "wallclock",
 ]
 
-SCHEMA_VERSION = 1
+# 2: a Measurement carries every sample of its step (z (k, 3), stamps_s (k,)), not one
+SCHEMA_VERSION = 2
 
 REASONS: tuple[str, ...] = (
     "malformed",   # not msgpack, not a map, missing/extra fields, wrong types, trailing bytes
@@ -128,6 +129,7 @@ class Limits:
     max_speed_mps: float = 100.0
     max_acc_mps2: float = 1e3
     max_dt_s: float = 3600.0
+    max_samples: int = 1024         # measurement samples in one message
 
 
 @dataclass(frozen=True)
@@ -185,15 +187,19 @@ class Setpoint:
 
 @dataclass(frozen=True, eq=False)
 class Measurement:
-    """A measurement of ``target`` by ``header.sender``: z (3,) = boat [x m, y m, psi rad]
-    or quadrotor position [x, y, z] m, ENU."""
+    """The samples of ``target`` that ``header.sender`` took in one step, oldest first: row i
+    of z (k, 3) = boat [x m, y m, psi rad] or quadrotor position [x, y, z] m, ENU, taken at
+    ``stamps_s[i]`` (run time, s). One message per observer, target and step: a message per
+    sample cost the sim a third of each lockstep step."""
 
     header: Header
     target: str
     z: np.ndarray
+    stamps_s: np.ndarray
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "z", _f64(self.z, 1))
+        object.__setattr__(self, "z", _f64(self.z, 2))
+        object.__setattr__(self, "stamps_s", _f64(self.stamps_s, 1))
 
 
 @dataclass(frozen=True, eq=False)
@@ -309,7 +315,7 @@ Message = (Trajectory | Setpoint | Measurement | Truth | Clock | StepAck | Input
 _SPECS: dict[str, tuple[type, dict[str, str]]] = {
     "traj": (Trajectory, {"agent_kind": "ak", "states": "a2"}),
     "setpoint": (Setpoint, {"pos_m": "a1", "vel_mps": "a1", "acc_mps2": "a1", "yaw_rad": "f"}),
-    "meas": (Measurement, {"target": "s", "z": "a1"}),
+    "meas": (Measurement, {"target": "s", "z": "a2", "stamps_s": "a1"}),
     "truth": (Truth, {"agent_kind": "ak", "state": "a1"}),
     "clock": (Clock, {"dt_s": "f"}),
     "ack": (StepAck, {"ack_step": "i"}),
@@ -547,10 +553,15 @@ def validate(msg: Message, limits: Limits | None = None) -> None:
         _norm_le(msg.acc_mps2, lim.max_acc_mps2, f"acc_mps2: norm > {lim.max_acc_mps2} m/s^2")
     elif isinstance(msg, Measurement):
         _check_name(msg.target, "target")
-        if msg.z.shape != (3,):
-            raise WireError("shape", f"z shape {msg.z.shape}, not (3,)")
+        k = msg.stamps_s.shape[0]
+        if msg.z.shape != (k, 3) or not 1 <= k <= lim.max_samples:
+            raise WireError("shape", f"z shape {msg.z.shape} with {k} stamps, expected (k, 3) "
+                            f"with 1 <= k <= {lim.max_samples}")
         _finite(msg.z, "z")
+        _finite(msg.stamps_s, "stamps_s")
         _pos(msg.z, "z", lim)
+        if k > 1 and np.any(np.diff(msg.stamps_s) < 0):
+            raise WireError("range", "stamps_s not in time order")
     elif isinstance(msg, Clock):
         _finite(msg.dt_s, "dt_s")
         if not 0.0 < msg.dt_s <= lim.max_dt_s:

@@ -31,6 +31,7 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import msgpack
@@ -597,6 +598,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="a lockstep simulator: every telemetry sample is published, the "
                    "setpoint's stamp goes in time_boot_ms, alive once every link streams")
     p.add_argument("--stats", metavar="FILE", help="write the stats as JSON at exit")
+    p.add_argument("--pki", metavar="DIR",
+                   help="the secure profile: connect over mutual TLS (tls/127.0.0.1:PORT) "
+                   "with DIR's bridge.pem/bridge.key and ca.pem (see rdv pki)")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
@@ -637,7 +641,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     stats: dict[str, Any] = {}
     try:
-        cfg = BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{args.router_port}",))
+        if args.pki:  # its own certificate: the router lets it put telemetry only
+            from agents.security import tls_extra
+
+            cfg = BusConfig(mode="client", connect=(f"tls/127.0.0.1:{args.router_port}",),
+                            extra=tls_extra(Path(args.pki), wire.BRIDGE, listen=False))
+        else:
+            cfg = BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{args.router_port}",))
         with ZenohBus(cfg) as bus:
             stats = run_bridge(settings, bus, args.run_id, agents, stop)
     except (ValueError, OSError, wire.WireError) as err:

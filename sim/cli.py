@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -484,6 +485,16 @@ def main(argv: list[str] | None = None) -> int:
                         logging.INFO if daemon else logging.WARNING,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
+        prof_dir = os.environ.get("RDV_PROFILE_DIR") if daemon else None
+        if prof_dir:  # a developer's aid: where a daemon's CPU goes, per process
+            import cProfile
+
+            with cProfile.Profile() as prof:
+                rc = args.func(args)
+            Path(prof_dir).mkdir(parents=True, exist_ok=True)
+            tag = f"{args.cmd}.{getattr(args, 'name', '')}.{os.getpid()}"
+            prof.dump_stats(Path(prof_dir) / f"{tag}.prof")
+            return rc
         return args.func(args)
     except ConfigError as exc:
         print(f"rdv: config error: {exc}", file=sys.stderr)

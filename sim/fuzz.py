@@ -62,7 +62,8 @@ def mutate(rng: np.random.Generator, cls: str, key: str, genuine: bytes,
     if cls == "random":
         return bytes(rng.integers(0, 256, int(rng.integers(1, 3000)), dtype=np.uint8))
     if cls == "version":
-        obj["h"][0] = int(rng.choice([0, 2, 99, -1]))
+        obj["h"][0] = int(rng.choice([0, wire.SCHEMA_VERSION - 1, wire.SCHEMA_VERSION + 1,
+                                      99, -1]))
         return _pack(obj)
     if cls == "kind":
         obj["k"] = str(rng.choice(["traj", "truth", "meas", "clock", "input", "nope"]))

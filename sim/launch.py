@@ -102,6 +102,8 @@ def _bridge_cmd(cfg: Config, run: str, port: int, base: int, work: Path,
         cmd.append("--lockstep")
     if key_file is not None:
         cmd += ["--signing-key", str(key_file)]
+    if cfg.runtime.secure:
+        cmd += ["--pki", str(work / "pki")]
     return cmd
 
 
@@ -152,7 +154,7 @@ def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 60
             procs[label] = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT,
                                             start_new_session=True)
             if label == "sim":
-                time.sleep(0.3)  # the router listens before its clients connect
+                time.sleep(0.1)  # the router listens before its clients (which retry) connect
         (work / "pids.json").write_text(json.dumps({k: p.pid for k, p in procs.items()}))
         if announce:
             scheme = "tls" if cfg.runtime.secure else "tcp"

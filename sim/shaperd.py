@@ -35,6 +35,9 @@ def _comm_rng(seed: int) -> np.random.Generator:
 
 
 log = logging.getLogger(__name__)
+# the running account a killed life leaves: written on a tick at most this often, since
+# writing it on every tick held the relay of that step's plans up by a few ms
+ACCOUNT_EVERY_S = 0.25
 
 
 class Control:
@@ -172,6 +175,7 @@ def run_shaper(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float 
     # closed when the world's next tick shows that every plan of it has been published
     joined: dict[str, int | None] = {"first_tick": None}
     partial = out_dir / f"shaper.{os.getpid()}.partial.json"
+    written = -float("inf")  # when the running account was last written (monotonic s)
     try:
         last_heard = time.monotonic()
         while True:
@@ -198,7 +202,9 @@ def run_shaper(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float 
                                     "(joined during it)", t_open, ", ".join(sorted(got[t_open])))
                         got[t_open] |= set(agents)
                         complete(t_open)
-                _write(out_dir, comm, inbox, control, partial)  # a killed life's account
+                if time.monotonic() - written >= ACCOUNT_EVERY_S:  # a killed life's account
+                    _write(out_dir, comm, inbox, control, partial)
+                    written = time.monotonic()
                 continue
             for t_open in sorted(got):
                 complete(t_open)

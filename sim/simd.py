@@ -29,6 +29,7 @@ from sim.world import Measurements, World
 log = logging.getLogger(__name__)
 
 
+MEAS_BATCH = wire.Limits().max_samples  # samples per measurement message, at most
 CHECKPOINT = "sim.ckpt"  # the world and the record so far, after every step (direct plant)
 
 
@@ -91,15 +92,23 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
     sent = np.zeros(len(agents))  # measurements sent to each agent so far
 
     def publish(t: int, meas: Measurements) -> None:
+        # one message per observer and target: the step's samples of it, oldest first
+        batches: dict[tuple[str, str], tuple[list[float], list[np.ndarray]]] = {}
         for obs, items in meas.leader.items():
             for ts, z in items:
-                put(wire.key_meas(run, obs, LEADER), lambda h, z=z: wire.Measurement(
-                    h, LEADER, z), t, ts)
-                sent[agents.index(obs)] += 1
+                b = batches.setdefault((obs, LEADER), ([], []))
+                b[0].append(ts)
+                b[1].append(z)
         for obs, items in meas.followers.items():
             for ts, target, z in items:
-                put(wire.key_meas(run, obs, target), lambda h, z=z, g=target:
-                    wire.Measurement(h, g, z), t, ts)
+                b = batches.setdefault((obs, target), ([], []))
+                b[0].append(ts)
+                b[1].append(z)
+        for (obs, target), (stamps, zs) in batches.items():
+            for i in range(0, len(stamps), MEAS_BATCH):  # a long warm-up in several
+                st, zz = stamps[i:i + MEAS_BATCH], zs[i:i + MEAS_BATCH]
+                put(wire.key_meas(run, obs, target), lambda h, g=target, st=st, zz=zz:
+                    wire.Measurement(h, g, np.asarray(zz), np.asarray(st)), t, st[-1])
                 sent[agents.index(obs)] += 1
         put(wire.key_truth(run, LEADER), lambda h: wire.Truth(h, "leader", world.xl), t, t * sc.dt)
         for i, n in enumerate(names):

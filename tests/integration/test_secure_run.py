@@ -69,3 +69,26 @@ def test_the_paper_run_under_mutual_tls_and_access_control(tmp_path):
     ref = run_inproc(cfg).record
     np.testing.assert_allclose(res.record["x"], ref["x"], rtol=0, atol=1e-9)
     assert (pki / "ca.pem").exists() and oct((pki / "f1.key").stat().st_mode & 0o777) == "0o600"
+
+
+def test_the_autopilot_plant_under_mutual_tls(tmp_path):
+    """The bridge connects with its own certificate: the followers' setpoints reach the
+    emulated autopilots and the vehicles' telemetry comes back through the secure router
+    (every step's own state from telemetry, none from truth)."""
+    config = PAPER.parent / "autopilot.toml"
+    sets = ["scenario.max_steps=12", "runtime.secure=true"]
+    cfg = load_config(config, sets, seed=0)
+    args = [str(config), "--seed", "0"] + [a for s in sets for a in ("--set", s)]
+    from sim.launch import launch
+
+    res = launch(cfg, args, tmp_path / "run", timeout_s=300, step_timeout_s=120)
+    assert (tmp_path / "run" / "procs" / "pki" / "bridge.pem").exists()
+    ap = res.runtime["autopilot"]
+    assert len(ap["vehicles"]) == cfg.scenario.followers
+    for n, v in ap["vehicles"].items():
+        assert v["setpoints_accepted"] > 0 and v["bridge_forwarded"] > 0, n
+        assert v["bridge_telemetry"] > 0, n
+        assert v["state_from_truth_steps"] == 0, n
+    d = np.linalg.norm(res.record["fine_p"][:, :, None] - res.record["fine_p"][:, None], axis=-1)
+    d[:, np.arange(d.shape[1]), np.arange(d.shape[1])] = np.inf
+    assert d.min() >= 0.9 * cfg.safety.R

@@ -8,9 +8,11 @@ from agents import wire
 from agents.daemon import Inbox
 
 
-def _meas(seq: int, step: int, stamp: float, target: str = "f2") -> bytes:
+def _meas(seq: int, step: int, stamp: float, target: str = "f2", span: float = 0.0) -> bytes:
+    """Samples of target from stamp - span to stamp (two when span > 0)."""
+    st = np.array([stamp - span, stamp]) if span else np.array([stamp])
     return wire.encode(wire.Measurement(wire.Header("sim", seq, step, stamp), target,
-                                        np.zeros(3)))
+                                        np.zeros((st.size, 3)), st))
 
 
 def test_measurements_of_unknown_agents_or_outside_their_step_are_refused():
@@ -21,8 +23,10 @@ def test_measurements_of_unknown_agents_or_outside_their_step_are_refused():
     box(key, _meas(2, 5, 1e9))            # a stamp far in the future
     box(key, _meas(3, 5, 0.3))            # long before its step
     box("rdv/r/meas/f1/x", _meas(4, 5, 1.0, target="x"))  # nobody called x
-    assert box.q.qsize() == 2
-    assert box.rejects.count("range") == 3
+    box(key, _meas(5, 6, 1.2, span=0.15))  # the step's samples, 1.05..1.2 s: fine
+    box(key, _meas(6, 6, 1.2, span=0.3))   # its first sample belongs to step 5
+    assert box.q.qsize() == 3
+    assert box.rejects.count("range") == 4
 
 
 def test_a_manifest_must_count_every_agent():

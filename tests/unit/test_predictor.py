@@ -262,3 +262,29 @@ def test_prediction_validates_shapes_and_default_lam() -> None:
     assert p.n_steps == 2
     with pytest.raises(ValueError):
         Prediction(pos=np.zeros((3, 3)), vel=np.zeros((2, 3)), pos_cov=cov)
+
+
+@pytest.mark.parametrize("cls", [BoatPredictor, QuadPredictor])
+def test_native_ekf_equals_filterpy(cls):
+    """The default numpy EKF runs filterpy's equations: same states, covariances and
+    predictions as filterpy's ExtendedKalmanFilter over an irregular, noisy sequence."""
+    rng = np.random.default_rng(3)
+    native, ref = cls(ekf="native"), cls(ekf="filterpy")
+    t = 0.0
+    for k in range(300):
+        t += float(rng.uniform(0.01, 0.2))  # irregular gaps, some split into substeps
+        z = np.array([0.5 * t, -0.2 * t, 3.1 * np.sin(0.3 * t)]) + rng.normal(0, 0.1, 3)
+        native.update(t, z)
+        ref.update(t, z)
+        if k % 50 == 0:
+            a, b = native.predict(t + 0.05, 0.2, 20), ref.predict(t + 0.05, 0.2, 20)
+            np.testing.assert_allclose(a.pos, b.pos, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(a.lam, b.lam, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(native.state, ref.state, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(native.cov, ref.cov, rtol=1e-9, atol=1e-12)
+    assert np.all(np.linalg.eigvalsh(native.cov) > 0)
+
+
+def test_unknown_ekf_backend_is_refused():
+    with pytest.raises(ValueError, match="EKF backend"):
+        QuadPredictor(ekf="kalman")

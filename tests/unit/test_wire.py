@@ -32,7 +32,7 @@ def samples() -> list[w.Message]:
         w.Trajectory(hdr(), "follower", follower_states()),
         w.Trajectory(hdr("boat"), "leader", rng.normal(size=(21, 6))),
         w.Setpoint(hdr(), [1.0, 2.0, -3.0], [0.5, 0.0, 0.1], [0.0, 0.0, 9.81], 0.3),
-        w.Measurement(hdr(w.WORLD), "boat", [10.0, -4.0, 1.2]),
+        w.Measurement(hdr(w.WORLD), "boat", [[10.0, -4.0, 1.2]], [0.5]),
         w.Truth(hdr(w.WORLD), "follower", rng.normal(size=9)),
         w.Truth(hdr(w.WORLD), "leader", rng.normal(size=6)),
         w.Clock(hdr(w.WORLD), 0.1),
@@ -40,6 +40,7 @@ def samples() -> list[w.Message]:
         w.Input(hdr("f2"), "follower", [9.81, 0.1, -0.2, 0.0], 0),
         w.Input(hdr("f2"), "follower", [9.81, 0.1, -0.2, 0.0], 0, np.ones((20, 4))),
         w.Manifest(hdr("shaper"), -1, [3.0, 0.0, 12.0]),
+        w.Measurement(hdr(w.WORLD), "f2", rng.normal(size=(5, 3)), 0.04 * np.arange(5)),
     ]
 
 
@@ -146,9 +147,28 @@ def test_reason_malformed_missing_key_and_types():
 
 
 def test_reason_version():
-    d = traj_raw()
-    d["h"][0] = 2
-    assert reason(pack(d)) == "version"
+    for v in (w.SCHEMA_VERSION - 1, w.SCHEMA_VERSION + 1):  # the previous layout too
+        d = traj_raw()
+        d["h"][0] = v
+        assert reason(pack(d)) == "version"
+
+
+def test_measurement_batches_are_checked_whole():
+    def meas(z, stamps):
+        return w.Measurement(hdr(w.WORLD), "f2", z, stamps)
+
+    ok = meas(np.zeros((3, 3)), [0.1, 0.14, 0.18])
+    assert_same(ok, w.decode(w.encode(ok)))
+    for z, stamps, why in ((np.zeros((3, 3)), [0.1, 0.14], "shape"),   # a stamp missing
+                       (np.zeros((2, 2)), [0.1, 0.14], "shape"),   # not positions
+                       (np.zeros((0, 3)), np.zeros(0), "shape"),   # no sample
+                       (np.zeros((1025, 3)), np.arange(1025.0), "shape"),  # too many
+                       (np.zeros((2, 3)), [0.14, 0.1], "range"),   # not in time order
+                       (np.zeros((2, 3)), [0.1, np.nan], "nonfinite"),
+                       (np.full((2, 3), 1e5), [0.1, 0.14], "range")):
+        with pytest.raises(w.WireError) as exc:
+            w.validate(meas(z, stamps))
+        assert exc.value.reason == why, (z.shape, stamps)
 
 
 def test_reason_kind():
