@@ -246,6 +246,10 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
     else:
         i = names.index(name)
         agent = FollowerAgent(cfg, name, landing_spots(cfg)[i], [m for m in names if m != name])
+        if cfg.solver.codegen:
+            # compiled on first use: that takes a minute for a large fleet's full problem,
+            # which must happen before the run starts, not inside a step's deadline
+            agent.prepare_full()
     # alive once it can plan: the sim starts the clock when every agent is
     token = bus.declare_token(wire.key_alive(run, name))
     rec: dict[str, list] = {k: [] for k in ("step", "plan", "u", "mode", "solve_ms",

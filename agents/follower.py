@@ -469,11 +469,11 @@ class FollowerAgent:
         st.relevant_max = max(st.relevant_max, len(chosen))
         st.skipped += n - len(chosen)
         if over:
-            if self._full is None:
+            if st.grown == 0:
                 log.info("%s: %d neighbours can bind, more than safety.neighbour_slots = %d: "
                          "solving the full %d-neighbour OCP", self.name, len(chosen),
                          self.slots, n)
-                self._full = FollowerOCP(self.cfg, n)
+            self.prepare_full()
             st.grown += 1
             # every neighbour keeps its own slot here, so the multipliers stay meaningful as
             # neighbours come into reach or leave it; those out of reach get radius 0
@@ -485,6 +485,13 @@ class FollowerAgent:
         rad = np.zeros((self.slots, self.N, nf))
         pos[: len(chosen)], rad[: len(chosen)] = nb_pos[chosen], nb_rad[chosen]
         return self.ocp, pos, rad, len(chosen)
+
+    def prepare_full(self) -> None:
+        """Build the full-size OCP (every neighbour a slot) now, if it can ever be needed;
+        otherwise it is built the first time more neighbours can bind than there are
+        slots."""
+        if self._full is None and len(self.neighbours) > self.slots:
+            self._full = FollowerOCP(self.cfg, len(self.neighbours))
 
     def _switch(self, ocp: FollowerOCP, key: tuple) -> None:
         """Another problem than the last solve's: keep the primal plan, not the multipliers."""

@@ -207,6 +207,27 @@ def test_more_relevant_than_slots_grows_the_ocp():
     assert np.all(rad[2] == 0.0)
 
 
+def test_the_full_problem_can_be_built_before_the_run():
+    """A daemon with compiled NLPs builds the full-size problem at start-up (its first compile
+    takes a minute): the step that needs it then solves on that same problem."""
+    cfg = load_config(overrides=["solver.codegen=false", "safety.neighbour_slots=1"])
+    agent = FollowerAgent(cfg, "f1", np.zeros(3), ["f2", "f3", "f4"])
+    agent.prepare_full()
+    full = agent._full
+    assert full is not None and full.nb == 3 and agent.ocp.nb == 1
+    N, nf = cfg.scenario.horizon, cfg.safety.intersample
+    x0 = np.zeros(models.Q_NX)
+    x0[:3] = [0.0, 0.0, 5.0]
+    nb_pos = np.zeros((3, N, nf, 3))
+    nb_pos[0, ...] = [1.5, 0.0, 5.0]
+    nb_pos[1, ...] = [-1.5, 0.0, 5.0]
+    ocp, _, _, _ = agent._select(0, x0, nb_pos, np.full((3, N, nf), 1.1))
+    assert ocp is full
+    fits = FollowerAgent(cfg, "f1", np.zeros(3), ["f2"])  # one neighbour, one slot
+    fits.prepare_full()
+    assert fits._full is None
+
+
 def test_all_fit_keeps_the_full_problem(default_cfg):
     """The paper's five neighbours fit the default slots: the problem is the full one."""
     assert default_cfg.safety.neighbour_slots >= default_cfg.scenario.followers - 1
