@@ -63,14 +63,61 @@ def spot_layout(cfg: Config) -> tuple[np.ndarray, np.ndarray]:
 def optimal_assignment(cost: np.ndarray) -> np.ndarray:
     """col[i]: the column assigned to row i, with the least summed cost (square (n, n)).
 
-    The Hungarian method, O(n^3) (scipy's linear_sum_assignment).
+    The shortest-augmenting-path method (Jonker-Volgenant, O(n^3)) exactly as scipy's
+    `linear_sum_assignment` runs it, ties broken the same way (checked against it in the
+    tests): importing scipy.optimize costs every agent process half a second at start-up.
     """
-    from scipy.optimize import linear_sum_assignment
-
-    rows, cols = linear_sum_assignment(np.asarray(cost, float))
-    out = np.empty(len(rows), int)
-    out[rows] = cols
-    return out
+    c = np.asarray(cost, float)
+    if c.ndim != 2 or c.shape[0] != c.shape[1]:
+        raise ValueError(f"cost must be square, got shape {c.shape}")
+    if not np.all(np.isfinite(c)):
+        raise ValueError("cost must be finite")
+    n = c.shape[0]
+    rows = c.tolist()
+    u, v = [0.0] * n, [0.0] * n  # dual potentials of rows and columns
+    path, col4row, row4col = [-1] * n, [-1] * n, [-1] * n
+    for cur in range(n):
+        # reversed, so that a constant cost matrix gives the identity (as scipy)
+        remaining = list(range(n - 1, -1, -1))
+        left = n
+        seen_row, seen_col = [False] * n, [False] * n
+        dist = [math.inf] * n
+        min_val, i, sink = 0.0, cur, -1
+        while sink == -1:  # Dijkstra on reduced costs until a free column is reached
+            index, lowest = -1, math.inf
+            seen_row[i] = True
+            ci, ui = rows[i], u[i]
+            for it in range(left):
+                j = remaining[it]
+                r = min_val + ci[j] - ui - v[j]
+                if r < dist[j]:
+                    path[j], dist[j] = i, r
+                if dist[j] < lowest or (dist[j] == lowest and row4col[j] == -1):
+                    lowest, index = dist[j], it
+            min_val = lowest
+            j = remaining[index]
+            if row4col[j] == -1:
+                sink = j
+            else:
+                i = row4col[j]
+            seen_col[j] = True
+            left -= 1
+            remaining[index] = remaining[left]
+        u[cur] += min_val
+        for r in range(n):
+            if seen_row[r] and r != cur:
+                u[r] += min_val - dist[col4row[r]]
+        for j in range(n):
+            if seen_col[j]:
+                v[j] -= min_val - dist[j]
+        j = sink
+        while True:  # flip the augmenting path
+            r = path[j]
+            row4col[j] = r
+            col4row[r], j = j, col4row[r]
+            if r == cur:
+                break
+    return np.asarray(col4row, int)
 
 
 def _assigned(cfg: Config) -> tuple[np.ndarray, np.ndarray]:

@@ -32,6 +32,28 @@ def test_optimal_assignment_equals_brute_force(seed):
     assert cost[np.arange(n), col].sum() == pytest.approx(best)
 
 
+def test_optimal_assignment_is_scipys_ties_included():
+    """The same columns as scipy's linear_sum_assignment, also where many assignments tie
+    (small integer costs, constant matrices), so spots do not depend on which one runs."""
+    from scipy.optimize import linear_sum_assignment
+
+    rng = np.random.default_rng(7)
+    for trial in range(600):
+        n = int(rng.integers(1, 26))
+        cost = (rng.random((n, n)) if trial % 3 == 0 else
+                rng.integers(0, 4, (n, n)).astype(float) if trial % 3 == 1 else
+                np.round(rng.random((n, n)), 1) ** 2)
+        rows, cols = linear_sum_assignment(cost)
+        want = np.empty(n, int)
+        want[rows] = cols
+        np.testing.assert_array_equal(optimal_assignment(cost), want)
+    np.testing.assert_array_equal(optimal_assignment(np.ones((5, 5))), np.arange(5))
+    with pytest.raises(ValueError, match="square"):
+        optimal_assignment(np.ones((2, 3)))
+    with pytest.raises(ValueError, match="finite"):
+        optimal_assignment(np.array([[0.0, np.inf], [1.0, 0.0]]))
+
+
 @pytest.mark.parametrize("name,m", [("scale12.toml", 12), ("scale24.toml", 24)])
 def test_scale_layouts(name, m):
     cfg = load_config(CONFIG / name)
