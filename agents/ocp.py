@@ -257,13 +257,15 @@ class FollowerOCP(_StageNLP):
             # obstacles around the platform but vanishes on the deck, where the spot is.
             add(h_c(pos, P_ctr[:, col], pc.h_s + sf.hc_margin, pc.beta, pc.radius, lib=ca)
                 + s_hc, 0.0, np.inf, False)
-            for j in range(nb):
-                idx = j * N * nf + col
-                d = pos - P_nb[:, idx]
+            if nb:
+                # every neighbour at once (one row each, in slot order): a 24-follower
+                # fleet's full problem built in a fraction of the time, the same expressions
+                idx = [j * N * nf + col for j in range(nb)]
+                d = ca.repmat(pos, 1, nb) - P_nb[:, idx]
                 # Distance form (not squared): slacks and multipliers stay in metres, which
                 # keeps the interior-point iterations well scaled.
-                dist = ca.sqrt(d[0] ** 2 + d[1] ** 2 + (cz * d[2]) ** 2 + 1e-6)
-                add(dist - P_rad[idx] + s_col, 0.0, np.inf, False)
+                dist = ca.sqrt(d[0, :] ** 2 + d[1, :] ** 2 + (cz * d[2, :]) ** 2 + 1e-6)
+                add(dist.T - P_rad[idx] + s_col, 0.0, np.inf, False)
 
         for k in range(N + 1):
             xk = X[k][:nq]
