@@ -391,6 +391,11 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
                 break
             if tick is not None and tick <= last_step:
                 tick = None  # an old tick heard again after a reconnect
+            if realtime and tick is not None and max(heard.values(), default=-1) > tick:
+                # waking from a freeze, the backlog can hand over an old tick together with
+                # plans of later steps: that tick is past (the world stood in for it), so
+                # wait for a current one rather than plan from stale data
+                tick = None
             if not ready_now():
                 if tick is not None and time.monotonic() - waiting_since > WAIT_REPORT_S:
                     waiting_since = time.monotonic()  # what a stalled step is waiting for
@@ -453,6 +458,10 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
             meas.clear()
             if rt.shaper or realtime:
                 usable, plans = plans, []
+                # a plan of a later step than mine waits for that step (a plan is never
+                # taken from the future of the step it is used in)
+                plans = [p for p in usable if p.header.step > t]
+                usable = [p for p in usable if p.header.step <= t]
             else:  # lockstep without a shaper: what the ideal network delivers by t, no more
                 early = set(names[:order]) if t == 0 and cfg.comm.sequential_first else set()
                 usable = [p for p in plans if p.header.step < t or p.header.sender in early]

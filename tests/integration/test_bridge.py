@@ -248,8 +248,8 @@ class Follower:
 def _raw_setpoint(sender: str, seq: int, step: int, pos: list[float]) -> bytes:
     """A setpoint payload built without wire.encode's validation (to send bad values)."""
     arr = lambda v: {"shape": [3], "data": np.asarray(v, "<f8").tobytes()}  # noqa: E731
-    return msgpack.packb({"k": "setpoint", "h": [1, sender, seq, step, 0.0], "pos_m": arr(pos),
-                          "vel_mps": arr([0, 0, 0]), "acc_mps2": arr([0, 0, 0]),
+    return msgpack.packb({"k": "setpoint", "h": [wire.SCHEMA_VERSION, sender, seq, step, 0.0],
+                          "pos_m": arr(pos), "vel_mps": arr([0, 0, 0]), "acc_mps2": arr([0, 0, 0]),
                           "yaw_rad": 0.0}, use_bin_type=True)
 
 
