@@ -98,8 +98,10 @@ def _bridge_cmd(cfg: Config, run: str, port: int, base: int, work: Path,
            "--profile", "emulator", "--no-takeoff", "--rate-hz", str(ap.bridge_rate_hz),
            "--stale-s", str(ap.bridge_stale_s), "--telemetry-hz", str(ap.telemetry_hz),
            "--stats", str(work / "bridge.json")]
-    if cfg.runtime.clock == "lockstep":
-        cmd.append("--lockstep")
+    # the emulated autopilots fly each step in one slice after its tick, on either clock:
+    # a setpoint carries the step it is due at, and the sim waits for it (lockstep) or until
+    # the step's deadline (realtime) before flying the step
+    cmd.append("--lockstep")
     if key_file is not None:
         cmd += ["--signing-key", str(key_file)]
     if cfg.runtime.secure:

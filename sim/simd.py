@@ -257,10 +257,15 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
                     world.land(i)
                     landed[i] = True
             landed_rec.append(landed.copy())
-            if autopilot and not realtime:  # this step's setpoints reach the autopilots first
+            if autopilot:  # this step's setpoints reach the autopilots first
+                # the vehicles fly the step in one slice from here: a setpoint still on its
+                # way would otherwise wait a whole step, a delay no continuous autopilot has.
+                # On the wall clock only until the deadline: those late fly the last one
                 pending = {i for i, n in enumerate(names) if not landed[i] and n in inputs}
                 world.wait_targets(t, pending, lambda i: names[i] in alive
-                                   and wire.BRIDGE in alive, min(timeout_s, 10.0))
+                                   and wire.BRIDGE in alive,
+                                   max(0.0, end - time.monotonic()) if realtime
+                                   else min(timeout_s, 10.0))
             # a gone follower's vehicle brakes to a hover where it is (its autopilot's
             # failsafe) from the step after the one it was found gone in: through that step
             # it flies out the last plan it sent, as the others, who have not yet heard of
