@@ -457,11 +457,10 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
                         agent.observe(m.target, ts, z)
             meas.clear()
             if rt.shaper or realtime:
-                usable, plans = plans, []
                 # a plan of a later step than mine waits for that step (a plan is never
                 # taken from the future of the step it is used in)
-                plans = [p for p in usable if p.header.step > t]
-                usable = [p for p in usable if p.header.step <= t]
+                usable = [p for p in plans if p.header.step <= t]
+                plans = [p for p in plans if p.header.step > t]
             else:  # lockstep without a shaper: what the ideal network delivers by t, no more
                 early = set(names[:order]) if t == 0 and cfg.comm.sequential_first else set()
                 usable = [p for p in plans if p.header.step < t or p.header.sender in early]

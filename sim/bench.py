@@ -75,8 +75,7 @@ def bench_solvers(cfg: Config, seeds: list[int]) -> dict:
         "ratio_median": ref["median"] / main["median"],
         "ratio_p99": ref["p99"] / main["p99"],
         "targets": {"median_ms": 5.0, "p99_ms": 15.0},
-        "machine": {"python": platform.python_version(), "processor": platform.processor(),
-                    "date": time.strftime("%Y-%m-%d")},
+        "machine": machine(),
         "solver_settings": dataclasses.asdict(cfg.solver),
     }
 
@@ -105,6 +104,14 @@ def main(args) -> int:
     res = bench_solvers(cfg, list(range(args.seeds)))
     write_figures(res, markdown(res), Path(args.out))
     return 0
+
+
+def machine() -> dict:
+    """What a benchmark's figures were measured on (written beside them)."""
+    import os
+
+    return {"python": platform.python_version(), "processor": platform.processor(),
+            "cores": os.cpu_count(), "date": time.strftime("%Y-%m-%d")}
 
 
 def write_figures(res: dict, md: str, out: Path) -> None:

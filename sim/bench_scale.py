@@ -10,14 +10,13 @@ starting from its own previous solution as in the loop. Writes JSON and a markdo
 from __future__ import annotations
 
 import dataclasses
-import platform
-import time
 from pathlib import Path
 
 import numpy as np
 
 from agents.config import Config, SolverCfg, load_config
 from agents.ocp import FollowerOCP
+from sim.bench import machine
 
 ROOT = Path(__file__).resolve().parents[1]
 FLEETS = {5: "config/paper.toml", 11: "config/scale12.toml", 23: "config/scale24.toml"}
@@ -103,8 +102,7 @@ def bench(neighbours: list[int], seed: int, followers: int, max_steps: int,
     return {"solver": solver, "reference": "ipopt", "seed": seed, "horizon": 20,
             "overrides": list(overrides),
             "neighbours": rows, "targets": TARGETS,
-            "machine": {"python": platform.python_version(), "processor": platform.processor(),
-                        "date": time.strftime("%Y-%m-%d")}}
+            "machine": machine()}
 
 
 def markdown(res: dict) -> str:

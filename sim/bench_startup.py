@@ -9,7 +9,6 @@ Figures go to bench/startup.json and .md (the issue's targets: <= 3 s, < 250 MB)
 from __future__ import annotations
 
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -74,6 +73,8 @@ def measure(config: str, agent: str, repeats: int, hold_s: float = 2.0) -> dict:
 def bench(repeats: int = 3) -> dict:
     """Every fleet's last follower (the most neighbours), started `repeats` times; the first
     start of each fleet also builds (or loads) its compiled solver."""
+    from sim.bench import machine
+
     rows = {}
     for label, config in FLEETS.items():
         from agents.config import load_config
@@ -82,8 +83,7 @@ def bench(repeats: int = 3) -> dict:
         rows[label] = {"config": config, "agent": f"f{n}", "neighbours": n - 1,
                        **measure(config, f"f{n}", repeats)}
     return {"fleets": rows, "targets": TARGETS, "repeats": repeats,
-            "machine": {"python": platform.python_version(), "cores": os.cpu_count(),
-                        "date": time.strftime("%Y-%m-%d")}}
+            "machine": machine()}
 
 
 def markdown(res: dict) -> str:

@@ -6,6 +6,8 @@ One table serves the one-process campaign, the multi-process campaign and `rdv c
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from agents.shaper import ge_from_loss_and_burst
 
 
@@ -21,6 +23,8 @@ LIVE_CHANGES: tuple[tuple[int, dict], ...] = (
     (6, {"default": {"loss": 0.5}}),
     (14, {"default": {"loss": 0.0, "delay_ms": 300}}),
 )
+
+LIVE = "10_changed_live"  # the row whose network is changed while the run goes
 
 ROWS: dict[str, tuple[str, ...]] = {
     "1_no_loss": ("comm.silent=[]",),
@@ -79,3 +83,35 @@ def send_live_changes(port: int, run: str, replies: list, stop) -> None:
                     replies.append(json.loads(got[0]))
                     break
                 time.sleep(0.1)
+
+
+def run_row_processes(config: Path, row: str, seed: int, out: Path,
+                      overrides: tuple[str, ...] = (), run: str | None = None):
+    """One fault row through real processes on loopback: (metrics, launch result, the
+    shaper's replies to row 10's live changes). Row 10 is run on the clean network, its
+    changes sent to the running shaper (`send_live_changes`)."""
+    import threading
+
+    from agents.bus import free_port
+    from agents.config import load_config
+    from sim.launch import launch
+    from sim.metrics import compute_metrics
+
+    live = row == LIVE
+    over = (*overrides, *(() if live else ROWS[row]))
+    cfg = load_config(config, over, seed=seed)
+    argv = [str(config), "--seed", str(seed)] + [a for o in over for a in ("--set", o)]
+    port, run = free_port(), run or f"row{row.split('_')[0]}s{seed}"
+    replies: list = []
+    stop = threading.Event()
+    sender = threading.Thread(target=send_live_changes, args=(port, run, replies, stop))
+    if live:
+        sender.start()
+    try:
+        res = launch(cfg, argv, out, timeout_s=300, step_timeout_s=60, run=run, port=port)
+    finally:
+        stop.set()
+        if sender.is_alive():
+            sender.join(timeout=10)
+    m = compute_metrics(res.record, cfg.to_dict(), res.comm.totals(), res.comm.link_report())
+    return m, res, replies

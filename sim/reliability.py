@@ -30,7 +30,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-from sim.faults import MIN_DISTANCE_R, MIN_HC_M, ROWS, send_live_changes, violations
+from sim.faults import LIVE, MIN_DISTANCE_R, MIN_HC_M, ROWS, run_row_processes, violations
 
 # workers start fresh: this process may hold Zenoh sessions and their threads
 _SPAWN = get_context("spawn")
@@ -219,28 +219,9 @@ def _router_client(port: int):
 
 def _process_row(ctx: Context, row: str, seed: int, out: Path) -> dict:
     """One fault row through real processes (as tests/scenario/test_faults_runtime.py)."""
-    from agents.bus import free_port
-    from agents.config import load_config
-    from sim.launch import launch
-    from sim.metrics import compute_metrics
-
-    live = row == "10_changed_live"
-    over = (*ctx.overrides, *(() if live else ROWS[row]))
-    cfg = load_config(ctx.config, over, seed=seed)
-    argv = [str(ctx.config), "--seed", str(seed)] + [a for o in over for a in ("--set", o)]
-    port, run = free_port(), f"rel{row.split('_')[0]}s{seed}p{os.getpid()}"
-    replies: list = []
-    stop = threading.Event()
-    sender = threading.Thread(target=send_live_changes, args=(port, run, replies, stop))
-    if live:
-        sender.start()
-    try:
-        res = launch(cfg, argv, out, timeout_s=300, step_timeout_s=60, run=run, port=port)
-    finally:
-        stop.set()
-        if sender.is_alive():
-            sender.join(timeout=10)
-    m = compute_metrics(res.record, cfg.to_dict(), res.comm.totals(), res.comm.link_report())
+    m, res, replies = run_row_processes(ctx.config, row, seed, out, tuple(ctx.overrides),
+                                        run=f"rel{row.split('_')[0]}s{seed}p{os.getpid()}")
+    live = row == LIVE
     v = violations(m)
     if live and len(replies) != 2:
         v.append(f"the shaper acknowledged {len(replies)} of 2 live changes")

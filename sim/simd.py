@@ -94,16 +94,13 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
     def publish(t: int, meas: Measurements) -> None:
         # one message per observer and target: the step's samples of it, oldest first
         batches: dict[tuple[str, str], tuple[list[float], list[np.ndarray]]] = {}
-        for obs, items in meas.leader.items():
-            for ts, z in items:
-                b = batches.setdefault((obs, LEADER), ([], []))
-                b[0].append(ts)
-                b[1].append(z)
-        for obs, items in meas.followers.items():
-            for ts, target, z in items:
-                b = batches.setdefault((obs, target), ([], []))
-                b[0].append(ts)
-                b[1].append(z)
+        samples = [(obs, LEADER, ts, z) for obs, items in meas.leader.items()
+                   for ts, z in items] + [(obs, g, ts, z) for obs, items in
+                                          meas.followers.items() for ts, g, z in items]
+        for obs, target, ts, z in samples:
+            b = batches.setdefault((obs, target), ([], []))
+            b[0].append(ts)
+            b[1].append(z)
         for (obs, target), (stamps, zs) in batches.items():
             for i in range(0, len(stamps), MEAS_BATCH):  # a long warm-up in several
                 st, zz = stamps[i:i + MEAS_BATCH], zs[i:i + MEAS_BATCH]

@@ -17,33 +17,15 @@ import pytest
 from agents import wire
 from agents.bus import free_port, open_client
 from agents.config import load_config
-from sim.faults import KNOWN, LIVE_CHANGES, ROWS, send_live_changes, violations
+from sim.faults import KNOWN, LIVE, LIVE_CHANGES, ROWS, run_row_processes, violations
 from sim.launch import launch
-from sim.metrics import compute_metrics
 from sim.runner import run_inproc
 
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
-LIVE = "10_changed_live"
 
 
 def run_row(row: str, seed: int, out: Path):
-    overrides = () if row == LIVE else ROWS[row]
-    cfg = load_config(PAPER, overrides, seed=seed)
-    args = [str(PAPER), "--seed", str(seed)] + [a for o in overrides for a in ("--set", o)]
-    port, run = free_port(), f"row{row.split('_')[0]}s{seed}"
-    replies: list = []
-    stop = threading.Event()
-    sender = threading.Thread(target=send_live_changes, args=(port, run, replies, stop))
-    if row == LIVE:
-        sender.start()
-    try:
-        res = launch(cfg, args, out, timeout_s=300, step_timeout_s=60, run=run, port=port)
-    finally:
-        stop.set()
-        if sender.is_alive():
-            sender.join(timeout=10)
-    m = compute_metrics(res.record, cfg.to_dict(), res.comm.totals(), res.comm.link_report())
-    return m, res, replies
+    return run_row_processes(PAPER, row, seed, out)
 
 
 def cases(seeds) -> list:
