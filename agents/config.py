@@ -155,8 +155,9 @@ class SolverCfg:
 class PredictorCfg:
     use_ekf: bool = _f(True, doc="false: naive baseline, last received plan used unshifted")
     ekf: str = _f("native", choices=("native", "filterpy"),
-                  doc="EKF implementation: native (numpy, filterpy's equations, fast) or "
-                      "filterpy's ExtendedKalmanFilter itself (reference; equal to 1e-12)")
+                  doc="EKF implementation: native (filterpy's equations, fast: the "
+                      "quadrotor filter runs per axis on floats) or filterpy's "
+                      "ExtendedKalmanFilter itself (reference; equal to 1e-9)")
     meas_rate: float = _f(25.0, lo=1.0, hi=1000.0, doc="measurement rate, Hz")
     sigma_p: float = _f(0.1, lo=0.0, hi=10.0, doc="position measurement noise, m")
     sigma_psi: float = _f(0.05, lo=0.0, hi=3.0, doc="heading measurement noise, rad")

@@ -56,8 +56,9 @@ class Inbox:
     """Decodes and validates every sample from the bus thread; the main loop drains it.
 
     With the run's `dt` (and the sensors' warm-up) it also checks what only a receiver of
-    this run can: a measurement's stamp lies in the step it came with (a stamp is the time the
-    measurement was taken, and the EKF trusts it), and a manifest counts every agent.
+    this run can: a measurement is of agents of the run and its stamps lie in the step it came
+    with (a stamp is the time the measurement was taken, and the EKF trusts it), and a
+    manifest counts every agent.
     """
 
     def __init__(self, dt: float | None = None, warmup_s: float = 0.0,
@@ -71,16 +72,18 @@ class Inbox:
         self.targets = targets  # the agents a measurement may be of, a plan from (None: any)
 
     def _check_run(self, msg: wire.Message) -> None:
-        if (isinstance(msg, wire.Measurement) and self.targets is not None
-                and msg.target not in self.targets):
-            raise wire.WireError("range", f"measurement of unknown agent {msg.target!r}")
+        if isinstance(msg, wire.Measurement) and self.targets is not None:
+            unknown = [g for g in msg.targets if g not in self.targets]
+            if unknown:
+                raise wire.WireError("range", f"measurement of unknown agent {unknown[0]!r}")
         if (isinstance(msg, wire.Trajectory) and self.targets is not None
                 and msg.header.sender not in self.targets):
             raise wire.WireError("sender", f"a plan from unknown agent {msg.header.sender!r}")
         if isinstance(msg, wire.Measurement) and self.dt is not None:
             t, eps = msg.header.step, 1e-6
             lo = -self.warmup_s - self.dt if t == 0 else (t - 1) * self.dt
-            first, last = float(msg.stamps_s[0]), float(msg.stamps_s[-1])
+            # every target's group: only the groups are in time order, not the message
+            first, last = float(msg.stamps_s.min()), float(msg.stamps_s.max())
             if not (lo - eps <= first and last <= t * self.dt + eps):
                 raise wire.WireError("range", f"measurement stamps {first}..{last} s "
                                      f"outside step {t}")
@@ -189,7 +192,7 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
     if rt.shaper:  # the leader only to learn of a restarted shaper, which needs its plan
         subs.append(bus.subscribe(wire.key_manifest(run, SHAPER), inbox))
     if not is_leader:
-        subs.append(bus.subscribe(f"rdv/{run}/meas/{name}/*", inbox))
+        subs.append(bus.subscribe(wire.key_meas(run, name), inbox))
         if rt.shaper:
             subs.append(bus.subscribe(f"rdv/{run}/link/{name}/*/traj", inbox))
         else:  # the published plans themselves (no shaper in between)
@@ -445,16 +448,19 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
                                                      max(o.iterations, -1), -1.0))
                 rec["busy_ms"].append((time.perf_counter() - busy0) * 1e3)
                 continue
-            for m in sorted(meas, key=lambda m: m.stamps_s[0]):  # samples in time order
-                for ts, z in zip(m.stamps_s.tolist(), m.z, strict=True):
-                    if ts <= fused.get(m.target, -np.inf):
+            # each target's samples in time order: its groups sorted by their first stamp
+            # (stable: a group split across an observer's chunks arrives in order)
+            groups = [g for m in meas for g in m.groups()]
+            for target, zs, stamps in sorted(groups, key=lambda g: g[2][0]):
+                for ts, z in zip(stamps.tolist(), zs, strict=True):
+                    if ts <= fused.get(target, -np.inf):
                         dup_meas += 1  # a restarted sim publishes the step it resumes again
                         continue
-                    fused[m.target] = ts
-                    if m.target == LEADER:
+                    fused[target] = ts
+                    if target == LEADER:
                         agent.observe_leader(ts, z)
                     else:
-                        agent.observe(m.target, ts, z)
+                        agent.observe(target, ts, z)
             meas.clear()
             if rt.shaper or realtime:
                 # a plan of a later step than mine waits for that step (a plan is never
@@ -500,14 +506,6 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
                          ("landing_error_est", out.landing_error),
                          ("sources", [out.sources.get(s, "") for s in [LEADER, *names]])):
                 rec[k].append(v)
-            pub.at(t, t * sc.dt).put(wire.key_traj(run, name), lambda h, p=out.plan:
-                                     wire.Trajectory(h, "follower", p))
-            pub.at(t, t * sc.dt).put(wire.key_input(run, name), lambda h, u=u, lnd=landed,
-                                     up=u_plan: wire.Input(h, "follower", u, int(lnd), up))
-            pub.at(t, t * sc.dt).put(wire.key_status(run, name), lambda h, o=out:
-                                     wire.Status(h, o.mode, _ms(o.solve_ms),
-                                                 max(o.iterations, -1),
-                                                 _ms(o.landing_error)))
             if autopilot and out.plan is not None and not landed:
                 att_plan = np.asarray(out.plan[1, 6:9], float).copy()
             # the ladder's last rung: after max_fallback_steps fallbacks in a row no more
@@ -519,13 +517,23 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
                 log.warning("%s: step %d: %d fallbacks in a row; setpoints withheld so that "
                             "the autopilot's failsafe acts", name, t, limit)
             withheld += int(withhold and not landed)
+            rec["busy_ms"].append((time.perf_counter() - busy0) * 1e3)
+            # the step is logged before anything of it goes out: killed once the sim has its
+            # input, this life's record still holds the decision
+            if steplog is not None:
+                steplog.append({k: v[-1] for k, v in rec.items()})
+            pub.at(t, t * sc.dt).put(wire.key_traj(run, name), lambda h, p=out.plan:
+                                     wire.Trajectory(h, "follower", p))
+            pub.at(t, t * sc.dt).put(wire.key_input(run, name), lambda h, u=u, lnd=landed,
+                                     up=u_plan: wire.Input(h, "follower", u, int(lnd), up))
+            pub.at(t, t * sc.dt).put(wire.key_status(run, name), lambda h, o=out:
+                                     wire.Status(h, o.mode, _ms(o.solve_ms),
+                                                 max(o.iterations, -1),
+                                                 _ms(o.landing_error)))
             if not landed and not withhold:  # the bridge's reference: x̂*(1|t), due at t+1
                 sp = setpoint_of(out.plan, u_plan, agent.ocp.quad)
                 pub.at(t, (t + 1) * sc.dt).put(wire.key_setpoint(run, name),
                                                lambda h, sp=sp: wire.Setpoint(h, *sp))
-            rec["busy_ms"].append((time.perf_counter() - busy0) * 1e3)
-            if steplog is not None:
-                steplog.append({k: v[-1] for k, v in rec.items()})
     finally:
         for s in subs:
             s.undeclare()

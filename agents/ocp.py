@@ -123,6 +123,35 @@ class _StageNLP:
         self.accept_violation = cfg.solver.accept_violation
         self._guess: np.ndarray | None = None
         self._lam_g: np.ndarray | None = None
+        self._bind_buffers()
+
+    def _bind_buffers(self) -> None:
+        """Evaluate the solver on numpy buffers it reads and writes in place.
+
+        Converting numpy arguments to CasADi matrices at every call costs about 60 us per
+        thousand numbers: over a millisecond a solve here (parameters, guess, bounds,
+        multipliers in; primal, constraints, multipliers out), a quarter of a warm solve.
+        """
+        sv = self.solver
+        self._in = {n: np.zeros(sv.nnz_in(n)) for n in sv.name_in()}
+        self._out = {n: np.zeros(sv.nnz_out(n)) for n in sv.name_out()}
+        self._in["lbx"][:], self._in["ubx"][:] = self.lbx, self.ubx
+        self._in["lbg"][:], self._in["ubg"][:] = self.lbg, self.ubg
+        buf, self._eval = sv.buffer()
+        for i, n in enumerate(sv.name_in()):
+            buf.set_arg(i, memoryview(self._in[n]))
+        for i, n in enumerate(sv.name_out()):
+            buf.set_res(i, memoryview(self._out[n]))
+        self._buf = buf  # the evaluator reads through it: keep it alive
+
+    def _call(self, guess: np.ndarray, pv: np.ndarray) -> dict[str, np.ndarray]:
+        """One solver evaluation from the primal guess (and the held multipliers); copies of
+        the outputs (the buffers are reused by the next call)."""
+        ins = self._in
+        ins["x0"][:], ins["p"][:] = guess, pv
+        ins["lam_g0"][:] = 0.0 if self._lam_g is None else self._lam_g
+        self._eval()
+        return {n: v.copy() for n, v in self._out.items()}
 
     def _unpack(self, wv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         N, nx, nu = self.N, self.nx, self.nu
@@ -149,12 +178,8 @@ class _StageNLP:
             return Solution(STATUS_FAILED, np.zeros(self.nu_phys),
                             states[:, : self.nx_phys], inputs[:, : self.nu_phys],
                             time.perf_counter() - t0, 0, float("inf"), 0.0, "non-finite input")
-        args = {"x0": guess, "p": pv, "lbx": self.lbx, "ubx": self.ubx,
-                "lbg": self.lbg, "ubg": self.ubg}
-        if self._lam_g is not None:
-            args["lam_g0"] = self._lam_g
         try:
-            res = self.solver(**args)
+            res = self._call(guess, pv)
         except RuntimeError as exc:  # casadi raises on evaluation errors; never into the loop
             res, solver_status, success, iters = None, f"error: {exc}", False, -1
         else:
@@ -190,7 +215,7 @@ class _StageNLP:
     def _stats(self) -> tuple[str, bool, int]:
         """(return status, success, iterations) of the last solve."""
         try:
-            stats = self.solver.stats()
+            stats = self._buf.stats()  # the buffered evaluation keeps its own statistics
         except RuntimeError:  # some plugins fail to report a null status string
             return "unknown", False, -1
         return (str(stats.get("return_status", stats.get("success"))),

@@ -433,17 +433,8 @@ class _PredictorBase:
         The filter itself is left untouched (prediction is queried once per control step,
         between measurements).
         """
-        if self._t is None:
-            raise RuntimeError("predict() called before any update(): filter not initialised")
-        t_now = _check_time(t_now, "t_now")
-        dt = float(dt)
-        if not (math.isfinite(dt) and dt > 0.0):
-            raise ValueError(f"dt must be positive and finite, got {dt}")
-        if int(N) != N or N < 0:
-            raise ValueError(f"N must be a non-negative integer, got {N}")
-        N = int(N)
-        if t_now < self._t - _TIME_TOL:
-            raise ValueError(f"t_now={t_now} is before the filter time {self._t}")
+        t_now, dt, N = self._predict_args(t_now, dt, N)
+        assert self._t is not None
         x = self._ekf.x[:, 0].copy()
         P = self._ekf.P.copy()
         gap = t_now - self._t
@@ -460,6 +451,20 @@ class _PredictorBase:
         return self._build(xs, Ps)
 
     # internals ---------------------------------------------------------------------------
+    def _predict_args(self, t_now: float, dt: float, N: int) -> tuple[float, float, int]:
+        """Checked (t_now, dt, N) of a prediction from the filtered estimate."""
+        if self._t is None:
+            raise RuntimeError("predict() called before any update(): filter not initialised")
+        t_now = _check_time(t_now, "t_now")
+        dt = float(dt)
+        if not (math.isfinite(dt) and dt > 0.0):
+            raise ValueError(f"dt must be positive and finite, got {dt}")
+        if int(N) != N or N < 0:
+            raise ValueError(f"N must be a non-negative integer, got {N}")
+        if t_now < self._t - _TIME_TOL:
+            raise ValueError(f"t_now={t_now} is before the filter time {self._t}")
+        return t_now, dt, int(N)
+
     def _step(self, x: np.ndarray, P: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """The filterpy prediction step (x <- f(x), P <- F P F^T + Q) on local arrays."""
         F, Q = self._jac_noise(x, dt)
@@ -540,6 +545,57 @@ class BoatPredictor(_PredictorBase):
         return Prediction(pos=pos, vel=vel, pos_cov=cov, lam=lam_max_xy(cov))
 
 
+class _AxisCV:
+    """The constant-velocity Kalman filter of :class:`QuadPredictor`, one covariance for all
+    three axes.
+
+    The model, its noise (``Q = q [[h^3/3, h^2/2], [h^2/2, h]] (x) I3``), the measurement
+    (``H = [I3 0]``, ``R = r I3``) and the prior are the same on every axis and the axes never
+    couple, so the (6, 6) covariance stays ``[[a, b], [b, c]] (x) I3`` through every prediction
+    and Joseph update: the filter keeps (a, b, c) and the state in Python floats. Its
+    equations are filterpy's (equal to 1e-9 in the tests), at a tenth of the numpy cost,
+    which a follower with 23 neighbours pays for every measurement sample.
+    """
+
+    __slots__ = ("a", "b", "c", "p", "q", "r", "v")
+
+    def __init__(self, p: list[float], r: float, q: float, pv: float) -> None:
+        self.p, self.v = p, [0.0, 0.0, 0.0]
+        self.a, self.b, self.c = r, 0.0, pv
+        self.r, self.q = r, q
+
+    def state(self) -> np.ndarray:
+        """[p, v], (6,)."""
+        return np.array(self.p + self.v)
+
+    def covariance(self) -> np.ndarray:
+        """The (6, 6) covariance [[a, b], [b, c]] (x) I3."""
+        return np.kron(np.array([[self.a, self.b], [self.b, self.c]]), np.eye(3))
+
+    def propagate(self, h: float) -> None:
+        """x <- F x, P <- F P F^T + Q over h s (exact for any h: F and Q compose)."""
+        p, v, a, b, c, q = self.p, self.v, self.a, self.b, self.c, self.q
+        self.p = [p[0] + h * v[0], p[1] + h * v[1], p[2] + h * v[2]]
+        h2 = h * h
+        self.a = a + 2.0 * h * b + h2 * c + q * h2 * h / 3.0
+        self.b = b + h * c + 0.5 * q * h2
+        self.c = c + q * h
+
+    def update(self, z0: float, z1: float, z2: float) -> None:
+        """Fuse a position measurement: gain K = [k0, k1] (x) I3, Joseph-form covariance."""
+        a, b, c, r = self.a, self.b, self.c, self.r
+        s = a + r
+        k0, k1 = a / s, b / s
+        p, v = self.p, self.v
+        y0, y1, y2 = z0 - p[0], z1 - p[1], z2 - p[2]
+        self.p = [p[0] + k0 * y0, p[1] + k0 * y1, p[2] + k0 * y2]
+        self.v = [v[0] + k1 * y0, v[1] + k1 * y1, v[2] + k1 * y2]
+        m = 1.0 - k0  # (I - K H) = [[m, 0], [-k1, 1]]
+        self.a = m * m * a + k0 * k0 * r
+        self.b = m * (b - k1 * a) + k0 * k1 * r
+        self.c = k1 * k1 * a - 2.0 * k1 * b + c + k1 * k1 * r
+
+
 class QuadPredictor(_PredictorBase):
     """Constant-velocity EKF predictor of a quadrotor from position measurements (m).
 
@@ -563,6 +619,60 @@ class QuadPredictor(_PredictorBase):
         self._cv_cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
         super().__init__(ekf)
         self._ekf.R = sigma_p**2 * np.eye(3)
+        # native: the per-axis filter (filterpy's equations on (a, b, c)); None: the generic EKF
+        self._axis: _AxisCV | None = None
+        self._native = ekf == "native"
+
+    @property
+    def state(self) -> np.ndarray:
+        """Copy of the filtered state, (6,)."""
+        return self._axis.state() if self._axis is not None else super().state
+
+    @property
+    def cov(self) -> np.ndarray:
+        """Copy of the filtered covariance, (6, 6)."""
+        return self._axis.covariance() if self._axis is not None else super().cov
+
+    def update(self, t: float, z: np.ndarray) -> None:
+        """Fuse a position measurement z (3,) taken at time t (s); see the base class."""
+        if not self._native:
+            return super().update(t, z)
+        t = _check_time(t, "measurement time")
+        z = np.asarray(z, dtype=float).reshape(-1)
+        if z.shape != (3,):
+            raise ValueError(f"measurement must have 3 entries, got {z.shape}")
+        z0, z1, z2 = z.tolist()
+        if not (math.isfinite(z0) and math.isfinite(z1) and math.isfinite(z2)):
+            raise ValueError(f"non-finite measurement at t={t}: {z}")
+        f = self._axis
+        if f is None:
+            self._axis = _AxisCV([z0, z1, z2], self.sigma_p**2, self.q_acc, self.p0_var)
+            self._t = t
+            return
+        assert self._t is not None
+        if t < self._t - _TIME_TOL:
+            raise ValueError(f"measurement time t={t} is before the filter time {self._t}")
+        if t - self._t > _TIME_TOL:
+            f.propagate(t - self._t)
+        self._t = max(t, self._t)
+        f.update(z0, z1, z2)
+
+    def predict(self, t_now: float, dt: float, N: int) -> Prediction:
+        """Open-loop prediction at t_now + k*dt, k = 0..N; see the base class. The native
+        filter evaluates the exact constant-velocity solution at every k at once."""
+        f = self._axis
+        if f is None:
+            return super().predict(t_now, dt, N)
+        t_now, dt, N = self._predict_args(t_now, dt, N)
+        assert self._t is not None
+        gap = t_now - self._t
+        tau = (gap if gap > _TIME_TOL else 0.0) + dt * np.arange(N + 1)
+        p, v = np.array(f.p), np.array(f.v)
+        pos = p + tau[:, None] * v
+        vel = np.repeat(v[None, :], tau.size, 0)
+        a = f.a + 2.0 * tau * f.b + tau * tau * f.c + f.q * tau**3 / 3.0
+        cov = a[:, None, None] * np.eye(3)
+        return Prediction(pos=pos, vel=vel, pos_cov=cov, lam=a)
 
     def _matrices(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
         FQ = self._cv_cache.get(dt)

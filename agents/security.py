@@ -16,7 +16,7 @@ from pathlib import Path
 
 from agents.rendezvous import follower_names
 
-WORLD_KEYS = ("meas/**", "truth/*", "clock", "manifest/sim", "ack/sim")
+WORLD_KEYS = ("meas/*", "truth/*", "clock", "manifest/sim", "ack/sim")
 AGENT_KEYS = ("traj/{a}", "input/{a}", "setpoint/{a}", "status/{a}")
 
 

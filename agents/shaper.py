@@ -335,7 +335,10 @@ class LinkStats:
     delay_max_s: float = 0.0
 
     def to_dict(self) -> dict[str, float | int]:
-        d: dict[str, float | int] = dataclasses.asdict(self)
+        # vars(), not dataclasses.asdict: the fields are plain numbers, and asdict's recursive
+        # deep copy made the shaper's running account (every link, four times a second) cost
+        # more than relaying a 24-follower fleet's plans
+        d: dict[str, float | int] = dict(vars(self))
         d["delay_mean_s"] = self.delay_sum_s / self.delivered if self.delivered else 0.0
         return d
 

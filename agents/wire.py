@@ -3,9 +3,10 @@
 Pure: no I/O, no Zenoh, no clocks. Frame: ENU everywhere (NED only at the MAVLink edge).
 Units: SI, stated in field names (``_m``, ``_mps``, ``_mps2``, ``_rad``, ``_s``) or docstrings.
 
-Encoding (``SCHEMA_VERSION`` 2): a msgpack map
+Encoding (``SCHEMA_VERSION`` 3): a msgpack map
 ``{"k": <kind tag>, "h": [version, sender, seq, step, stamp], <fields>...}``; numpy arrays as
-``{"shape": [...], "data": <raw little-endian float64 bytes>}``. :func:`decode` never raises
+``{"shape": [...], "data": <raw little-endian float64 bytes>}``; a list of names as a msgpack
+array of strings. :func:`decode` never raises
 anything but :class:`WireError`, whose ``reason`` is one of :data:`REASONS`, so a daemon can
 count rejections (:class:`RejectCounter`) and never let a bad value reach the EKF, the OCP or a
 setpoint.
@@ -17,7 +18,7 @@ Key space (Zenoh key expressions; ``run`` and agent names must match :data:`NAME
     rdv/<run>/setpoint/<agent>          Setpoint for the bridge of <agent> (sent by <agent>)
     rdv/<run>/telemetry/<agent>         Telemetry of <agent>'s vehicle (sent by the bridge)
     rdv/<run>/status/<agent>            Status of <agent>'s last step (for live views)
-    rdv/<run>/meas/<observer>/<target>  Measurement(s) of <target> made by <observer>
+    rdv/<run>/meas/<observer>           Measurement(s) made by <observer>, of all its targets
     rdv/<run>/truth/<agent>             Truth (simulator state) of <agent>
     rdv/<run>/clock                     Clock (the step master)
     rdv/<run>/ack/<process>             StepAck from <process>
@@ -32,6 +33,7 @@ import os
 import re
 import time
 from collections import Counter
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -85,7 +87,8 @@ __all__ = [
 ]
 
 # 2: a Measurement carries every sample of its step (z (k, 3), stamps_s (k,)), not one
-SCHEMA_VERSION = 2
+# 3: a Measurement carries every target of its observer (targets, counts), not one
+SCHEMA_VERSION = 3
 
 REASONS: tuple[str, ...] = (
     "malformed",   # not msgpack, not a map, missing/extra fields, wrong types, trailing bytes
@@ -130,6 +133,7 @@ class Limits:
     max_acc_mps2: float = 1e3
     max_dt_s: float = 3600.0
     max_samples: int = 1024         # measurement samples in one message
+    max_targets: int = 256          # measurement targets in one message
 
 
 @dataclass(frozen=True)
@@ -187,19 +191,43 @@ class Setpoint:
 
 @dataclass(frozen=True, eq=False)
 class Measurement:
-    """The samples of ``target`` that ``header.sender`` took in one step, oldest first: row i
-    of z (k, 3) = boat [x m, y m, psi rad] or quadrotor position [x, y, z] m, ENU, taken at
-    ``stamps_s[i]`` (run time, s). One message per observer, target and step: a message per
-    sample cost the sim a third of each lockstep step."""
+    """The samples one observer took in one step, of each of its ``targets``: row i of z (k, 3)
+    = boat [x m, y m, psi rad] or quadrotor position [x, y, z] m, ENU, taken at
+    ``stamps_s[i]`` (run time, s). Rows are grouped by target in the order of ``targets``,
+    ``counts[i]`` (whole, >= 1) rows for target i, oldest first; k = sum(counts). One message
+    per observer and step: one per target cost the sim ~0.1 s a step with 24 followers."""
 
     header: Header
-    target: str
+    targets: tuple[str, ...]
+    counts: np.ndarray
     z: np.ndarray
     stamps_s: np.ndarray
 
     def __post_init__(self) -> None:
+        if not isinstance(self.targets, str):  # a bare name stays a str: validate refuses it
+            object.__setattr__(self, "targets", tuple(self.targets))
+        object.__setattr__(self, "counts", _f64(self.counts, 1))
         object.__setattr__(self, "z", _f64(self.z, 2))
         object.__setattr__(self, "stamps_s", _f64(self.stamps_s, 1))
+
+    @classmethod
+    def of_groups(cls, header: Header,
+                  groups: Iterable[tuple[str, Any, Any]]) -> Measurement:
+        """The message of ``(target, z (k_i, 3), stamps_s (k_i,))`` groups, in that order."""
+        gs = [(g, np.asarray(z, dtype=np.float64).reshape(-1, 3),
+               np.asarray(st, dtype=np.float64).reshape(-1)) for g, z, st in groups]
+        return cls(header, tuple(g for g, _, _ in gs),
+                   np.array([len(st) for _, _, st in gs], dtype=np.float64),
+                   np.concatenate([z for _, z, _ in gs]) if gs else np.zeros((0, 3)),
+                   np.concatenate([st for _, _, st in gs]) if gs else np.zeros(0))
+
+    def groups(self) -> Iterator[tuple[str, np.ndarray, np.ndarray]]:
+        """``(target, z_i (k_i, 3), stamps_i (k_i,))`` per target, in message order (read-only
+        views; assumes a validated message)."""
+        end = np.cumsum(self.counts.astype(np.int64))
+        start = end - self.counts.astype(np.int64)
+        for g, a, b in zip(self.targets, start.tolist(), end.tolist(), strict=True):
+            yield g, self.z[a:b], self.stamps_s[a:b]
 
 
 @dataclass(frozen=True, eq=False)
@@ -311,11 +339,11 @@ Message = (Trajectory | Setpoint | Measurement | Truth | Clock | StepAck | Input
            | Telemetry | Status)
 
 # kind tag -> (class, {field: type code}); type codes: "a1"/"a2" array ndim, "f" float,
-# "i" int, "s" name string, "ak" agent kind.
+# "i" int, "s" name string, "sl" list of unique names, "ak" agent kind.
 _SPECS: dict[str, tuple[type, dict[str, str]]] = {
     "traj": (Trajectory, {"agent_kind": "ak", "states": "a2"}),
     "setpoint": (Setpoint, {"pos_m": "a1", "vel_mps": "a1", "acc_mps2": "a1", "yaw_rad": "f"}),
-    "meas": (Measurement, {"target": "s", "z": "a2", "stamps_s": "a1"}),
+    "meas": (Measurement, {"targets": "sl", "counts": "a1", "z": "a2", "stamps_s": "a1"}),
     "truth": (Truth, {"agent_kind": "ak", "state": "a1"}),
     "clock": (Clock, {"dt_s": "f"}),
     "ack": (StepAck, {"ack_step": "i"}),
@@ -352,6 +380,8 @@ def encode(msg: Message, *, limits: Limits | None = None) -> bytes:
             out[name] = float(value)
         elif code == "i":
             out[name] = int(value)
+        elif code == "sl":
+            out[name] = [str(v) for v in value]
         else:
             out[name] = str(value)
     data = msgpack.packb(out, use_bin_type=True)
@@ -373,6 +403,18 @@ def _check_name(x: Any, what: str) -> str:
     return x
 
 
+def _check_names(x: Any, what: str, lim: Limits) -> tuple[str, ...]:
+    """A list of 1..max_targets distinct valid names; anything else is "malformed" (a list of
+    names is the codec's structure, not a physical value)."""
+    if not isinstance(x, list | tuple) or not 1 <= len(x) <= lim.max_targets:
+        raise WireError("malformed", f"{what}: expected a list of 1..{lim.max_targets} names")
+    for v in x:
+        _check_name(v, what)
+    if len(set(x)) != len(x):
+        raise WireError("malformed", f"{what}: duplicate names")
+    return tuple(x)
+
+
 def _parse_array(x: Any, name: str, ndim: int) -> np.ndarray:
     if not isinstance(x, dict) or x.keys() != _ARRAY_KEYS:
         raise WireError("malformed", f"{name}: expected {{shape, data}}")
@@ -392,7 +434,8 @@ def _unpack(data: bytes, limits: Limits) -> Any:
     try:
         return msgpack.unpackb(
             data, raw=False, use_list=True, strict_map_key=True, max_bin_len=limits.max_bytes,
-            max_str_len=256, max_array_len=16, max_map_len=16, max_ext_len=0,
+            max_str_len=256, max_array_len=max(16, limits.max_targets), max_map_len=16,
+            max_ext_len=0,
         )
     except Exception as err:  # msgpack raises many types: ExtraData, ValueError, StackError..
         raise WireError("malformed", f"not a single msgpack object ({type(err).__name__})") \
@@ -455,6 +498,8 @@ def decode(
             if not _is_int(x):
                 raise WireError("malformed", f"{name} must be an int")
             kwargs[name] = x
+        elif code == "sl":
+            kwargs[name] = _check_names(x, name, lim)
         elif code == "ak":
             if x not in AGENT_KINDS:
                 raise WireError("malformed", f"{name} {x!r} not in {AGENT_KINDS}")
@@ -552,16 +597,29 @@ def validate(msg: Message, limits: Limits | None = None) -> None:
         _speed(msg.vel_mps, "vel_mps", lim)
         _norm_le(msg.acc_mps2, lim.max_acc_mps2, f"acc_mps2: norm > {lim.max_acc_mps2} m/s^2")
     elif isinstance(msg, Measurement):
-        _check_name(msg.target, "target")
+        if not isinstance(msg.targets, tuple):
+            raise WireError("malformed", "targets must be a tuple of names")
+        m = len(_check_names(msg.targets, "targets", lim))
         k = msg.stamps_s.shape[0]
         if msg.z.shape != (k, 3) or not 1 <= k <= lim.max_samples:
             raise WireError("shape", f"z shape {msg.z.shape} with {k} stamps, expected (k, 3) "
                             f"with 1 <= k <= {lim.max_samples}")
+        if msg.counts.shape != (m,):
+            raise WireError("shape", f"counts shape {msg.counts.shape} for {m} targets")
+        _finite(msg.counts, "counts")
         _finite(msg.z, "z")
         _finite(msg.stamps_s, "stamps_s")
+        c = msg.counts
+        if np.any(c < 1) or np.any(c > lim.max_samples) or np.any(c != np.round(c)):
+            raise WireError("range", f"counts must be whole numbers in [1, {lim.max_samples}]")
+        if int(c.sum()) != k:
+            raise WireError("shape", f"counts sum to {int(c.sum())}, not the {k} samples")
         _pos(msg.z, "z", lim)
-        if k > 1 and np.any(np.diff(msg.stamps_s) < 0):
-            raise WireError("range", "stamps_s not in time order")
+        if k > 1:  # time order within each group; a group may start before the last ended
+            later = np.ones(k - 1, bool)
+            later[np.cumsum(c[:-1]).astype(np.int64) - 1] = False
+            if np.any(np.diff(msg.stamps_s)[later] < 0):
+                raise WireError("range", "stamps_s of a target not in time order")
     elif isinstance(msg, Clock):
         _finite(msg.dt_s, "dt_s")
         if not 0.0 < msg.dt_s <= lim.max_dt_s:
@@ -735,8 +793,8 @@ def key_setpoint(run: str, agent: str) -> str:
     return f"rdv/{_run(run)}/setpoint/{_n(agent)}"
 
 
-def key_meas(run: str, observer: str, target: str) -> str:
-    return f"rdv/{_run(run)}/meas/{_n(observer)}/{_n(target)}"
+def key_meas(run: str, observer: str) -> str:
+    return f"rdv/{_run(run)}/meas/{_n(observer)}"
 
 
 def key_truth(run: str, agent: str) -> str:
@@ -780,7 +838,7 @@ _KEY_FORMS: dict[str, tuple[int, str | None, int | None]] = {
     "traj": (2, "traj", 1),
     "link": (4, "traj", 2),
     "setpoint": (2, "setpoint", 1),
-    "meas": (3, "meas", None),
+    "meas": (2, "meas", None),
     "truth": (2, "truth", None),
     "ack": (2, "ack", 1),
     "input": (2, "input", 1),

@@ -49,6 +49,28 @@ def _load_checkpoint(path: Path, run: str) -> dict | None:
     return state if isinstance(state, dict) and state.get("run") == run else None
 
 
+Group = tuple[str, np.ndarray, np.ndarray]  # (target, z (k, 3), stamps_s (k,))
+
+
+def meas_chunks(groups: list[Group], limit: int = MEAS_BATCH) -> list[list[Group]]:
+    """An observer's groups of one step in messages of at most ``limit`` samples: filled in
+    order, a group split where a message is full (its later samples open the next), so a
+    target's samples stay in time order across the messages sent in order."""
+    chunks: list[list[Group]] = [[]]
+    room = limit
+    for target, z, stamps in groups:
+        a = 0
+        while a < len(stamps):
+            if room == 0:
+                chunks.append([])
+                room = limit
+            b = min(len(stamps), a + room)
+            chunks[-1].append((target, z[a:b], stamps[a:b]))
+            room -= b - a
+            a = b
+    return [c for c in chunks if c]
+
+
 def _world_rng(seed: int) -> np.random.Generator:
     world, _ = np.random.SeedSequence(seed).spawn(2)
     return np.random.default_rng(world)
@@ -77,7 +99,7 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
     subs = [bus.subscribe(f"rdv/{run}/input/*", inbox)]
     alive, watch = watch_alive(bus, run, inbox)
     subs.append(watch)
-    bus.prepare([wire.key_meas(run, o, g) for o in names for g in agents if g != o]
+    bus.prepare([wire.key_meas(run, o) for o in names]
                 + [wire.key_truth(run, a) for a in agents]
                 + [wire.key_clock(run), wire.key_ack(run, wire.WORLD),
                    wire.key_manifest(run, wire.WORLD)])
@@ -89,23 +111,26 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
                                                            float(stamp)))))
         seq["n"] += 1
 
-    sent = np.zeros(len(agents))  # measurements sent to each agent so far
+    sent = np.zeros(len(agents))  # measurement messages sent to each agent so far
 
     def publish(t: int, meas: Measurements) -> None:
-        # one message per observer and target: the step's samples of it, oldest first
-        batches: dict[tuple[str, str], tuple[list[float], list[np.ndarray]]] = {}
+        # one message per observer (more only past MEAS_BATCH samples: a long warm-up): the
+        # step's samples grouped by target, the leader first, each group oldest first
+        per_obs: dict[str, dict[str, tuple[list[float], list[np.ndarray]]]] = {}
         samples = [(obs, LEADER, ts, z) for obs, items in meas.leader.items()
                    for ts, z in items] + [(obs, g, ts, z) for obs, items in
                                           meas.followers.items() for ts, g, z in items]
         for obs, target, ts, z in samples:
-            b = batches.setdefault((obs, target), ([], []))
+            b = per_obs.setdefault(obs, {}).setdefault(target, ([], []))
             b[0].append(ts)
             b[1].append(z)
-        for (obs, target), (stamps, zs) in batches.items():
-            for i in range(0, len(stamps), MEAS_BATCH):  # a long warm-up in several
-                st, zz = stamps[i:i + MEAS_BATCH], zs[i:i + MEAS_BATCH]
-                put(wire.key_meas(run, obs, target), lambda h, g=target, st=st, zz=zz:
-                    wire.Measurement(h, g, np.asarray(zz), np.asarray(st)), t, st[-1])
+        for obs, by_target in per_obs.items():
+            groups = [(g, np.asarray(zs, dtype=float), np.asarray(st, dtype=float))
+                      for g, (st, zs) in by_target.items()]
+            for chunk in meas_chunks(groups):
+                newest = max(float(st[-1]) for _, _, st in chunk)
+                put(wire.key_meas(run, obs), lambda h, c=chunk: wire.Measurement.of_groups(h, c),
+                    t, newest)
                 sent[agents.index(obs)] += 1
         put(wire.key_truth(run, LEADER), lambda h: wire.Truth(h, "leader", world.xl), t, t * sc.dt)
         for i, n in enumerate(names):

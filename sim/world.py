@@ -85,16 +85,18 @@ class World:
         """Noisy measurements at the current time, one independent draw per observer."""
         pr = self.cfg.predictor
         m = Measurements()
+        pose = np.array([self.xl[0], self.xl[1], self.xl[2]])
+        scale = np.array([pr.sigma_p, pr.sigma_p, pr.sigma_psi])
+        pos = self.x[:, models.QPOS]
         for obs in observers:
-            z = np.array([self.xl[0], self.xl[1], self.xl[2]])
-            z[:2] += pr.sigma_p * self.rng.standard_normal(2)
-            z[2] += pr.sigma_psi * self.rng.standard_normal()
-            m.leader.setdefault(obs, []).append((self.t, z))
-            for j, name in enumerate(self.names):
-                if name == obs:
-                    continue
-                zj = self.x[j, models.QPOS] + pr.sigma_p * self.rng.standard_normal(3)
-                m.followers.setdefault(obs, []).append((self.t, name, zj))
+            others = [j for j, name in enumerate(self.names) if name != obs]
+            # one draw per observer: the same stream as a draw per sample (boat x, y, psi,
+            # then each other follower's x, y, z), without 24 generator calls per observer
+            noise = self.rng.standard_normal(3 * (1 + len(others))).reshape(-1, 3)
+            m.leader.setdefault(obs, []).append((self.t, pose + scale * noise[0]))
+            zs = pos[others] + pr.sigma_p * noise[1:]
+            m.followers.setdefault(obs, []).extend(
+                (self.t, self.names[j], zs[i]) for i, j in enumerate(others))
         return m
 
     def warmup_measurements(self, observers: list[str]) -> Measurements:

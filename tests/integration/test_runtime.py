@@ -80,7 +80,7 @@ def test_bad_messages_on_every_key_are_dropped_and_counted(tmp_path):
                 msgpack.packb(bad_version)]
     keys = [wire.key_link(run, "f2", "f3"),  # f1's plan on f3's link: a spoofed sender
             wire.key_link(run, "f4", "f1"), wire.key_truth(run, "f2"),
-            wire.key_meas(run, "f3", "leader"), wire.key_manifest(run, wire.WORLD),
+            wire.key_meas(run, "f3"), wire.key_manifest(run, wire.WORLD),
             wire.key_manifest(run, "shaper"), wire.key_input(run, "f5"),
             wire.key_traj(run, "f6")]
     sent = 0

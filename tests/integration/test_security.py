@@ -64,12 +64,14 @@ def test_an_agent_publishes_only_on_its_own_keys(router, pki):
         f2.subscribe("rdv/r1/**", got)
         time.sleep(0.5)
         _fire(f1, ["rdv/r1/traj/f1", "rdv/r1/traj/f2", "rdv/r1/truth/f2",
-                   "rdv/r1/link/f2/f1/traj", "rdv/r1/input/f1", "rdv/r1/manifest/sim"])
+                   "rdv/r1/link/f2/f1/traj", "rdv/r1/input/f1", "rdv/r1/manifest/sim",
+                   "rdv/r1/meas/f2"])
     seen = set(got.keys)
     assert {"rdv/r1/traj/f1", "rdv/r1/input/f1"} <= seen  # its own plan and input pass
-    # another agent's plan, the world's truth and manifest, a delivery copy: all refused
+    # another agent's plan, the world's truth, measurements and manifest, a delivery copy:
+    # all refused
     assert not seen & {"rdv/r1/traj/f2", "rdv/r1/truth/f2", "rdv/r1/link/f2/f1/traj",
-                       "rdv/r1/manifest/sim"}
+                       "rdv/r1/manifest/sim", "rdv/r1/meas/f2"}
 
 
 def test_the_shaper_only_delivers_and_the_sim_owns_the_world(router, pki):
@@ -80,10 +82,13 @@ def test_the_shaper_only_delivers_and_the_sim_owns_the_world(router, pki):
         f2.subscribe("rdv/r1/**", got)
         time.sleep(0.5)
         _fire(sh, ["rdv/r1/link/f2/f1/traj", "rdv/r1/traj/f1", "rdv/r1/truth/f2"])
-        _fire(sim, ["rdv/r1/truth/f2", "rdv/r1/manifest/sim", "rdv/r1/traj/f1"])
+        _fire(sim, ["rdv/r1/truth/f2", "rdv/r1/manifest/sim", "rdv/r1/traj/f1",
+                    "rdv/r1/meas/f2", "rdv/r1/meas/f2/leader"])
     seen = set(got.keys)
-    assert {"rdv/r1/link/f2/f1/traj", "rdv/r1/truth/f2", "rdv/r1/manifest/sim"} <= seen
-    assert "rdv/r1/traj/f1" not in seen
+    assert {"rdv/r1/link/f2/f1/traj", "rdv/r1/truth/f2", "rdv/r1/manifest/sim",
+            "rdv/r1/meas/f2"} <= seen
+    # not even the sim beyond the world's keys (the schema-2 meas/<observer>/<target> too)
+    assert not seen & {"rdv/r1/traj/f1", "rdv/r1/meas/f2/leader"}
 
 
 def test_a_peer_without_a_valid_certificate_cannot_connect(router, pki):

@@ -32,7 +32,7 @@ def samples() -> list[w.Message]:
         w.Trajectory(hdr(), "follower", follower_states()),
         w.Trajectory(hdr("boat"), "leader", rng.normal(size=(21, 6))),
         w.Setpoint(hdr(), [1.0, 2.0, -3.0], [0.5, 0.0, 0.1], [0.0, 0.0, 9.81], 0.3),
-        w.Measurement(hdr(w.WORLD), "boat", [[10.0, -4.0, 1.2]], [0.5]),
+        w.Measurement(hdr(w.WORLD), ("boat",), [1.0], [[10.0, -4.0, 1.2]], [0.5]),
         w.Truth(hdr(w.WORLD), "follower", rng.normal(size=9)),
         w.Truth(hdr(w.WORLD), "leader", rng.normal(size=6)),
         w.Clock(hdr(w.WORLD), 0.1),
@@ -40,7 +40,10 @@ def samples() -> list[w.Message]:
         w.Input(hdr("f2"), "follower", [9.81, 0.1, -0.2, 0.0], 0),
         w.Input(hdr("f2"), "follower", [9.81, 0.1, -0.2, 0.0], 0, np.ones((20, 4))),
         w.Manifest(hdr("shaper"), -1, [3.0, 0.0, 12.0]),
-        w.Measurement(hdr(w.WORLD), "f2", rng.normal(size=(5, 3)), 0.04 * np.arange(5)),
+        w.Measurement(hdr(w.WORLD), ("f2",), [5.0], rng.normal(size=(5, 3)),
+                      0.04 * np.arange(5)),
+        w.Measurement(hdr(w.WORLD), ("leader", "f3", "f4"), [2.0, 1.0, 3.0],
+                      rng.normal(size=(6, 3)), [0.1, 0.2, 0.0, 0.3, 0.3, 0.4]),
     ]
 
 
@@ -151,11 +154,25 @@ def test_reason_version():
         d = traj_raw()
         d["h"][0] = v
         assert reason(pack(d)) == "version"
+    with pytest.raises(w.WireError) as exc:
+        w.encode(w.Truth(w.Header("sim", 0, 1, 0.2, version=2), "leader", np.zeros(6)))
+    assert exc.value.reason == "version"
+
+
+def test_schema_2_measurement_is_refused_as_version():
+    """A schema-2 sender (one target per message, on meas/<observer>/<target>) is refused by
+    its version, before its layout is looked at."""
+    old = {"k": "meas", "h": [2, w.WORLD, 0, 5, 0.5], "target": "f2",
+           "z": {"shape": [1, 3], "data": np.zeros((1, 3)).tobytes()},
+           "stamps_s": {"shape": [1], "data": np.array([0.5]).tobytes()}}
+    assert w.SCHEMA_VERSION == 3
+    assert reason(pack(old)) == "version"
+    assert reason(pack(old), expect_kind="meas", expect_sender=w.WORLD) == "version"
 
 
 def test_measurement_batches_are_checked_whole():
     def meas(z, stamps):
-        return w.Measurement(hdr(w.WORLD), "f2", z, stamps)
+        return w.Measurement(hdr(w.WORLD), ("f2",), [float(len(stamps))], z, stamps)
 
     ok = meas(np.zeros((3, 3)), [0.1, 0.14, 0.18])
     assert_same(ok, w.decode(w.encode(ok)))
@@ -375,7 +392,7 @@ def test_keys_and_agent_of_key():
     assert w.key_traj("r1", "f1") == "rdv/r1/traj/f1"
     assert w.key_link("r1", "f2", "f1") == "rdv/r1/link/f2/f1/traj"
     assert w.key_setpoint("r1", "f1") == "rdv/r1/setpoint/f1"
-    assert w.key_meas("r1", "f1", "boat") == "rdv/r1/meas/f1/boat"
+    assert w.key_meas("r1", "f1") == "rdv/r1/meas/f1"
     assert w.key_truth("r1", "boat") == "rdv/r1/truth/boat"
     assert w.key_clock("r1") == "rdv/r1/clock"
     assert w.key_ack("r1", "f3") == "rdv/r1/ack/f3"
@@ -385,7 +402,8 @@ def test_keys_and_agent_of_key():
     assert w.agent_of_key(w.key_setpoint("r1", "f4")) == "f4"
     assert w.agent_of_key(w.key_truth("r1", "boat")) == w.WORLD
     assert w.agent_of_key(w.key_ack("r1", "f3")) == "f3"
-    assert w.agent_of_key(w.key_meas("r1", "f1", "boat")) == w.WORLD
+    assert w.agent_of_key(w.key_meas("r1", "f1")) == w.WORLD
+    assert w.kind_of_key(w.key_meas("r1", "f1")) == "meas"
     assert w.agent_of_key(w.key_clock("r1")) == w.WORLD
     assert w.kind_of_key(w.key_link("r1", "f2", "f1")) == "traj"
 
@@ -393,6 +411,8 @@ def test_keys_and_agent_of_key():
 @pytest.mark.parametrize("key", [
     "other/r1/traj/f1", "rdv/r1/traj", "rdv/r1/traj/f1/x", "rdv/r1/link/f2/f1/plan",
     "rdv/r1/bogus/f1", "rdv/r1/traj/*", "rdv/r1/clock/x", "rdv//traj/f1", "",
+    "rdv/r1/meas/f1/leader",  # the schema-2 key: one target per key
+    "rdv/r1/meas",
 ])
 def test_agent_of_key_rejects_foreign(key):
     with pytest.raises(w.WireError) as exc:
@@ -454,3 +474,94 @@ def test_input_and_manifest_checks():
     m = w.Manifest(hdr("shaper"), 2, [4.0, 5.0])
     got = w.decode_for_key(w.key_manifest("r1", "shaper"), w.encode(m))
     assert got.handshake == 2 and list(got.totals) == [4.0, 5.0]
+
+
+# ----------------------------------------------------------------------------- measurements
+
+
+def multi() -> w.Measurement:
+    """f1's samples of the leader (3), f2 (1) and f3 (2), each group oldest first."""
+    z = np.arange(18.0).reshape(6, 3)
+    return w.Measurement(hdr(w.WORLD), ("leader", "f2", "f3"), [3.0, 1.0, 2.0], z,
+                         [0.1, 0.14, 0.18, 0.02, 0.1, 0.18])
+
+
+def meas_reason(**change) -> str:
+    m = multi()
+    fields = {"targets": m.targets, "counts": m.counts, "z": m.z, "stamps_s": m.stamps_s}
+    fields.update(change)
+    bad = w.Measurement(m.header, **fields)
+    with pytest.raises(w.WireError) as exc:
+        w.validate(bad)
+    why = exc.value.reason
+    with pytest.raises(w.WireError) as exc:  # and the receiver refuses the same bytes alike
+        w.decode(pack(_raw_meas(bad)), expect_kind="meas")
+    assert exc.value.reason == why
+    return why
+
+
+def _raw_meas(m: w.Measurement) -> dict:
+    arr = {n: {"shape": list(getattr(m, n).shape), "data": getattr(m, n).tobytes()}
+           for n in ("counts", "z", "stamps_s")}
+    h = m.header
+    return {"k": "meas", "h": [h.version, h.sender, h.seq, h.step, h.stamp],
+            "targets": list(m.targets) if not isinstance(m.targets, str) else m.targets, **arr}
+
+
+def test_multi_target_measurement_round_trip_and_groups():
+    m = multi()
+    data = w.encode(m)
+    out = w.decode_for_key(w.key_meas("r1", "f1"), data)
+    assert_same(m, out)
+    assert out.targets == ("leader", "f2", "f3") and type(out.targets) is tuple
+    got = list(out.groups())
+    assert [g for g, _, _ in got] == ["leader", "f2", "f3"]
+    assert [st.tolist() for _, _, st in got] == [[0.1, 0.14, 0.18], [0.02], [0.1, 0.18]]
+    assert np.array_equal(np.concatenate([z for _, z, _ in got]), m.z)
+    assert all(z.shape == (len(st), 3) and not z.flags.writeable for _, z, st in got)
+    # of_groups builds the same message from its groups
+    again = w.Measurement.of_groups(m.header, got)
+    assert_same(m, again)
+
+
+def test_measurement_refusals_each_with_its_reason():
+    assert meas_reason(targets=("leader", "f2", "leader")) == "malformed"  # duplicate
+    assert meas_reason(targets=("leader", "f2", "9x")) == "malformed"      # not a name
+    assert meas_reason(targets=()) == "malformed", "no target"
+    assert meas_reason(targets="leader", counts=[6.0]) == "malformed"    # a bare name
+    assert meas_reason(counts=[3.0, 1.0, 1.0]) == "shape"                # sum 5 != 6
+    assert meas_reason(counts=[3.0, 2.0, 2.0]) == "shape"                # sum 7 != 6
+    assert meas_reason(counts=[3.0, 0.0, 3.0]) == "range"                # a zero count
+    assert meas_reason(counts=[3.0, 1.5, 1.5]) == "range"                # not whole
+    assert meas_reason(counts=[3.0, -1.0, 4.0]) == "range"
+    assert meas_reason(counts=[3.0, np.nan, 2.0]) == "nonfinite"
+    assert meas_reason(counts=[4.0, 2.0]) == "shape"                     # 2 counts, 3 targets
+    # a group's stamps out of order (the first group's last two swapped)
+    assert meas_reason(stamps_s=[0.1, 0.18, 0.14, 0.02, 0.1, 0.18]) == "range"
+    assert meas_reason(stamps_s=[0.1, 0.14, 0.18, 0.02, 0.18, 0.1]) == "range"  # the last
+    # across groups there is no order: f2's 0.02 after the leader's 0.18 is fine
+    w.validate(multi())
+    names = tuple(f"f{i}" for i in range(257))  # too many targets
+    many = w.Measurement(hdr(w.WORLD), names, np.ones(257), np.zeros((257, 3)),
+                         np.zeros(257))
+    with pytest.raises(w.WireError) as exc:
+        w.encode(many)
+    assert exc.value.reason == "malformed"
+    assert reason(pack(_raw_meas(many))) == "malformed"
+
+
+def test_measurement_limits_fit_the_byte_limit():
+    """1024 samples of 256 targets with the longest names fit in max_bytes."""
+    lim = w.Limits()
+    names = tuple(f"f{i:03d}" + "x" * 28 for i in range(lim.max_targets))
+    assert all(len(n) == 32 for n in names)
+    counts = np.full(lim.max_targets, lim.max_samples // lim.max_targets, dtype=float)
+    k = int(counts.sum())
+    assert k == lim.max_samples
+    rng = np.random.default_rng(0)
+    m = w.Measurement(w.Header("sim", 2**52, 2**40, 1e6), names, counts,
+                      rng.normal(size=(k, 3)), np.repeat(np.arange(4.0), 256).reshape(4, 256)
+                      .T.reshape(-1))
+    data = w.encode(m)
+    assert len(data) <= lim.max_bytes
+    assert_same(m, w.decode(data))

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from agents import wire
 
-KEYS = ["rdv/r/traj/f1", "rdv/r/link/f2/f1/traj", "rdv/r/truth/f1", "rdv/r/meas/f1/leader",
+KEYS = ["rdv/r/traj/f1", "rdv/r/link/f2/f1/traj", "rdv/r/truth/f1", "rdv/r/meas/f1",
         "rdv/r/manifest/sim", "rdv/r/input/f1", "rdv/r/ack/sim", "rdv/r/setpoint/f1",
         "rdv/r/telemetry/f1", "rdv/r/status/f1", "rdv/r/clock"]
 
