@@ -76,6 +76,8 @@ class SelectionStats:
     relevant_max: int = 0
     skipped: int = 0  # neighbour-steps left out: proven unable to bind
     grown: int = 0  # steps solved on the full-size OCP because more than K were relevant
+    ranked: int = 0  # steps more than K were relevant but the K nearest my plan sufficed
+    escalated: int = 0  # ranked steps whose plan came too near a neighbour left out
 
 
 def hermite_points(track_pos: np.ndarray, track_vel: np.ndarray, fractions: tuple[float, ...],
@@ -199,6 +201,8 @@ class FollowerAgent:
         self._full: FollowerOCP | None = None
         self._active: tuple = (self.slots, tuple(range(n)))  # the problem last solved
         self.selection = SelectionStats()
+        # (left-out neighbours, all relevant ones) when the step's OCP holds only the K nearest
+        self._unverified: tuple[list[int], list[int]] | None = None
         # fault injection (solver.inject_*): its own stream, so the world's draws are untouched
         self._inject = np.random.default_rng([cfg.scenario.seed, zlib.crc32(name.encode())])
         self.injected = {"failure": 0, "timeout": 0}
@@ -409,8 +413,18 @@ class FollowerAgent:
         xref = follower_reference(lead.pos, lead.vel, self.spot,
                                   cfg.follower.reference_velocity == "leader")
         u_prev = self.prev[2][min(t - self.prev[0], N - 1)] if self.prev is not None else None
-        ocp, nb_pos, nb_rad, relevant = self._select(t, x, nb_pos, nb_rad)
-        sol = ocp.solve(x, xref, centre, nb_pos, nb_rad, u_prev=u_prev)
+        self._nb = (nb_pos, nb_rad, centre)  # what a fallback plan is checked against
+        ocp, s_pos, s_rad, relevant = self._select(t, x, nb_pos, nb_rad)
+        sol = ocp.solve(x, xref, centre, s_pos, s_rad, u_prev=u_prev)
+        unverified, self._unverified = self._unverified, None
+        if unverified is not None and not (sol.ok and self._keeps(sol.states, *unverified)):
+            # a neighbour left out would bind (or the solve failed): the full problem after all
+            self.selection.escalated += 1
+            first = sol
+            ocp, s_pos, s_rad = self._grow(nb_pos, nb_rad, unverified[1])
+            sol = ocp.solve(x, xref, centre, s_pos, s_rad, u_prev=u_prev)
+            sol = dataclasses.replace(sol, solve_s=sol.solve_s + first.solve_s,
+                                      iterations=sol.iterations + first.iterations)
         # On a wall clock a retry that cannot finish before the deadline only makes the
         # step late; in lockstep the rule must not depend on time (runs are reproducible).
         retry_budget = (RETRY_BUDGET_FRAC * self.dt if cfg.runtime.clock == "realtime"
@@ -421,12 +435,11 @@ class FollowerAgent:
             # cold retry recovers most of these before the fallback ladder is needed.
             first = sol
             ocp.reset_warm_start()
-            sol = ocp.solve(x, xref, centre, nb_pos, nb_rad, u_prev=u_prev)
+            sol = ocp.solve(x, xref, centre, s_pos, s_rad, u_prev=u_prev)
             sol = dataclasses.replace(sol, solve_s=sol.solve_s + first.solve_s,
                                       iterations=sol.iterations + first.iterations)
         sol = self._injected(sol)
         out_common.update(relevant=relevant, slots=ocp.nb)
-        self._nb = (nb_pos, nb_rad, centre)  # what a fallback plan is checked against
         return self._decide(t, x, sol, err, sources, out_common)
 
     def _injected(self, sol: Solution) -> Solution:
@@ -451,9 +464,12 @@ class FollowerAgent:
         """The OCP to solve and its slots: the neighbours whose constraints can bind.
 
         With every neighbour in a slot (n <= K) the problem is the full one, untouched.
-        Otherwise the relevant neighbours fill the K slots (unused slots: radius 0); when more
-        than K are relevant the follower solves the full-size OCP instead, logged and counted
-        (`selection.grown`): a relevant neighbour is never dropped.
+        Otherwise the relevant neighbours fill the K slots (unused slots: radius 0). When more
+        than K are relevant, the K nearest the previous plan fill them (`selection.ranked`)
+        and `step` checks the solution against the others: one that would come within its
+        radius (plus the selection margin) sends the step to the full-size OCP
+        (`selection.escalated`), as does having no previous plan (`selection.grown`). A
+        relevant neighbour is never dropped from a plan it could bind.
         """
         n = nb_pos.shape[0]
         st = self.selection
@@ -469,22 +485,67 @@ class FollowerAgent:
         st.relevant_max = max(st.relevant_max, len(chosen))
         st.skipped += n - len(chosen)
         if over:
-            if st.grown == 0:
-                log.info("%s: %d neighbours can bind, more than safety.neighbour_slots = %d: "
-                         "solving the full %d-neighbour OCP", self.name, len(chosen),
-                         self.slots, n)
-            self.prepare_full()
-            st.grown += 1
-            # every neighbour keeps its own slot here, so the multipliers stay meaningful as
-            # neighbours come into reach or leave it; those out of reach get radius 0
-            rad = np.where(np.isin(np.arange(n), chosen)[:, None, None], nb_rad, 0.0)
-            self._switch(self._full, (n,))
-            return self._full, nb_pos, rad, len(chosen)
+            keep = self._nearest_my_plan(t, chosen, nb_pos, nb_rad)
+            if keep is None:
+                ocp, pos, rad = self._grow(nb_pos, nb_rad, chosen)
+                return ocp, pos, rad, len(chosen)
+            # the K of them nearest my previous plan; the plan is then checked against the
+            # others (`_keeps`), and the full problem solved when one of them would bind
+            st.ranked += 1
+            self._unverified = ([j for j in chosen if j not in keep], chosen)
+        relevant = len(chosen)
+        chosen = keep if over else chosen
         self._switch(self.ocp, (self.slots, tuple(chosen)))
         pos = np.full((self.slots, self.N, nf, 3), FAR)
         rad = np.zeros((self.slots, self.N, nf))
         pos[: len(chosen)], rad[: len(chosen)] = nb_pos[chosen], nb_rad[chosen]
-        return self.ocp, pos, rad, len(chosen)
+        return self.ocp, pos, rad, relevant
+
+    def _grow(self, nb_pos: np.ndarray, nb_rad: np.ndarray, chosen: list[int]
+              ) -> tuple[FollowerOCP, np.ndarray, np.ndarray]:
+        """The full-size OCP with the `chosen` neighbours' constraints (the others radius 0)."""
+        n, st = nb_pos.shape[0], self.selection
+        if st.grown == 0:
+            log.info("%s: %d neighbours can bind, more than safety.neighbour_slots = %d: "
+                     "solving the full %d-neighbour OCP", self.name, len(chosen),
+                     self.slots, n)
+        self.prepare_full()
+        st.grown += 1
+        # every neighbour keeps its own slot here, so the multipliers stay meaningful as
+        # neighbours come into reach or leave it; those out of reach get radius 0
+        rad = np.where(np.isin(np.arange(n), chosen)[:, None, None], nb_rad, 0.0)
+        self._switch(self._full, (n,))
+        assert self._full is not None
+        return self._full, nb_pos, rad
+
+    def _nearest_my_plan(self, t: int, chosen: list[int], nb_pos: np.ndarray,
+                         nb_rad: np.ndarray) -> list[int] | None:
+        """The `slots` of the `chosen` neighbours that come nearest my previous plan (shifted
+        to step t), in index order; None without a plan to rank by."""
+        if self.prev is None or not 0 <= t - self.prev[0] < self.N:
+            return None
+        k, states = t - self.prev[0], self.prev[1]
+        states = np.vstack([states[k:], np.repeat(states[-1:], k, 0)])
+        gaps = self._gaps(states, nb_pos[chosen], nb_rad[chosen])
+        return sorted(chosen[j] for j in np.argsort(gaps, kind="stable")[: self.slots])
+
+    def _gaps(self, states: np.ndarray, nb_pos: np.ndarray, nb_rad: np.ndarray) -> np.ndarray:
+        """Per neighbour, the least (C-scaled distance - radius) of a plan (N+1, 9) to its
+        constraint points, m (inf where it has none)."""
+        pts = hermite_points(states[:, models.QPOS], states[:, models.QVEL],
+                             self.ocp.fractions, self.dt)
+        e = pts[None] - nb_pos
+        e[..., 2] *= self.cfg.safety.c_z
+        gap = np.where(nb_rad > 0, np.linalg.norm(e, axis=-1) - nb_rad, np.inf)
+        return gap.reshape(gap.shape[0], -1).min(axis=1, initial=np.inf)
+
+    def _keeps(self, states: np.ndarray, rest: list[int], _chosen: list[int]) -> bool:
+        """Whether a plan keeps clear of the left-out neighbours' constraints by the selection
+        margin (which covers the OCP's Taylor points against these Hermite ones): then none of
+        them is active and the plan is the full problem's optimum too."""
+        nb_pos, nb_rad, _ = self._nb
+        gaps = self._gaps(states, nb_pos[rest], nb_rad[rest])
+        return bool(np.all(gaps >= self.cfg.safety.selection_margin))
 
     def prepare_full(self) -> None:
         """Build the full-size OCP (every neighbour a slot) now, if it can ever be needed;

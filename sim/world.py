@@ -39,6 +39,22 @@ class Measurements:
     # observer -> [(t, target follower, position (3,))]
     followers: dict[str, list[tuple[float, str, np.ndarray]]] = field(default_factory=dict)
 
+    def __getstate__(self) -> dict:
+        # stacked per observer: a 24-follower step holds ~3000 samples, and pickling them as
+        # tuples of small arrays cost the sim's checkpoint ~6 ms a step
+        def stack(items: list, cols: int) -> np.ndarray:
+            return np.array([it[-1] for it in items], float).reshape(len(items), cols)
+
+        return {"leader": {o: ([t for t, _ in v], stack(v, 3)) for o, v in self.leader.items()},
+                "followers": {o: ([t for t, _, _ in v], [g for _, g, _ in v], stack(v, 3))
+                              for o, v in self.followers.items()}}
+
+    def __setstate__(self, state: dict) -> None:
+        self.leader = {o: list(zip(ts, zs, strict=True))
+                       for o, (ts, zs) in state["leader"].items()}
+        self.followers = {o: list(zip(ts, gs, zs, strict=True))
+                          for o, (ts, gs, zs) in state["followers"].items()}
+
     def extend(self, other: Measurements) -> None:
         for k, v in other.leader.items():
             self.leader.setdefault(k, []).extend(v)
@@ -136,15 +152,15 @@ class World:
             xl0 = self.xl
             self.xl = models.rk4_np(models.boat_rhs_np, xl0, u_leader, h, self.bp)
             self.xl[0:2] += wb * h  # current drift: a bounded world-frame velocity
-            for i in range(len(self.names)):
-                wq = self.quad_dist[i].advance(h)
-                if i in self.landed_offset:
-                    continue
-                xi = models.rk4_np(models.quad_rhs_np, self.x[i], u_followers[i], h, self.qp)
-                xi[models.QPOS] += 0.5 * wq * h * h
-                xi[models.QVEL] += wq * h
-                xi[2] = max(xi[2], 0.0)  # the sea (or deck) is a floor
-                self.x[i] = xi
+            wq = np.array([d.advance(h) for d in self.quad_dist])  # (M, 3), in follower order
+            flying = [i for i in range(len(self.names)) if i not in self.landed_offset]
+            if flying:  # every flying follower in one RK4 step (the model is elementwise)
+                u = np.array([u_followers[i] for i in flying]).T
+                xf = models.rk4_np(models.quad_rhs_np, self.x[flying].T, u, h, self.qp).T
+                xf[:, models.QPOS] += 0.5 * wq[flying] * h * h
+                xf[:, models.QVEL] += wq[flying] * h
+                xf[:, 2] = np.maximum(xf[:, 2], 0.0)  # the sea (or deck) is a floor
+                self.x[flying] = xf
             for i, off in self.landed_offset.items():
                 self.x[i, models.QPOS] = self.platform_centre() + off
                 self.x[i, 3:5] = models.boat_world_velocity(self.xl)
