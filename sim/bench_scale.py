@@ -4,12 +4,15 @@ side on the very same problems.
 Each fleet (6, 12, 24 followers) is flown closed loop once with every neighbour in a slot
 (`safety.neighbour_slots` = M - 1), recording the numbers of every solve of a few followers.
 Those sequences are then replayed, in one process, on a fresh OCP of each solver, each warm-
-starting from its own previous solution as in the loop. Writes JSON and a markdown table.
+starting from its own previous solution as in the loop. Then each fleet is flown as it is
+configured, in one process and as processes in lockstep (`closed_loops`; `--no-loops` skips
+it). Writes JSON and a markdown table.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import time
 from pathlib import Path
 
 import numpy as np
@@ -70,6 +73,40 @@ def replay(cfg: Config, n: int, seqs: list[list]) -> dict:
             "cold": np.array(cold)}
 
 
+def closed_loops(seed: int) -> dict:
+    """Each fleet flown closed loop as it is configured, in one process and as processes in
+    lockstep on loopback: wall times, the lockstep pace after start-up, real-time factors."""
+    import tempfile
+
+    from sim.launch import launch
+    from sim.metrics import compute_metrics
+    from sim.runner import run_inproc
+
+    rows = {}
+    for n, path in FLEETS.items():
+        cfg = load_config(ROOT / path, seed=seed)
+        t0 = time.perf_counter()
+        inproc = run_inproc(cfg)
+        t_in = time.perf_counter() - t0
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            multi = launch(cfg, [str(ROOT / path), "--seed", str(seed)], Path(tmp))
+            t_multi = time.perf_counter() - t0
+        sim_s = multi.record["x"].shape[0] * cfg.scenario.dt
+        step_ms = float(multi.runtime["step_ms_median"])
+        m = compute_metrics(multi.record, cfg.to_dict(), multi.comm.totals())
+        rows[str(n + 1)] = {
+            "config": path, "simulated_s": sim_s, "inproc_wall_s": t_in,
+            "multiprocess_wall_s": t_multi, "multi_over_inproc": t_multi / t_in,
+            "multiprocess_realtime_factor": sim_s / t_multi,
+            "lockstep_step_ms_median": step_ms,
+            "lockstep_steady_realtime_factor": cfg.scenario.dt * 1e3 / step_ms,
+            "equal_trajectories": bool(np.array_equal(multi.record["x"], inproc.record["x"])),
+            "all_landed": bool(m["all_landed"]),
+            "min_pair_distance_m": float(m["min_pair_distance_m"])}
+    return rows
+
+
 def _stats(v: np.ndarray) -> dict[str, float]:
     return {"median": float(np.median(v)), "p95": float(np.percentile(v, 95)),
             "p99": float(np.percentile(v, 99)), "max": float(v.max()), "count": int(v.size)}
@@ -125,6 +162,21 @@ def markdown(res: dict) -> str:
     rows.append(f"Every problem solved by both solvers in the same process (seed "
                 f"{res['seed']}, overrides {res.get('overrides') or 'none'}); "
                 f"N = {res['horizon']}; all solves, cold first ones included.")
+    loops = res.get("closed_loop")
+    if loops:
+        rows += ["", "| followers | simulated s | one process s | processes s | x | "
+                 "real time (total) | lockstep step ms | real time (pace) | landed | "
+                 "min distance m |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for m, r in loops.items():
+            rows.append(f"| {m} | {r['simulated_s']:.1f} | {r['inproc_wall_s']:.1f} | "
+                        f"{r['multiprocess_wall_s']:.1f} | {r['multi_over_inproc']:.2f} | "
+                        f"{r['multiprocess_realtime_factor']:.2f}x | "
+                        f"{r['lockstep_step_ms_median']:.0f} | "
+                        f"{r['lockstep_steady_realtime_factor']:.2f}x | {r['all_landed']} | "
+                        f"{r['min_pair_distance_m']:.3f} |")
+        rows.append("Each fleet as configured (selection on), seed as above; processes: "
+                    "sim, shaper and every agent on loopback, lockstep. Total includes "
+                    "start-up; pace is the median step after it.")
     return "\n".join(rows)
 
 
@@ -133,6 +185,9 @@ def main(args) -> int:
     out."""
     res = bench(list(args.neighbours), args.seed, args.followers, args.max_steps,
                 overrides=tuple(getattr(args, "overrides", ()) or ()))
+    if not getattr(args, "no_loops", False):
+        res["closed_loop"] = closed_loops(args.seed)
+        res["targets"] = {**res["targets"], "realtime_factor_24_pace": 1.0}
     from sim.bench import write_figures
 
     write_figures(res, markdown(res), Path(args.out))
@@ -150,5 +205,7 @@ if __name__ == "__main__":
     ap.add_argument("--max-steps", type=int, default=60, dest="max_steps")
     ap.add_argument("--set", action="append", default=[], dest="overrides",
                     metavar="KEY=VALUE", help="config override applied to every fleet")
+    ap.add_argument("--no-loops", action="store_true", dest="no_loops",
+                    help="skip the closed-loop fleet runs")
     ap.add_argument("--out", default="bench/scale.json")
     raise SystemExit(main(ap.parse_args()))

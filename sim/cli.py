@@ -462,6 +462,8 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     bs.add_argument("--max-steps", dest="max_steps", type=int, default=60)
     bs.add_argument("--set", dest="overrides", action="append", default=[],
                     metavar="KEY=VALUE")
+    bs.add_argument("--no-loops", dest="no_loops", action="store_true",
+                    help="skip the closed-loop runs of each fleet (one process, processes)")
     bs.add_argument("--out", default="bench/scale.json")
     bs.set_defaults(func=cmd_bench_scale)
     b = sub.add_parser("bench", help="solve-time benchmark: default solver vs ipopt")
