@@ -116,11 +116,14 @@ class SafetyCfg:
                                "rad, so two unheard followers pass each other on the right")
     neighbour_slots: int = _f(5, lo=0, hi=63,
                               doc="[choice] neighbour slots K of the compiled OCP; only "
-                                  "neighbours whose constraints can bind fill them, and more "
-                                  "relevant ones grow the OCP to the next size (never dropped)")
+                                  "neighbours whose constraints can bind fill them; with more "
+                                  "such, the K nearest the previous plan, the plan checked "
+                                  "against the rest (the full-size OCP when one would bind)")
     selection_margin: float = _f(0.2, lo=0.0, hi=10.0,
                                  doc="[choice] slack added to the reachable box when deciding "
-                                     "which neighbours can bind (RK4 and Taylor-point errors), m")
+                                     "which neighbours can bind, and the clearance a plan must "
+                                     "keep from the neighbours left out (RK4 and Taylor-point "
+                                     "errors), m")
 
 
 @dataclass(frozen=True)
