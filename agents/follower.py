@@ -155,18 +155,24 @@ def select_neighbours(gaps: np.ndarray, slots: int) -> tuple[list[int], bool]:
     return sorted(idx), len(idx) > slots
 
 
-def clearance(states: np.ndarray, nb_pos: np.ndarray, nb_rad: np.ndarray,
-              fractions: tuple[float, ...], dt: float, c_z: float) -> float:
-    """Least (C-scaled distance - radius) of a plan (N+1, 9) to the neighbours' constraint
-    points nb_pos (n, N, nf, 3) with radii nb_rad (n, N, nf); inf when nothing constrains.
-    >= 0: the plan keeps every collision constraint of this step."""
-    if nb_pos.shape[0] == 0 or not np.any(nb_rad > 0):
-        return float("inf")
+def neighbour_clearances(states: np.ndarray, nb_pos: np.ndarray, nb_rad: np.ndarray,
+                         fractions: tuple[float, ...], dt: float, c_z: float) -> np.ndarray:
+    """Per neighbour (n,), the least (C-scaled distance - radius) of a plan (N+1, 9) to its
+    constraint points nb_pos (n, N, nf, 3) with radii nb_rad (n, N, nf); inf where it has no
+    active point."""
     pts = hermite_points(states[:, models.QPOS], states[:, models.QVEL], fractions, dt)
     e = pts[None] - nb_pos
     e[..., 2] *= c_z
-    gap = np.linalg.norm(e, axis=-1) - nb_rad
-    return float(np.min(np.where(nb_rad > 0, gap, np.inf)))
+    gap = np.where(nb_rad > 0, np.linalg.norm(e, axis=-1) - nb_rad, np.inf)
+    return gap.min(axis=(1, 2), initial=np.inf)
+
+
+def clearance(states: np.ndarray, nb_pos: np.ndarray, nb_rad: np.ndarray,
+              fractions: tuple[float, ...], dt: float, c_z: float) -> float:
+    """Least clearance of a plan to every neighbour (see `neighbour_clearances`); inf when
+    nothing constrains. >= 0: the plan keeps every collision constraint of this step."""
+    return float(neighbour_clearances(states, nb_pos, nb_rad, fractions, dt, c_z)
+                 .min(initial=np.inf))
 
 
 SETTLED_SPEED = 0.2  # m/s: a failsafe's vehicle this slow has settled into its hover
@@ -417,7 +423,7 @@ class FollowerAgent:
         ocp, s_pos, s_rad, relevant = self._select(t, x, nb_pos, nb_rad)
         sol = ocp.solve(x, xref, centre, s_pos, s_rad, u_prev=u_prev)
         unverified, self._unverified = self._unverified, None
-        if unverified is not None and not (sol.ok and self._keeps(sol.states, *unverified)):
+        if unverified is not None and not (sol.ok and self._keeps(sol.states, unverified[0])):
             # a neighbour left out would bind (or the solve failed): the full problem after all
             self.selection.escalated += 1
             first = sol
@@ -493,13 +499,13 @@ class FollowerAgent:
             # others (`_keeps`), and the full problem solved when one of them would bind
             st.ranked += 1
             self._unverified = ([j for j in chosen if j not in keep], chosen)
-        relevant = len(chosen)
-        chosen = keep if over else chosen
-        self._switch(self.ocp, (self.slots, tuple(chosen)))
+        else:
+            keep = chosen
+        self._switch(self.ocp, (self.slots, tuple(keep)))
         pos = np.full((self.slots, self.N, nf, 3), FAR)
         rad = np.zeros((self.slots, self.N, nf))
-        pos[: len(chosen)], rad[: len(chosen)] = nb_pos[chosen], nb_rad[chosen]
-        return self.ocp, pos, rad, relevant
+        pos[: len(keep)], rad[: len(keep)] = nb_pos[keep], nb_rad[keep]
+        return self.ocp, pos, rad, len(chosen)
 
     def _grow(self, nb_pos: np.ndarray, nb_rad: np.ndarray, chosen: list[int]
               ) -> tuple[FollowerOCP, np.ndarray, np.ndarray]:
@@ -522,29 +528,24 @@ class FollowerAgent:
                          nb_rad: np.ndarray) -> list[int] | None:
         """The `slots` of the `chosen` neighbours that come nearest my previous plan (shifted
         to step t), in index order; None without a plan to rank by."""
-        if self.prev is None or not 0 <= t - self.prev[0] < self.N:
+        shifted = None if self.prev is None else shifted_plan(self.prev[1], self.prev[2],
+                                                              t - self.prev[0])
+        if shifted is None:
             return None
-        k, states = t - self.prev[0], self.prev[1]
-        states = np.vstack([states[k:], np.repeat(states[-1:], k, 0)])
-        gaps = self._gaps(states, nb_pos[chosen], nb_rad[chosen])
+        gaps = self._clearances(shifted[0], nb_pos[chosen], nb_rad[chosen])
         return sorted(chosen[j] for j in np.argsort(gaps, kind="stable")[: self.slots])
 
-    def _gaps(self, states: np.ndarray, nb_pos: np.ndarray, nb_rad: np.ndarray) -> np.ndarray:
-        """Per neighbour, the least (C-scaled distance - radius) of a plan (N+1, 9) to its
-        constraint points, m (inf where it has none)."""
-        pts = hermite_points(states[:, models.QPOS], states[:, models.QVEL],
-                             self.ocp.fractions, self.dt)
-        e = pts[None] - nb_pos
-        e[..., 2] *= self.cfg.safety.c_z
-        gap = np.where(nb_rad > 0, np.linalg.norm(e, axis=-1) - nb_rad, np.inf)
-        return gap.reshape(gap.shape[0], -1).min(axis=1, initial=np.inf)
+    def _clearances(self, states: np.ndarray, nb_pos: np.ndarray,
+                    nb_rad: np.ndarray) -> np.ndarray:
+        return neighbour_clearances(states, nb_pos, nb_rad, self.ocp.fractions, self.dt,
+                                    self.cfg.safety.c_z)
 
-    def _keeps(self, states: np.ndarray, rest: list[int], _chosen: list[int]) -> bool:
+    def _keeps(self, states: np.ndarray, rest: list[int]) -> bool:
         """Whether a plan keeps clear of the left-out neighbours' constraints by the selection
         margin (which covers the OCP's Taylor points against these Hermite ones): then none of
         them is active and the plan is the full problem's optimum too."""
         nb_pos, nb_rad, _ = self._nb
-        gaps = self._gaps(states, nb_pos[rest], nb_rad[rest])
+        gaps = self._clearances(states, nb_pos[rest], nb_rad[rest])
         return bool(np.all(gaps >= self.cfg.safety.selection_margin))
 
     def prepare_full(self) -> None:

@@ -146,12 +146,12 @@ class _StageNLP:
 
     def _call(self, guess: np.ndarray, pv: np.ndarray) -> dict[str, np.ndarray]:
         """One solver evaluation from the primal guess (and the held multipliers); copies of
-        the outputs (the buffers are reused by the next call)."""
+        the outputs a solve reads (the buffers are reused by the next call)."""
         ins = self._in
         ins["x0"][:], ins["p"][:] = guess, pv
         ins["lam_g0"][:] = 0.0 if self._lam_g is None else self._lam_g
         self._eval()
-        return {n: v.copy() for n, v in self._out.items()}
+        return {n: self._out[n].copy() for n in ("x", "g", "lam_g")}
 
     def _unpack(self, wv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         N, nx, nu = self.N, self.nx, self.nu

@@ -276,7 +276,7 @@ class _NativeEKF:
     + Q`` on prediction and the Joseph-form update ``(I - K H) P (I - K H)^T + K R K^T``. It
     exists for speed: filterpy's update pays for bookkeeping we never read (likelihoods,
     priors, deep copies) and its import pulls in scipy.stats, over half a second per agent
-    process. ``predictor.ekf = "filterpy"`` runs filterpy itself (equal to 1e-12 in the tests).
+    process. ``predictor.ekf = "filterpy"`` runs filterpy itself (equal to 1e-9 in the tests).
     """
 
     def __init__(self, dim_x: int, dim_z: int, fx) -> None:

@@ -153,29 +153,40 @@ def _overrides(cfg_args: list[str]) -> list[str]:
     return [cfg_args[i + 1] for i, a in enumerate(cfg_args) if a == "--set"]
 
 
-def main(args) -> int:
-    from sim.cli import _config_argv, _load
+def multi_vs_inproc(cfg, config_argv: list[str]) -> tuple[dict, object]:
+    """The scenario in one process and then as processes in lockstep on loopback, in the same
+    run: wall times, their ratio, real-time factors (total, and the lockstep pace after
+    start-up), whether the trajectories are equal; and the multi-process result."""
     from sim.launch import launch
     from sim.runner import run_inproc
 
-    cfg = _load(args)
-    res: dict = {"codec_21x9": codec_us()}
     t0 = time.perf_counter()
     inproc = run_inproc(cfg)
-    res["inproc_wall_s"] = time.perf_counter() - t0
+    res: dict = {"inproc_wall_s": time.perf_counter() - t0}
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        multi = launch(cfg, _config_argv(args), Path(tmp))
+        multi = launch(cfg, config_argv, Path(tmp))
         res["multiprocess_wall_s"] = time.perf_counter() - t0
     steps = int(inproc.record["solve_ms"].shape[0])
     res["steps"] = steps
     res["simulated_s"] = steps * cfg.scenario.dt
     res["multi_over_inproc"] = res["multiprocess_wall_s"] / res["inproc_wall_s"]
     res["multiprocess_realtime_factor"] = res["simulated_s"] / res["multiprocess_wall_s"]
-    res["lockstep_step_ms_median"] = multi.runtime["step_ms_median"]
+    res["lockstep_step_ms_median"] = float(multi.runtime["step_ms_median"])
     res["lockstep_steady_realtime_factor"] = cfg.scenario.dt * 1e3 / res[
         "lockstep_step_ms_median"]
     res["equal_trajectories"] = bool(np.array_equal(multi.record["x"], inproc.record["x"]))
+    return res, multi
+
+
+def main(args) -> int:
+    from sim.cli import _config_argv, _load
+
+    cfg = _load(args)
+    res: dict = {"codec_21x9": codec_us()}
+    walls, _ = multi_vs_inproc(cfg, _config_argv(args))
+    res.update(walls)
+    steps = res["steps"]
     res["targets"] = {"multi_over_inproc": 2.0, "multiprocess_realtime_factor": 5.0,
                       "realtime_missed_deadlines": 0}
     argv = _config_argv(args)

@@ -12,7 +12,6 @@ it). Writes JSON and a markdown table.
 from __future__ import annotations
 
 import dataclasses
-import time
 from pathlib import Path
 
 import numpy as np
@@ -75,35 +74,17 @@ def replay(cfg: Config, n: int, seqs: list[list]) -> dict:
 
 def closed_loops(seed: int) -> dict:
     """Each fleet flown closed loop as it is configured, in one process and as processes in
-    lockstep on loopback: wall times, the lockstep pace after start-up, real-time factors."""
-    import tempfile
-
-    from sim.launch import launch
+    lockstep on loopback (`bench_runtime.multi_vs_inproc`), with its landings."""
+    from sim.bench_runtime import multi_vs_inproc
     from sim.metrics import compute_metrics
-    from sim.runner import run_inproc
 
     rows = {}
     for n, path in FLEETS.items():
         cfg = load_config(ROOT / path, seed=seed)
-        t0 = time.perf_counter()
-        inproc = run_inproc(cfg)
-        t_in = time.perf_counter() - t0
-        with tempfile.TemporaryDirectory() as tmp:
-            t0 = time.perf_counter()
-            multi = launch(cfg, [str(ROOT / path), "--seed", str(seed)], Path(tmp))
-            t_multi = time.perf_counter() - t0
-        sim_s = multi.record["x"].shape[0] * cfg.scenario.dt
-        step_ms = float(multi.runtime["step_ms_median"])
+        row, multi = multi_vs_inproc(cfg, [str(ROOT / path), "--seed", str(seed)])
         m = compute_metrics(multi.record, cfg.to_dict(), multi.comm.totals())
-        rows[str(n + 1)] = {
-            "config": path, "simulated_s": sim_s, "inproc_wall_s": t_in,
-            "multiprocess_wall_s": t_multi, "multi_over_inproc": t_multi / t_in,
-            "multiprocess_realtime_factor": sim_s / t_multi,
-            "lockstep_step_ms_median": step_ms,
-            "lockstep_steady_realtime_factor": cfg.scenario.dt * 1e3 / step_ms,
-            "equal_trajectories": bool(np.array_equal(multi.record["x"], inproc.record["x"])),
-            "all_landed": bool(m["all_landed"]),
-            "min_pair_distance_m": float(m["min_pair_distance_m"])}
+        rows[str(n + 1)] = {"config": path, **row, "all_landed": bool(m["all_landed"]),
+                            "min_pair_distance_m": float(m["min_pair_distance_m"])}
     return rows
 
 

@@ -42,11 +42,11 @@ class Measurements:
     def __getstate__(self) -> dict:
         # stacked per observer: a 24-follower step holds ~3000 samples, and pickling them as
         # tuples of small arrays cost the sim's checkpoint ~6 ms a step
-        def stack(items: list, cols: int) -> np.ndarray:
-            return np.array([it[-1] for it in items], float).reshape(len(items), cols)
+        def stack(items: list) -> np.ndarray:  # the samples' (3,) values, (k, 3)
+            return np.array([it[-1] for it in items], float).reshape(len(items), 3)
 
-        return {"leader": {o: ([t for t, _ in v], stack(v, 3)) for o, v in self.leader.items()},
-                "followers": {o: ([t for t, _, _ in v], [g for _, g, _ in v], stack(v, 3))
+        return {"leader": {o: ([t for t, _ in v], stack(v)) for o, v in self.leader.items()},
+                "followers": {o: ([t for t, _, _ in v], [g for _, g, _ in v], stack(v))
                               for o, v in self.followers.items()}}
 
     def __setstate__(self, state: dict) -> None:
