@@ -113,7 +113,10 @@ class _StageNLP:
         name = f"{type(self).__name__}_{plugin}"
         self.compiled: Path | None = None
         if cfg.solver.codegen:
-            key = fingerprint(name, opts, _structure(cfg))
+            # the sizes too: the neighbour slots are not in the configuration, and ipopt's
+            # options (unlike fatrop's per-constraint list) do not tell 0 slots from 5
+            sizes = [int(self._w.numel()), int(self._g.numel()), int(p.numel())]
+            key = fingerprint(name, opts, _structure(cfg), sizes)
             self.compiled = compiled_library(lambda: ca.nlpsol(name, plugin, nlp, opts), key)
         if self.compiled is not None:
             opts = {k: v for k, v in opts.items() if k != "expand"}

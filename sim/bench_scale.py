@@ -1,10 +1,11 @@
-"""Follower solve times against 5, 11 and 23 neighbours: the default solver and ipopt side by
-side on the very same problems.
+"""Follower solve times against 0, 5, 11 and 23 neighbours, and the leader's: the default solver
+and ipopt side by side on the very same problems.
 
 Each fleet (6, 12, 24 followers) is flown closed loop once with every neighbour in a slot
 (`safety.neighbour_slots` = M - 1), recording the numbers of every solve of a few followers.
 Those sequences are then replayed, in one process, on a fresh OCP of each solver, each warm-
-starting from its own previous solution as in the loop. Then each fleet is flown as it is
+starting from its own previous solution as in the loop (0 neighbours: the paper fleet's
+problems without them; the leader: its solves in that run). Then each fleet is flown as it is
 configured, in one process and as processes in lockstep (`closed_loops`; `--no-loops` skips
 it). Writes JSON and a markdown table.
 """
@@ -17,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.config import Config, SolverCfg, load_config
-from agents.ocp import FollowerOCP
+from agents.ocp import FollowerOCP, LeaderOCP
 from sim.bench import machine
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,8 +40,9 @@ class _Recorder:
         return self._main.solve(*args, **kwargs)
 
 
-def record(cfg: Config, followers: int) -> list[list]:
-    """Closed loop with all neighbours constrained; the solve arguments of f1..f`followers`."""
+def record(cfg: Config, followers: int, leader: list | None = None) -> list[list]:
+    """Closed loop with all neighbours constrained; the solve arguments of f1..f`followers`
+    (and of the leader's solves into `leader`, when given)."""
     from sim import runner
 
     logs: dict[str, list] = {}
@@ -52,13 +54,20 @@ def record(cfg: Config, followers: int) -> list[list]:
             agent.ocp = _Recorder(agent.ocp, logs[name])
         return agent
 
-    runner.run_inproc(cfg, make_follower=make)
+    def make_leader(c):
+        agent = runner.LeaderAgent(c)
+        if leader is not None:
+            agent.ocp = _Recorder(agent.ocp, leader)
+        return agent
+
+    runner.run_inproc(cfg, make_follower=make, make_leader=make_leader)
     return list(logs.values())
 
 
-def replay(cfg: Config, n: int, seqs: list[list]) -> dict:
-    """Solve every recorded sequence on a fresh OCP; times (ms), iterations, success."""
-    ocp = FollowerOCP(cfg, n)
+def replay(cfg: Config, n: int | None, seqs: list[list]) -> dict:
+    """Solve every recorded sequence on a fresh OCP (n neighbours; None: the leader's);
+    times (ms), iterations, success."""
+    ocp = LeaderOCP(cfg) if n is None else FollowerOCP(cfg, n)
     ms, its, ok, cold = [], [], [], []
     for seq in seqs:
         ocp.reset_warm_start()
@@ -96,38 +105,55 @@ def _stats(v: np.ndarray) -> dict[str, float]:
 def bench(neighbours: list[int], seed: int, followers: int, max_steps: int,
           solver: str = "fatrop", overrides: tuple[str, ...] = ()) -> dict:
     """Record each fleet's solves and replay them on `solver` and on ipopt (same numbers)."""
-    rows = {}
-    for n in neighbours:
-        over = [*overrides, f"safety.neighbour_slots={n}", f"scenario.max_steps={max_steps}",
-                f"solver.name={solver}"]
-        cfg = load_config(ROOT / FLEETS[n], over, seed=seed)
-        seqs = record(cfg, followers)
-        row = {"config": FLEETS[n], "followers_replayed": len(seqs),
+    rows: dict[str, dict] = {}
+    paper: tuple[Config, list, list] | None = None  # the 6-follower recording, for 0 and leader
+
+    def compare(cfg: Config, n: int | None, seqs: list[list], config: str) -> dict:
+        row = {"config": config, "followers_replayed": len(seqs),
                "solves": sum(len(s) for s in seqs)}
         for name in (solver, "ipopt"):
             sv = dataclasses.replace(cfg.solver, name=name)
             if name == "ipopt":  # ipopt does not use mu_init: its compiled NLP is shared
                 sv = dataclasses.replace(sv, mu_init=SolverCfg().mu_init)
-            c = dataclasses.replace(cfg, solver=sv)
-            r = replay(c, n, seqs)
+            r = replay(dataclasses.replace(cfg, solver=sv), n, seqs)
             warm = ~r["cold"]
             row[name] = {"all": _stats(r["ms"]), "warm": _stats(r["ms"][warm]),
                          "iterations_median": float(np.median(r["iters"])),
                          "success": float(r["ok"].mean())}
         row["ratio_median"] = row["ipopt"]["all"]["median"] / row[solver]["all"]["median"]
         row["ratio_p99"] = row["ipopt"]["all"]["p99"] / row[solver]["all"]["p99"]
-        rows[str(n)] = row
-    return {"solver": solver, "reference": "ipopt", "seed": seed, "horizon": 20,
-            "overrides": list(overrides),
-            "neighbours": rows, "targets": TARGETS,
-            "machine": machine()}
+        return row
+
+    def load(n: int) -> Config:
+        over = [*overrides, f"safety.neighbour_slots={n}", f"scenario.max_steps={max_steps}",
+                f"solver.name={solver}"]
+        return load_config(ROOT / FLEETS[n], over, seed=seed)
+
+    for n in sorted(set(neighbours) - {0}) + ([0] if 0 in neighbours else []):
+        if n in (0, 5) and paper is None:
+            cfg, lead = load(5), []
+            paper = (cfg, record(cfg, followers, lead), lead)
+        if n == 0:  # the paper fleet's problems without their neighbours
+            rows["0"] = compare(paper[0], 0, paper[1], FLEETS[5])
+            continue
+        cfg = load(n)
+        seqs = paper[1] if n == 5 else record(cfg, followers)
+        rows[str(n)] = compare(cfg, n, seqs, FLEETS[n])
+    rows = {k: rows[k] for k in sorted(rows, key=int)}
+    res = {"solver": solver, "reference": "ipopt", "seed": seed, "horizon": 20,
+           "overrides": list(overrides), "neighbours": rows, "targets": TARGETS,
+           "machine": machine()}
+    if paper is not None:
+        res["leader"] = compare(paper[0], None, [paper[2]], FLEETS[5])
+    return res
 
 
 def markdown(res: dict) -> str:
     s = res["solver"]
     rows = ["| neighbours | solver | median ms | p95 | p99 | max | iters | success | ipopt/x |",
             "|---|---|---|---|---|---|---|---|---|"]
-    for n, row in res["neighbours"].items():
+    lead = {"leader": res["leader"]} if "leader" in res else {}
+    for n, row in {**res["neighbours"], **lead}.items():
         for name in (s, "ipopt"):
             v = row[name]["all"]
             ratio = f"x{row['ratio_median']:.2f}" if name == s else ""
@@ -175,12 +201,27 @@ def main(args) -> int:
     return 0
 
 
+def suite(args) -> int:
+    """`rdv bench-suite`: this benchmark (every row, the fleets' closed loops) and agent
+    start-up and memory (`bench_startup`), in one run: JSON and markdown at args.out."""
+    from sim import bench_startup
+    from sim.bench import write_figures
+
+    scale = bench([0, *sorted(FLEETS)], args.seed, args.followers, args.max_steps,
+                  overrides=tuple(args.overrides))
+    scale["closed_loop"] = closed_loops(args.seed)
+    start = bench_startup.bench(args.repeats)
+    write_figures({"solve": scale, "startup": start},
+                  markdown(scale) + "\n\n" + bench_startup.markdown(start), Path(args.out))
+    return 0
+
+
 if __name__ == "__main__":
     import argparse
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--neighbours", type=int, nargs="+", default=[5, 11, 23],
-                    choices=sorted(FLEETS))
+    ap.add_argument("--neighbours", type=int, nargs="+", default=[0, 5, 11, 23],
+                    choices=[0, *sorted(FLEETS)])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--followers", type=int, default=2, help="followers replayed per fleet")
     ap.add_argument("--max-steps", type=int, default=60, dest="max_steps")

@@ -303,6 +303,12 @@ def cmd_bench_scale(args) -> int:
     return bench_main(args)
 
 
+def cmd_bench_suite(args) -> int:
+    from sim.bench_scale import suite
+
+    return suite(args)
+
+
 def cmd_bench_startup(args) -> int:
     from sim.bench_startup import main as bench_main
 
@@ -454,9 +460,10 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     bu.add_argument("--out", default="bench/startup.json")
     bu.set_defaults(func=cmd_bench_startup)
     bs = sub.add_parser("bench-scale",
-                        help="follower solve times for 5, 11, 23 neighbours, fatrop vs ipopt")
-    bs.add_argument("--neighbours", type=int, nargs="+", default=[5, 11, 23],
-                    choices=(5, 11, 23))
+                        help="solve times (leader; follower with 0, 5, 11, 23 neighbours), "
+                        "fatrop vs ipopt, and each fleet's closed loop")
+    bs.add_argument("--neighbours", type=int, nargs="+", default=[0, 5, 11, 23],
+                    choices=(0, 5, 11, 23))
     bs.add_argument("--seed", type=int, default=0)
     bs.add_argument("--followers", type=int, default=2, help="followers recorded per fleet")
     bs.add_argument("--max-steps", dest="max_steps", type=int, default=60)
@@ -466,6 +473,16 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
                     help="skip the closed-loop runs of each fleet (one process, processes)")
     bs.add_argument("--out", default="bench/scale.json")
     bs.set_defaults(func=cmd_bench_scale)
+    su = sub.add_parser("bench-suite", help="bench-scale and bench-startup in one run: "
+                        "bench/results.json and .md")
+    su.add_argument("--seed", type=int, default=0)
+    su.add_argument("--followers", type=int, default=2, help="followers recorded per fleet")
+    su.add_argument("--max-steps", dest="max_steps", type=int, default=60)
+    su.add_argument("--repeats", type=int, default=3, help="agent starts per fleet")
+    su.add_argument("--set", dest="overrides", action="append", default=[],
+                    metavar="KEY=VALUE")
+    su.add_argument("--out", default="bench/results.json")
+    su.set_defaults(func=cmd_bench_suite)
     b = sub.add_parser("bench", help="solve-time benchmark: default solver vs ipopt")
     _config_arg(b)
     b.add_argument("--out", default="bench/solve_times.json")

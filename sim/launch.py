@@ -5,6 +5,7 @@ same record, metrics and plots as the one-process runner."""
 
 from __future__ import annotations
 
+import compileall
 import json
 import logging
 import os
@@ -109,6 +110,21 @@ def _bridge_cmd(cfg: Config, run: str, port: int, base: int, work: Path,
     return cmd
 
 
+_PACKAGES = ("agents", "sim", "bridge")  # what every process of a run imports
+
+
+def _precompile() -> None:
+    """Write the project's bytecode once before a run starts its processes.
+
+    Every process would otherwise compile every module it imports when bytecode is not
+    written (PYTHONDONTWRITEBYTECODE, read-only installs): 0.3 s of a paper run's 2.8 s on two
+    cores. Up-to-date files are only stat'ed; a tree that cannot be written is left as is.
+    """
+    root = Path(__file__).resolve().parents[1]
+    for pkg in _PACKAGES:  # failures (an unwritable tree) are reported by the return value
+        compileall.compile_dir(root / pkg, quiet=2)
+
+
 def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 600.0,
            step_timeout_s: float = 60.0, run: str | None = None,
            port: int | None = None, announce: bool = False) -> LaunchResult:
@@ -116,6 +132,7 @@ def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 60
 
     `run` (the key prefix) and `port` (the router's, on 127.0.0.1) default to fresh ones.
     """
+    _precompile()
     work = out / "procs"
     work.mkdir(parents=True, exist_ok=True)
     (work / CHECKPOINT).unlink(missing_ok=True)  # a fresh run resumes nothing

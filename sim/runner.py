@@ -48,11 +48,12 @@ def _feed(followers: dict[str, FollowerAgent], meas: Measurements) -> None:
 
 
 def run_inproc(cfg: Config, progress: Callable[[int, int], None] | None = None,
-               make_follower: Callable[..., FollowerAgent] = FollowerAgent) -> RunResult:
+               make_follower: Callable[..., FollowerAgent] = FollowerAgent,
+               make_leader: Callable[[Config], LeaderAgent] = LeaderAgent) -> RunResult:
     """Run the scenario to the end (all landed or max_steps); returns the full record.
 
-    `make_follower(cfg, name, spot, neighbours)` builds each follower (the benchmark wraps
-    the OCP of each one with a reference solver).
+    `make_follower(cfg, name, spot, neighbours)` builds each follower and `make_leader(cfg)`
+    the leader (the benchmarks wrap their OCPs to record every solve).
     """
     if cfg.plant.kind != "direct":
         raise ConfigError(f"plant.kind={cfg.plant.kind} needs the multi-process run (`rdv run` "
@@ -65,7 +66,7 @@ def run_inproc(cfg: Config, progress: Callable[[int, int], None] | None = None,
     rng_world, rng_comm = _streams(sc.seed)
     world = World(cfg, rng_world)
     comm = CommModel(cfg.comm, rng_comm, sc.dt)
-    leader = LeaderAgent(cfg)
+    leader = make_leader(cfg)
     followers = {n: make_follower(cfg, n, spots[i], [m for m in names if m != n])
                  for i, n in enumerate(names)}
     _feed(followers, world.warmup_measurements(names))

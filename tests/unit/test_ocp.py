@@ -349,3 +349,23 @@ def test_leader_reference_arc(turn):
     vel = (ref[2:, :2] - ref[:-2, :2]) / 0.4
     np.testing.assert_allclose(vel, speed * np.stack([np.cos(ref[1:-1, 2]),
                                                       np.sin(ref[1:-1, 2])], -1), atol=1e-2)
+
+
+@pytest.mark.parametrize("solver", ["fatrop", "ipopt"])
+def test_compiled_nlps_of_different_slot_counts_never_share_a_library(monkeypatch, solver):
+    """The neighbour slots are not in the configuration: the cache key must still tell a
+    problem with 0 slots from one with 5 (ipopt's options alone did not)."""
+    from agents import ocp as ocp_mod
+
+    keys = {}
+
+    def capture(make_solver, key):
+        keys.setdefault(key, []).append(make_solver)
+        return None  # interpreted: nothing is compiled in the test
+
+    monkeypatch.setattr(ocp_mod, "compiled_library", capture)
+    cfg = load_config(overrides=["solver.codegen=true", f"solver.name={solver}"])
+    sizes = {nb: FollowerOCP(cfg, nb).lbg.size for nb in (0, 5)}
+    FollowerOCP(cfg, 5)  # the same problem again: the same key
+    assert sizes[0] != sizes[5]
+    assert len(keys) == 2 and sorted(len(v) for v in keys.values()) == [1, 2]
