@@ -97,10 +97,11 @@ def _structure(cfg: Config) -> dict:
 class _StageNLP:
     """Shared mechanics: assemble a stage-ordered NLP, solve it, check and unpack the result."""
 
-    nx: int  # stage state size (physical state plus slack states)
+    nx: int  # stage state size
+    nx_last: int  # the terminal stage's (its own slacks too, having no input to hold them)
     nx_phys: int
     nu_phys: int
-    nu: int  # physical inputs plus the next stage's slacks
+    nu: int  # physical inputs plus the stage's slacks
 
     def _finish(self, cfg: Config, w: list, g: list, lbg: list, ubg: list, eq: list,
                 cost, p) -> None:
@@ -157,14 +158,28 @@ class _StageNLP:
         return {n: self._out[n].copy() for n in ("x", "g", "lam_g")}
 
     def _unpack(self, wv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """States (N+1, nx) and inputs (N, nu) of a primal vector (the terminal stage's
+        slacks are `_slacks`)."""
         N, nx, nu = self.N, self.nx, self.nu
         stages = wv[: N * (nx + nu)].reshape(N, nx + nu)
-        states = np.vstack([stages[:, :nx], wv[N * (nx + nu):][None, :]])
+        states = np.vstack([stages[:, :nx], wv[N * (nx + nu):][None, :nx]])
         return states, stages[:, nx:]
 
+    def _slacks(self, wv: np.ndarray) -> np.ndarray:
+        """Every stage's slacks, m: (N+1, kinds); none for a problem without them."""
+        N, nx, nu = self.N, self.nx, self.nu
+        ns = self.nx_last - nx
+        stages = wv[: N * (nx + nu)].reshape(N, nx + nu)
+        return np.vstack([stages[:, nx + self.nu_phys:], wv[N * (nx + nu) + nx:][None, :]]
+                         ) if ns else np.zeros((N + 1, 0))
+
     def _pack(self, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
-        stages = np.hstack([states[:-1], inputs])
-        return np.concatenate([stages.ravel(), states[-1]])
+        """The primal vector; the terminal slacks are those of the last input."""
+        stages = np.hstack([states[:-1, : self.nx], inputs])
+        last = states[-1, : self.nx]
+        if self.nx_last > self.nx:
+            last = np.concatenate([last, inputs[-1, self.nu_phys:]])
+        return np.concatenate([stages.ravel(), last])
 
     def shifted_guess(self, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         """Previous solution moved one step ahead, last stage repeated (the warm start)."""
@@ -208,7 +223,7 @@ class _StageNLP:
             self._lam_g = lam_g if feasible and np.all(np.isfinite(lam_g)) else None
         else:
             self._guess, self._lam_g = None, None
-        slack = states[:, self.nx_phys:]
+        slack = self._slacks(wv)
         return Solution(
             status=status, u0=inputs[0, : self.nu_phys].copy(),
             states=states[:, : self.nx_phys].copy(),
@@ -236,11 +251,14 @@ class FollowerOCP(_StageNLP):
     collision radius at every constraint point (radius 0 disables a slot).
 
     Stage layout (fatrop-friendly, every constraint local to its stage):
-    x_k = [quadrotor state (9), slack_col, slack_hc], u_k = [T, phi_ref, theta_ref,
-    psi_rate_ref, next slack_col, next slack_hc]. Node k's constraints use the slacks of x_k;
-    the intermediate points inside step k (fractions < 1) are Taylor expansions from x_k of
-    order `safety.intersample_order` (1: p + h v, error ~ a h^2 / 2, a few cm at h = 0.1 s;
-    2: adds the acceleration, error ~ jerk h^3 / 6), covered by the margin.
+    x_k = quadrotor state (9), u_k = [T, phi_ref, theta_ref, psi_rate_ref, slack_col,
+    slack_hc]; the terminal x_N carries its own two slacks (it has no input). Node k's
+    constraints and those of the points inside step k use the slacks of stage k (held as
+    states, 11 of them, the slacks cost a fifth more per fatrop iteration: its Riccati
+    recursion runs on the state size). The points inside step k (fractions < 1) are Taylor
+    expansions from x_k of order `safety.intersample_order` (1: p + h v, error ~ a h^2 / 2,
+    a few cm at h = 0.1 s; 2: adds the acceleration, error ~ jerk h^3 / 6), covered by the
+    margin.
     """
 
     def __init__(self, cfg: Config, n_neighbours: int):
@@ -250,7 +268,9 @@ class FollowerOCP(_StageNLP):
         self.nb = nb = n_neighbours
         nq = models.Q_NX
         self.nx_phys, self.nu_phys = nq, models.Q_NU
-        self.nx, self.nu = nq + 2, self.nu_phys + 2
+        # the slacks of stage k (every safety constraint of node k and of step k's inner
+        # points) are inputs of stage k: the Riccati recursion runs on 9 states, not 11
+        self.nx, self.nu, self.nx_last = nq, self.nu_phys + 2, nq + 2
         self.fractions = tuple((i + 1) / sf.intersample for i in range(sf.intersample))
         nf = len(self.fractions)
         qp = models.QuadParams()
@@ -267,7 +287,7 @@ class FollowerOCP(_StageNLP):
         p = ca.vertcat(P_x0, ca.vec(P_ref), ca.vec(P_ctr), ca.vec(P_nb), P_rad, P_up)
 
         Q = ca.diag(ca.DM(fc.q))
-        X = [ca.SX.sym(f"X{k}", self.nx) for k in range(N + 1)]
+        X = [ca.SX.sym(f"X{k}", self.nx if k < N else self.nx_last) for k in range(N + 1)]
         U = [ca.SX.sym(f"U{k}", self.nu) for k in range(N)]
         w, g, lbg, ubg, eq = [], [], [], [], []
         cost = 0
@@ -297,7 +317,7 @@ class FollowerOCP(_StageNLP):
 
         for k in range(N + 1):
             xk = X[k][:nq]
-            s_col, s_hc = X[k][nq], X[k][nq + 1]
+            s_col, s_hc = (X[k] if k == N else U[k])[-2], (X[k] if k == N else U[k])[-1]
             e = xk - P_ref[:, k]
             cost += ca.dot(e, Q @ e) + rho * (s_col + s_hc)
             w.append(X[k])
@@ -308,7 +328,8 @@ class FollowerOCP(_StageNLP):
             uk = U[k][: self.nu_phys]
             if k == 0:
                 add(xk - P_x0, 0.0, 0.0, True)
-            add(X[k + 1] - ca.vertcat(F(xk, uk), U[k][self.nu_phys:]), 0.0, 0.0, True)
+            nxt = F(xk, uk) if k < N - 1 else ca.vertcat(F(xk, uk), U[k][self.nu_phys:])
+            add(X[k + 1] - nxt, 0.0, 0.0, True)
             if k > 0:  # node k is the end point of step k-1
                 safety(xk[0:3], (k - 1) * nf + nf - 1, s_col, s_hc)
             a = rhs(xk, uk)[models.QVEL] if sf.intersample_order == 2 else 0
@@ -329,12 +350,13 @@ class FollowerOCP(_StageNLP):
         uhi = np.array([fc.thrust_max_g * g_, fc.tilt_max, fc.tilt_max, fc.yaw_rate_max,
                         np.inf, np.inf])
         self.ulo, self.uhi = ulo[: self.nu_phys], uhi[: self.nu_phys]
-        x0lo, x0hi = xlo.copy(), xhi.copy()
+        x0lo, x0hi = xlo[:nq].copy(), xhi[:nq].copy()
         # The measured state is fixed by the initial equality; free its bounds so a disturbed
         # start slightly outside the box stays feasible.
-        x0lo[:nq], x0hi[:nq] = -np.inf, np.inf
-        self.lbx = np.concatenate([x0lo, ulo] + [np.concatenate([xlo, ulo])] * (N - 1) + [xlo])
-        self.ubx = np.concatenate([x0hi, uhi] + [np.concatenate([xhi, uhi])] * (N - 1) + [xhi])
+        x0lo[:], x0hi[:] = -np.inf, np.inf
+        stage_lo, stage_hi = np.concatenate([xlo[:nq], ulo]), np.concatenate([xhi[:nq], uhi])
+        self.lbx = np.concatenate([x0lo, ulo] + [stage_lo] * (N - 1) + [xlo])
+        self.ubx = np.concatenate([x0hi, uhi] + [stage_hi] * (N - 1) + [xhi])
         self._finish(cfg, w, g, lbg, ubg, eq, cost, p)
 
     def hover_guess(self, x0: np.ndarray) -> np.ndarray:
@@ -384,7 +406,7 @@ class LeaderOCP(_StageNLP):
         sc, lc = cfg.scenario, cfg.leader
         self.N = N = sc.horizon
         self.nx, self.nu_phys = models.B_NX, models.B_NU
-        self.nx_phys, self.nu = self.nx, self.nu_phys
+        self.nx_phys, self.nu, self.nx_last = self.nx, self.nu_phys, self.nx
         F = models.boat_casadi(models.BoatParams(), sc.dt)
         P_x0 = ca.SX.sym("x0", self.nx)
         P_ref = ca.SX.sym("xref", self.nx, N + 1)

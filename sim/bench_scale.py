@@ -2,12 +2,12 @@
 and ipopt side by side on the very same problems.
 
 Each fleet (6, 12, 24 followers) is flown closed loop once with every neighbour in a slot
-(`safety.neighbour_slots` = M - 1), recording the numbers of every solve of a few followers.
-Those sequences are then replayed, in one process, on a fresh OCP of each solver, each warm-
-starting from its own previous solution as in the loop (0 neighbours: the paper fleet's
-problems without them; the leader: its solves in that run). Then each fleet is flown as it is
-configured, in one process and as processes in lockstep (`closed_loops`; `--no-loops` skips
-it). Writes JSON and a markdown table.
+(`safety.neighbour_slots` = M - 1), recording the numbers of every solve of its first
+followers (six by default). Those sequences are then replayed, in one process, on a fresh
+OCP of each solver, each warm-starting from its own previous solution as in the loop
+(0 neighbours: the paper fleet's problems without them; the leader: its solves in that run).
+Then each fleet is flown as it is configured, in one process and as processes in lockstep
+(`closed_loops`; `--no-loops` skips it). Writes JSON and a markdown table.
 """
 
 from __future__ import annotations
@@ -141,6 +141,7 @@ def bench(neighbours: list[int], seed: int, followers: int, max_steps: int,
         rows[str(n)] = compare(cfg, n, seqs, FLEETS[n])
     rows = {k: rows[k] for k in sorted(rows, key=int)}
     res = {"solver": solver, "reference": "ipopt", "seed": seed, "horizon": 20,
+           "followers": followers,
            "overrides": list(overrides), "neighbours": rows, "targets": TARGETS,
            "machine": machine()}
     if paper is not None:
@@ -150,15 +151,17 @@ def bench(neighbours: list[int], seed: int, followers: int, max_steps: int,
 
 def markdown(res: dict) -> str:
     s = res["solver"]
-    rows = ["| neighbours | solver | median ms | p95 | p99 | max | iters | success | ipopt/x |",
-            "|---|---|---|---|---|---|---|---|---|"]
+    rows = ["| neighbours | solves | solver | median ms | p95 | p99 | max | warm p99 | "
+            "warm max | iters | success | ipopt/x |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     lead = {"leader": res["leader"]} if "leader" in res else {}
     for n, row in {**res["neighbours"], **lead}.items():
         for name in (s, "ipopt"):
-            v = row[name]["all"]
+            v, w = row[name]["all"], row[name]["warm"]
             ratio = f"x{row['ratio_median']:.2f}" if name == s else ""
-            rows.append(f"| {n} | {name} | {v['median']:.2f} | {v['p95']:.2f} | "
-                        f"{v['p99']:.2f} | {v['max']:.2f} | "
+            rows.append(f"| {n} | {v['count']} | {name} | {v['median']:.2f} | "
+                        f"{v['p95']:.2f} | {v['p99']:.2f} | {v['max']:.2f} | "
+                        f"{w['p99']:.2f} | {w['max']:.2f} | "
                         f"{row[name]['iterations_median']:.0f} | "
                         f"{100 * row[name]['success']:.1f}% | {ratio} |")
     ns = list(res["neighbours"])
@@ -168,7 +171,8 @@ def markdown(res: dict) -> str:
         rows.append(f"\n{s} median with {ns[-1]} neighbours / with 5: x{b / a:.2f}.")
     rows.append(f"Every problem solved by both solvers in the same process (seed "
                 f"{res['seed']}, overrides {res.get('overrides') or 'none'}); "
-                f"N = {res['horizon']}; all solves, cold first ones included.")
+                f"N = {res['horizon']}; {res.get('followers', '?')} followers' solves per "
+                f"fleet, each follower's cold first solve included (warm: without it).")
     loops = res.get("closed_loop")
     if loops:
         rows += ["", "| followers | simulated s | one process s | processes s | x | "
@@ -223,7 +227,7 @@ if __name__ == "__main__":
     ap.add_argument("--neighbours", type=int, nargs="+", default=[0, 5, 11, 23],
                     choices=[0, *sorted(FLEETS)])
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--followers", type=int, default=2, help="followers replayed per fleet")
+    ap.add_argument("--followers", type=int, default=6, help="followers replayed per fleet")
     ap.add_argument("--max-steps", type=int, default=60, dest="max_steps")
     ap.add_argument("--set", action="append", default=[], dest="overrides",
                     metavar="KEY=VALUE", help="config override applied to every fleet")

@@ -465,7 +465,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     bs.add_argument("--neighbours", type=int, nargs="+", default=[0, 5, 11, 23],
                     choices=(0, 5, 11, 23))
     bs.add_argument("--seed", type=int, default=0)
-    bs.add_argument("--followers", type=int, default=2, help="followers recorded per fleet")
+    bs.add_argument("--followers", type=int, default=6, help="followers recorded per fleet")
     bs.add_argument("--max-steps", dest="max_steps", type=int, default=60)
     bs.add_argument("--set", dest="overrides", action="append", default=[],
                     metavar="KEY=VALUE")
@@ -476,7 +476,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     su = sub.add_parser("bench-suite", help="bench-scale and bench-startup in one run: "
                         "bench/results.json and .md")
     su.add_argument("--seed", type=int, default=0)
-    su.add_argument("--followers", type=int, default=2, help="followers recorded per fleet")
+    su.add_argument("--followers", type=int, default=6, help="followers recorded per fleet")
     su.add_argument("--max-steps", dest="max_steps", type=int, default=60)
     su.add_argument("--repeats", type=int, default=3, help="agent starts per fleet")
     su.add_argument("--set", dest="overrides", action="append", default=[],

@@ -122,8 +122,12 @@ def test_a_killed_follower_is_treated_as_silent_and_the_run_goes_on(tmp_path):
     from sim.launch import launch
     from sim.metrics import compute_metrics
 
-    cfg = load_config(PAPER, ["scenario.max_steps=45"], seed=2)
-    args = [str(PAPER), "--seed", "2", "--set", "scenario.max_steps=45"]
+    # slow motion (every step at least 0.2 s): killed in the pause after its input of step
+    # 13, f3 never plans step 14, however fast the solves are (at full speed the kill fell
+    # on step 14 or 15 by a race with its own solve)
+    over = ["scenario.max_steps=45", "runtime.min_step_s=0.2"]
+    cfg = load_config(PAPER, over, seed=2)
+    args = [str(PAPER), "--seed", "2"] + [a for o in over for a in ("--set", o)]
     port, run = free_port(), "kill"
     box: dict = {}
     th = threading.Thread(target=lambda: box.update(res=launch(
@@ -133,11 +137,12 @@ def test_a_killed_follower_is_treated_as_silent_and_the_run_goes_on(tmp_path):
     with open_client(f"tcp/127.0.0.1:{port}") as bus:
         bus.subscribe(wire.key_clock(run), lambda k, p: steps.append(wire.decode(p).header.step))
         end = time.monotonic() + 120
-        while (not steps or steps[-1] < 14) and time.monotonic() < end and th.is_alive():
+        while (not steps or steps[-1] < 13) and time.monotonic() < end and th.is_alive():
             time.sleep(0.02)
+        time.sleep(0.1)
         pids = json.loads((tmp_path / "run" / "procs" / "pids.json").read_text())
+        killed_mono, killed_at = time.monotonic(), steps[-1] + 1  # before: seen can be at once
         os.kill(pids["f3"], signal.SIGKILL)
-        killed_mono, killed_at = time.monotonic(), steps[-1]
         th.join(timeout=240)
     assert "res" in box
     res = box["res"]
