@@ -33,8 +33,14 @@ MEAS_BATCH = wire.Limits().max_samples  # samples per measurement message, at mo
 CHECKPOINT = "sim.ckpt"  # the world and the record so far, after every step (direct plant)
 
 
+# the record's per-step lists of equal-shaped arrays: pickled stacked, one array each (a
+# list of some thousand small arrays took milliseconds of every step, growing with the run)
+_STACKED = ("xs", "xls", "fps", "fpls", "landed_rec", "latency")
+
+
 def _save_checkpoint(path: Path, state: dict) -> None:
     """Replace the checkpoint whole (a kill never leaves half of one)."""
+    state = {k: np.asarray(v) if k in _STACKED and v else v for k, v in state.items()}
     tmp = path.with_suffix(".tmp")
     tmp.write_bytes(pickle.dumps(state, protocol=pickle.HIGHEST_PROTOCOL))
     tmp.replace(path)
@@ -46,7 +52,9 @@ def _load_checkpoint(path: Path, run: str) -> dict | None:
     if not path.exists():
         return None
     state = pickle.loads(path.read_bytes())
-    return state if isinstance(state, dict) and state.get("run") == run else None
+    if not (isinstance(state, dict) and state.get("run") == run):
+        return None
+    return {k: list(v) if k in _STACKED else v for k, v in state.items()}
 
 
 Group = tuple[str, np.ndarray, np.ndarray]  # (target, z (k, 3), stamps_s (k,))
