@@ -82,10 +82,11 @@ class SelectionStats:
 
 def hermite_points(track_pos: np.ndarray, track_vel: np.ndarray, fractions: tuple[float, ...],
                    dt: float) -> np.ndarray:
-    """Positions inside every step by cubic Hermite interpolation: (N, nf, 3) from (N+1, 3)."""
-    p0, p1 = track_pos[:-1, None, :], track_pos[1:, None, :]
-    v0, v1 = track_vel[:-1, None, :] * dt, track_vel[1:, None, :] * dt
-    s = np.asarray(fractions)[None, :, None]
+    """Positions inside every step by cubic Hermite interpolation: (..., N, nf, 3) from
+    (..., N+1, 3) (a batch of tracks at once)."""
+    p0, p1 = track_pos[..., :-1, None, :], track_pos[..., 1:, None, :]
+    v0, v1 = track_vel[..., :-1, None, :] * dt, track_vel[..., 1:, None, :] * dt
+    s = np.asarray(fractions)[:, None]
     h00 = 2 * s**3 - 3 * s**2 + 1
     h10 = s**3 - 2 * s**2 + s
     h01 = -2 * s**3 + 3 * s**2
@@ -395,6 +396,7 @@ class FollowerAgent:
         nb_pos = np.zeros((len(self.neighbours), N, nf, 3))
         nb_rad = np.zeros((len(self.neighbours), N, nf))
         sf = cfg.safety
+        tracked: list[tuple[int, Track]] = []  # the neighbours constrained along a track
         for j, name in enumerate(self.neighbours):
             tr, src = self.track(name, t)
             sources[name] = src
@@ -407,15 +409,21 @@ class FollowerAgent:
                 # the whole horizon inside today's cell would stall the approach
                 nb_rad[j] = np.where(np.arange(N) < sf.predicted_steps, rad, 0.0)[:, None]
                 continue
-            nb_pos[j] = hermite_points(tr.pos, tr.vel, fr, self.dt)
+            tracked.append((j, tr))
+        if tracked:  # all at once: 23 neighbours' points and radii in a few array operations
+            idx = [j for j, _ in tracked]
+            nb_pos[idx] = hermite_points(np.stack([tr.pos for _, tr in tracked]),
+                                         np.stack([tr.vel for _, tr in tracked]), fr, self.dt)
+            predicted = np.stack([tr.predicted for _, tr in tracked])
+            lam_k = np.stack([tr.lam for _, tr in tracked])
             # a step is predicted when either of its end points comes from the EKF
-            pred = np.logical_or(tr.predicted[:-1], tr.predicted[1:])
-            lam = np.where(pred & sf.tighten, np.maximum(tr.lam[:-1], tr.lam[1:]), 0.0)
+            pred = np.logical_or(predicted[:, :-1], predicted[:, 1:])
+            lam = np.where(pred & sf.tighten, np.maximum(lam_k[:, :-1], lam_k[:, 1:]), 0.0)
             rad = tightened_radius(sf.R, lam, sf.p, sf.margin)
             # Beyond predicted_steps an EKF prediction is too uncertain to constrain against
             # (its tightened set would swallow the platform); the receding horizon replans.
             far = pred & (np.arange(N) >= sf.predicted_steps)
-            nb_rad[j] = np.where(far, 0.0, rad)[:, None]
+            nb_rad[idx] = np.where(far, 0.0, rad)[:, :, None]
         xref = follower_reference(lead.pos, lead.vel, self.spot,
                                   cfg.follower.reference_velocity == "leader")
         u_prev = self.prev[2][min(t - self.prev[0], N - 1)] if self.prev is not None else None
