@@ -208,8 +208,6 @@ class FollowerAgent:
         self._full: FollowerOCP | None = None
         self._active: tuple = (self.slots, tuple(range(n)))  # the problem last solved
         self.selection = SelectionStats()
-        # (left-out neighbours, all relevant ones) when the step's OCP holds only the K nearest
-        self._unverified: tuple[list[int], list[int]] | None = None
         # fault injection (solver.inject_*): its own stream, so the world's draws are untouched
         self._inject = np.random.default_rng([cfg.scenario.seed, zlib.crc32(name.encode())])
         self.injected = {"failure": 0, "timeout": 0}
@@ -428,9 +426,8 @@ class FollowerAgent:
                                   cfg.follower.reference_velocity == "leader")
         u_prev = self.prev[2][min(t - self.prev[0], N - 1)] if self.prev is not None else None
         self._nb = (nb_pos, nb_rad, centre)  # what a fallback plan is checked against
-        ocp, s_pos, s_rad, relevant = self._select(t, x, nb_pos, nb_rad)
+        ocp, s_pos, s_rad, relevant, unverified = self._select(t, x, nb_pos, nb_rad)
         sol = ocp.solve(x, xref, centre, s_pos, s_rad, u_prev=u_prev)
-        unverified, self._unverified = self._unverified, None
         if unverified is not None and not (sol.ok and self._keeps(sol.states, unverified[0])):
             # a neighbour left out would bind (or the solve failed): the full problem after all
             self.selection.escalated += 1
@@ -474,8 +471,10 @@ class FollowerAgent:
         return sol
 
     def _select(self, t: int, x: np.ndarray, nb_pos: np.ndarray, nb_rad: np.ndarray
-                ) -> tuple[FollowerOCP, np.ndarray, np.ndarray, int]:
-        """The OCP to solve and its slots: the neighbours whose constraints can bind.
+                ) -> tuple[FollowerOCP, np.ndarray, np.ndarray, int,
+                           tuple[list[int], list[int]] | None]:
+        """The OCP to solve, its slots, the number of neighbours whose constraints can bind,
+        and (left out, all of those) when only the K nearest of them fill the slots.
 
         With every neighbour in a slot (n <= K) the problem is the full one, untouched.
         Otherwise the relevant neighbours fill the K slots (unused slots: radius 0). When more
@@ -490,7 +489,7 @@ class FollowerAgent:
         st.steps += 1
         if n <= self.slots:
             st.relevant_max = max(st.relevant_max, n)
-            return self.ocp, nb_pos, nb_rad, n
+            return self.ocp, nb_pos, nb_rad, n, None
         nf, dt = len(self.ocp.fractions), self.dt
         taus = dt * (np.arange(self.N)[:, None] + np.asarray(self.ocp.fractions)[None, :])
         lo, hi = reach_box(x, self.cfg, taus.ravel())
@@ -498,22 +497,23 @@ class FollowerAgent:
         chosen, over = select_neighbours(gaps, self.slots)
         st.relevant_max = max(st.relevant_max, len(chosen))
         st.skipped += n - len(chosen)
+        unverified = None
         if over:
             keep = self._nearest_my_plan(t, chosen, nb_pos, nb_rad)
             if keep is None:
                 ocp, pos, rad = self._grow(nb_pos, nb_rad, chosen)
-                return ocp, pos, rad, len(chosen)
+                return ocp, pos, rad, len(chosen), None
             # the K of them nearest my previous plan; the plan is then checked against the
             # others (`_keeps`), and the full problem solved when one of them would bind
             st.ranked += 1
-            self._unverified = ([j for j in chosen if j not in keep], chosen)
+            unverified = ([j for j in chosen if j not in keep], chosen)
         else:
             keep = chosen
         self._switch(self.ocp, (self.slots, tuple(keep)))
         pos = np.full((self.slots, self.N, nf, 3), FAR)
         rad = np.zeros((self.slots, self.N, nf))
         pos[: len(keep)], rad[: len(keep)] = nb_pos[keep], nb_rad[keep]
-        return self.ocp, pos, rad, len(chosen)
+        return self.ocp, pos, rad, len(chosen), unverified
 
     def _grow(self, nb_pos: np.ndarray, nb_rad: np.ndarray, chosen: list[int]
               ) -> tuple[FollowerOCP, np.ndarray, np.ndarray]:

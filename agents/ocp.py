@@ -168,10 +168,10 @@ class _StageNLP:
     def _slacks(self, wv: np.ndarray) -> np.ndarray:
         """Every stage's slacks, m: (N+1, kinds); none for a problem without them."""
         N, nx, nu = self.N, self.nx, self.nu
-        ns = self.nx_last - nx
+        if self.nx_last == nx:
+            return np.zeros((N + 1, 0))
         stages = wv[: N * (nx + nu)].reshape(N, nx + nu)
-        return np.vstack([stages[:, nx + self.nu_phys:], wv[N * (nx + nu) + nx:][None, :]]
-                         ) if ns else np.zeros((N + 1, 0))
+        return np.vstack([stages[:, nx + self.nu_phys:], wv[N * (nx + nu) + nx:][None, :]])
 
     def _pack(self, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         """The primal vector; the terminal slacks are those of the last input."""
@@ -253,9 +253,9 @@ class FollowerOCP(_StageNLP):
     Stage layout (fatrop-friendly, every constraint local to its stage):
     x_k = quadrotor state (9), u_k = [T, phi_ref, theta_ref, psi_rate_ref, slack_col,
     slack_hc]; the terminal x_N carries its own two slacks (it has no input). Node k's
-    constraints and those of the points inside step k use the slacks of stage k (held as
-    states, 11 of them, the slacks cost a fifth more per fatrop iteration: its Riccati
-    recursion runs on the state size). The points inside step k (fractions < 1) are Taylor
+    constraints and those of the points inside step k use the slacks of stage k. (Held as
+    states, 11 instead of 9, the slacks cost a fifth more per fatrop iteration: its Riccati
+    recursion runs on the state size.) The points inside step k (fractions < 1) are Taylor
     expansions from x_k of order `safety.intersample_order` (1: p + h v, error ~ a h^2 / 2,
     a few cm at h = 0.1 s; 2: adds the acceleration, error ~ jerk h^3 / 6), covered by the
     margin.
@@ -317,7 +317,8 @@ class FollowerOCP(_StageNLP):
 
         for k in range(N + 1):
             xk = X[k][:nq]
-            s_col, s_hc = (X[k] if k == N else U[k])[-2], (X[k] if k == N else U[k])[-1]
+            holder = X[k] if k == N else U[k]  # whose last two entries are stage k's slacks
+            s_col, s_hc = holder[-2], holder[-1]
             e = xk - P_ref[:, k]
             cost += ca.dot(e, Q @ e) + rho * (s_col + s_hc)
             w.append(X[k])
@@ -350,10 +351,9 @@ class FollowerOCP(_StageNLP):
         uhi = np.array([fc.thrust_max_g * g_, fc.tilt_max, fc.tilt_max, fc.yaw_rate_max,
                         np.inf, np.inf])
         self.ulo, self.uhi = ulo[: self.nu_phys], uhi[: self.nu_phys]
-        x0lo, x0hi = xlo[:nq].copy(), xhi[:nq].copy()
         # The measured state is fixed by the initial equality; free its bounds so a disturbed
         # start slightly outside the box stays feasible.
-        x0lo[:], x0hi[:] = -np.inf, np.inf
+        x0lo, x0hi = np.full(nq, -np.inf), np.full(nq, np.inf)
         stage_lo, stage_hi = np.concatenate([xlo[:nq], ulo]), np.concatenate([xhi[:nq], uhi])
         self.lbx = np.concatenate([x0lo, ulo] + [stage_lo] * (N - 1) + [xlo])
         self.ubx = np.concatenate([x0hi, uhi] + [stage_hi] * (N - 1) + [xhi])

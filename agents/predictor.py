@@ -407,20 +407,13 @@ class _PredictorBase:
         Times must be non-decreasing (a measurement older than the estimate cannot be fused by
         a forward filter); non-finite measurements are rejected rather than poisoning the state.
         """
-        t = _check_time(t, "measurement time")
-        z = np.asarray(z, dtype=float).reshape(-1)
-        if z.shape != (self._dim_z,):
-            raise ValueError(f"measurement must have {self._dim_z} entries, got {z.shape}")
-        if not np.all(np.isfinite(z)):
-            raise ValueError(f"non-finite measurement at t={t}: {z}")
+        t, z = self._update_args(t, z)
         if self._t is None:
             x0, P0 = self._initial(z)
             self._ekf.x = x0.reshape(-1, 1)
             self._ekf.P = P0
             self._t = t
             return
-        if t < self._t - _TIME_TOL:
-            raise ValueError(f"measurement time t={t} is before the filter time {self._t}")
         self._propagate_filter(t)
         H = self._ekf.H
         self._ekf.update(z.reshape(-1, 1), HJacobian=lambda _x: H, Hx=lambda x: H @ x,
@@ -451,6 +444,19 @@ class _PredictorBase:
         return self._build(xs, Ps)
 
     # internals ---------------------------------------------------------------------------
+    def _update_args(self, t: float, z: np.ndarray) -> tuple[float, np.ndarray]:
+        """Checked (t, z) of a measurement: z of the filter's size and finite, t not before
+        the filter time."""
+        t = _check_time(t, "measurement time")
+        z = np.asarray(z, dtype=float).reshape(-1)
+        if z.shape != (self._dim_z,):
+            raise ValueError(f"measurement must have {self._dim_z} entries, got {z.shape}")
+        if not all(math.isfinite(v) for v in z.tolist()):  # a few floats: no numpy call
+            raise ValueError(f"non-finite measurement at t={t}: {z}")
+        if self._t is not None and t < self._t - _TIME_TOL:
+            raise ValueError(f"measurement time t={t} is before the filter time {self._t}")
+        return t, z
+
     def _predict_args(self, t_now: float, dt: float, N: int) -> tuple[float, float, int]:
         """Checked (t_now, dt, N) of a prediction from the filtered estimate."""
         if self._t is None:
@@ -637,21 +643,14 @@ class QuadPredictor(_PredictorBase):
         """Fuse a position measurement z (3,) taken at time t (s); see the base class."""
         if not self._native:
             return super().update(t, z)
-        t = _check_time(t, "measurement time")
-        z = np.asarray(z, dtype=float).reshape(-1)
-        if z.shape != (3,):
-            raise ValueError(f"measurement must have 3 entries, got {z.shape}")
+        t, z = self._update_args(t, z)
         z0, z1, z2 = z.tolist()
-        if not (math.isfinite(z0) and math.isfinite(z1) and math.isfinite(z2)):
-            raise ValueError(f"non-finite measurement at t={t}: {z}")
         f = self._axis
         if f is None:
             self._axis = _AxisCV([z0, z1, z2], self.sigma_p**2, self.q_acc, self.p0_var)
             self._t = t
             return
         assert self._t is not None
-        if t < self._t - _TIME_TOL:
-            raise ValueError(f"measurement time t={t} is before the filter time {self._t}")
         if t - self._t > _TIME_TOL:
             f.propagate(t - self._t)
         self._t = max(t, self._t)

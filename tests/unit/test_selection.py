@@ -112,9 +112,9 @@ class _Recording(FollowerAgent):
     log: list
 
     def _select(self, t, x, nb_pos, nb_rad):
-        ocp, pos, rad, n = super()._select(t, x, nb_pos, nb_rad)
-        self.log.append((x.copy(), nb_pos.copy(), nb_rad.copy(), ocp))
-        return ocp, pos, rad, n
+        res = super()._select(t, x, nb_pos, nb_rad)
+        self.log.append((x.copy(), nb_pos.copy(), nb_rad.copy(), res[0]))
+        return res
 
     def step(self, t, x):
         n = len(self.log)
@@ -180,7 +180,7 @@ def test_selected_problem_has_the_full_optimum():
     nb_pos[2] = np.stack([0 * t, 0 * t + 40.0, 10.0 + 0 * t], -1)
     nb_rad = np.full((3, N, nf), 1.1)
     agent = FollowerAgent(cfg, "f1", np.zeros(3), ["f2", "f3", "f4"])
-    ocp, pos, rad, n = agent._select(0, x0, nb_pos, nb_rad)
+    ocp, pos, rad, n, _ = agent._select(0, x0, nb_pos, nb_rad)
     assert n == 1 and ocp.nb == 1 and agent.selection.skipped == 2
     np.testing.assert_array_equal(pos[0], nb_pos[0])
     sel = ocp.solve(x0, xref, centre, pos, rad)
@@ -201,7 +201,7 @@ def test_more_relevant_than_slots_grows_the_ocp():
     nb_pos[2, ..., :] = FAR
     nb_rad = np.full((3, N, nf), 1.1)
     agent = FollowerAgent(cfg, "f1", np.zeros(3), ["f2", "f3", "f4"])
-    ocp, pos, rad, n = agent._select(0, x0, nb_pos, nb_rad)
+    ocp, pos, rad, n, _ = agent._select(0, x0, nb_pos, nb_rad)
     assert n == 2 and ocp.nb == 3 and agent.selection.grown == 1
     np.testing.assert_array_equal(pos[:2], nb_pos[:2])
     assert np.all(rad[2] == 0.0)
@@ -221,7 +221,7 @@ def test_the_full_problem_can_be_built_before_the_run():
     nb_pos = np.zeros((3, N, nf, 3))
     nb_pos[0, ...] = [1.5, 0.0, 5.0]
     nb_pos[1, ...] = [-1.5, 0.0, 5.0]
-    ocp, _, _, _ = agent._select(0, x0, nb_pos, np.full((3, N, nf), 1.1))
+    ocp, _, _, _, _ = agent._select(0, x0, nb_pos, np.full((3, N, nf), 1.1))
     assert ocp is full
     fits = FollowerAgent(cfg, "f1", np.zeros(3), ["f2"])  # one neighbour, one slot
     fits.prepare_full()
@@ -252,7 +252,7 @@ class _RankRecording(FollowerAgent):
 
     def _select(self, t, x, nb_pos, nb_rad):
         res = super()._select(t, x, nb_pos, nb_rad)
-        self._last_rest = None if self._unverified is None else self._unverified[0]
+        self._last_rest = None if res[4] is None else res[4][0]
         return res
 
 
