@@ -429,19 +429,24 @@ class ZenohBus:
             self.close()
 
 
-def open_client(endpoint: str, timeout_s: float = 60.0, retry_s: float = 0.05) -> ZenohBus:
-    """A client session on the router at `endpoint` (e.g. "tcp/127.0.0.1:7447"), retried
-    until it connects: the router may still be starting (inside the sim process, whose
-    imports take a second or more on a busy machine). Raises the last error after
-    `timeout_s`."""
+def open_retrying(cfg: BusConfig, timeout_s: float = 60.0, retry_s: float = 0.05) -> ZenohBus:
+    """A session on `cfg`, retried until it opens: a client's router may still be starting
+    (inside the sim process, whose imports take a second or more on a busy machine), and a
+    Zenoh client tries its endpoints once. Raises the last error after `timeout_s`."""
     end = time.monotonic() + timeout_s
     while True:
         try:
-            return ZenohBus(BusConfig(mode="client", connect=(endpoint,)))
+            return ZenohBus(cfg)
         except Exception:
             if time.monotonic() > end:
                 raise
             time.sleep(retry_s)
+
+
+def open_client(endpoint: str, timeout_s: float = 60.0, retry_s: float = 0.05) -> ZenohBus:
+    """A client session on the router at `endpoint` (e.g. "tcp/127.0.0.1:7447"), retried
+    as `open_retrying` does."""
+    return open_retrying(BusConfig(mode="client", connect=(endpoint,)), timeout_s, retry_s)
 
 
 # --------------------------------------------------------------------------- in memory
@@ -608,5 +613,6 @@ __all__ = [
     "key_matches",
     "loopback_peer",
     "open_client",
+    "open_retrying",
     "validate_key",
 ]

@@ -628,7 +628,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as err:
         log.error("bad arguments: %s", err)
         return 2
-    from agents.bus import BusConfig, ZenohBus
+    from agents.bus import BusConfig, open_retrying
 
     stop = threading.Event()
 
@@ -648,7 +648,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                             extra=tls_extra(Path(args.pki), wire.BRIDGE, listen=False))
         else:
             cfg = BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{args.router_port}",))
-        with ZenohBus(cfg) as bus:
+        # started with the run, it may come up before the sim's router listens
+        with open_retrying(cfg, timeout_s=30.0) as bus:
             stats = run_bridge(settings, bus, args.run_id, agents, stop)
     except (ValueError, OSError, wire.WireError) as err:
         log.error("bridge failed: %s", err)

@@ -14,6 +14,8 @@ import numpy as np
 
 from agents.config import ConfigError, load_config
 
+#: how long a daemon's client session keeps trying to reach its router before it gives up
+CONNECT_TIMEOUT_S = 30.0
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "config" / "paper.toml"
 
 log = logging.getLogger("rdv")
@@ -160,7 +162,7 @@ def cmd_role(args) -> int:
     """A daemon: open the bus, serve the role, close the bus on every exit path."""
     import signal
 
-    from agents.bus import ZenohBus
+    from agents.bus import ZenohBus, open_retrying
 
     cfg = _load(args)
 
@@ -169,7 +171,16 @@ def cmd_role(args) -> int:
 
     signal.signal(signal.SIGTERM, stop)
     work = Path(args.work)
-    with ZenohBus(_bus_config(args, cfg)) as bus:
+    bus_cfg = _bus_config(args, cfg)
+    # a client started with the router retries until the router listens; a router opens once
+    # (its port taken is an error to report, not to wait out)
+    try:
+        bus = (ZenohBus(bus_cfg) if bus_cfg.mode == "router"
+               else open_retrying(bus_cfg, timeout_s=CONNECT_TIMEOUT_S))
+    except KeyboardInterrupt:
+        log.warning("%s stopped by a signal before it connected", args.cmd)
+        return 130
+    with bus:
         try:
             if args.cmd == "sim":
                 from sim.simd import run_sim

@@ -173,7 +173,7 @@ def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 60
             procs[label] = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT,
                                             start_new_session=True)
             if label == "sim":
-                time.sleep(0.1)  # the router listens before its clients (which retry) connect
+                time.sleep(0.1)  # a head start for the router (its clients retry)
         (work / "pids.json").write_text(json.dumps({k: p.pid for k, p in procs.items()}))
         if announce:
             scheme = "tls" if cfg.runtime.secure else "tcp"

@@ -14,7 +14,14 @@ import pytest
 
 pytest.importorskip("zenoh")
 
-from agents.bus import BusClosedError, BusConfig, ZenohBus, free_port, loopback_peer
+from agents.bus import (
+    BusClosedError,
+    BusConfig,
+    ZenohBus,
+    free_port,
+    loopback_peer,
+    open_retrying,
+)
 
 LEASE_MS = 1000
 
@@ -190,6 +197,38 @@ def test_clients_through_router() -> None:
                 _retry_put(c2, "rdv/t/to/c1", at1)
         finally:
             c1.close()
+
+
+def test_a_client_started_before_its_router_connects_when_the_router_listens() -> None:
+    """A plain client open fails at once with no router (what a daemon started a moment
+    before the sim's router saw); the retrying open waits and then carries messages."""
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    with pytest.raises(Exception, match=r"(?i)connect"):
+        ZenohBus(BusConfig(mode="client", connect=(ep,)))
+    box: dict[str, ZenohBus] = {}
+    t0 = time.monotonic()
+    opener = threading.Thread(target=lambda: box.setdefault(
+        "c", open_retrying(BusConfig(mode="client", connect=(ep,)), timeout_s=20.0)))
+    opener.start()
+    time.sleep(0.6)  # the client is retrying: no router yet
+    assert "c" not in box
+    with ZenohBus(BusConfig(mode="router", listen=(ep,))) as router:
+        opener.join(20.0)
+        assert "c" in box, "the retrying client did not connect within 20 s"
+        assert time.monotonic() - t0 >= 0.6
+        with box["c"] as c:
+            got = threading.Event()
+            router.subscribe("rdv/t/late", lambda k, v: got.set() if v == b"probe" else None)
+            _retry_put(c, "rdv/t/late", got)
+
+
+def test_the_retrying_open_gives_up_after_its_timeout() -> None:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    t0 = time.monotonic()
+    with pytest.raises(Exception, match=r"(?i)connect"):
+        open_retrying(BusConfig(mode="client", connect=(ep,)), timeout_s=0.5)
+    assert 0.5 <= time.monotonic() - t0 < 10.0
 
 
 def test_close_idempotent_and_closed_put_raises() -> None:
