@@ -144,8 +144,7 @@ class AutopilotWorld(World):
             wb = self.boat_dist.advance(h)
             self.xl = models.rk4_np(models.boat_rhs_np, self.xl, u_leader, h, self.bp)
             self.xl[0:2] += wb * h
-            for dist in self.quad_dist:  # drawn (not applied) so the sensor noise matches
-                dist.advance(h)
+            self.quad_dist.advance(h)  # drawn (not applied) so the sensor noise matches
             self._set_deck()
             self.fleet.advance(h)
             self.x = self.fleet.states_enu()

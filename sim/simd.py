@@ -124,17 +124,7 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
     def publish(t: int, meas: Measurements) -> None:
         # one message per observer (more only past MEAS_BATCH samples: a long warm-up): the
         # step's samples grouped by target, the leader first, each group oldest first
-        per_obs: dict[str, dict[str, tuple[list[float], list[np.ndarray]]]] = {}
-        samples = [(obs, LEADER, ts, z) for obs, items in meas.leader.items()
-                   for ts, z in items] + [(obs, g, ts, z) for obs, items in
-                                          meas.followers.items() for ts, g, z in items]
-        for obs, target, ts, z in samples:
-            b = per_obs.setdefault(obs, {}).setdefault(target, ([], []))
-            b[0].append(ts)
-            b[1].append(z)
-        for obs, by_target in per_obs.items():
-            groups = [(g, np.asarray(zs, dtype=float), np.asarray(st, dtype=float))
-                      for g, (st, zs) in by_target.items()]
+        for obs, groups in meas.by_observer(LEADER).items():
             for chunk in meas_chunks(groups):
                 newest = max(float(st[-1]) for _, _, st in chunk)
                 put(wire.key_meas(run, obs), lambda h, c=chunk: wire.Measurement.of_groups(h, c),

@@ -15,11 +15,14 @@ from agents.rendezvous import follower_names, start_positions
 
 
 class OUProcess:
-    """Bounded Ornstein-Uhlenbeck process, exact discretisation, clipped to +-bound."""
+    """Bounded Ornstein-Uhlenbeck process, exact discretisation, clipped to +-bound.
 
-    def __init__(self, dim: int, sigma: float, tau: float, bound: float,
+    `shape` (M, 3) is M independent processes drawn in one call: the same stream as M
+    processes of shape 3 advanced one after the other on the same generator."""
+
+    def __init__(self, shape: int | tuple[int, ...], sigma: float, tau: float, bound: float,
                  rng: np.random.Generator):
-        self.value = np.zeros(dim)
+        self.value = np.zeros(shape)
         self.sigma, self.tau, self.bound, self.rng = sigma, tau, bound, rng
 
     def advance(self, h: float) -> np.ndarray:
@@ -30,36 +33,71 @@ class OUProcess:
         return self.value
 
 
+@dataclass(frozen=True)
+class Sweep:
+    """One sample instant: every observer's draw of the boat's pose and of every follower's
+    position."""
+
+    t: float
+    observers: tuple[str, ...]
+    boat: np.ndarray  # (n_obs, 3): [x, y, psi]
+    quads: np.ndarray  # (n_obs, M, 3), by follower index; an observer's own row is not a sample
+
+
 @dataclass
 class Measurements:
-    """Measurements taken during one control step, in time order."""
+    """Measurements taken during one control step, in time order: one array sweep per sample
+    instant (a 24-follower step holds ~3000 samples, which as per-sample tuples cost the sim
+    milliseconds a step to build, group and pickle)."""
 
-    # observer -> [(t, [x, y, psi])] of the boat
-    leader: dict[str, list[tuple[float, np.ndarray]]] = field(default_factory=dict)
-    # observer -> [(t, target follower, position (3,))]
-    followers: dict[str, list[tuple[float, str, np.ndarray]]] = field(default_factory=dict)
-
-    def __getstate__(self) -> dict:
-        # stacked per observer: a 24-follower step holds ~3000 samples, and pickling them as
-        # tuples of small arrays cost the sim's checkpoint ~6 ms a step
-        def stack(items: list) -> np.ndarray:  # the samples' (3,) values, (k, 3)
-            return np.array([it[-1] for it in items], float).reshape(len(items), 3)
-
-        return {"leader": {o: ([t for t, _ in v], stack(v)) for o, v in self.leader.items()},
-                "followers": {o: ([t for t, _, _ in v], [g for _, g, _ in v], stack(v))
-                              for o, v in self.followers.items()}}
-
-    def __setstate__(self, state: dict) -> None:
-        self.leader = {o: list(zip(ts, zs, strict=True))
-                       for o, (ts, zs) in state["leader"].items()}
-        self.followers = {o: list(zip(ts, gs, zs, strict=True))
-                          for o, (ts, gs, zs) in state["followers"].items()}
+    names: tuple[str, ...] = ()  # the fleet's followers, the second axis of every sweep's quads
+    sweeps: list[Sweep] = field(default_factory=list)
 
     def extend(self, other: Measurements) -> None:
-        for k, v in other.leader.items():
-            self.leader.setdefault(k, []).extend(v)
-        for k, v in other.followers.items():
-            self.followers.setdefault(k, []).extend(v)
+        if not other.sweeps:
+            return
+        if self.sweeps and other.names != self.names:
+            raise ValueError("measurements of different fleets")
+        self.names = other.names
+        self.sweeps.extend(other.sweeps)
+
+    def observers(self) -> list[str]:
+        """Every observer, in the order of first appearance."""
+        return list(dict.fromkeys(o for s in self.sweeps for o in s.observers))
+
+    def _rows(self, obs: str) -> tuple[list[float], list[np.ndarray], list[np.ndarray]]:
+        ts, boat, quads = [], [], []
+        for s in self.sweeps:
+            if obs in s.observers:
+                i = s.observers.index(obs)
+                ts.append(s.t)
+                boat.append(s.boat[i])
+                quads.append(s.quads[i])
+        return ts, boat, quads
+
+    def by_observer(self, leader: str) -> dict[str, list[tuple[str, np.ndarray, np.ndarray]]]:
+        """Per observer, its ``(target, z (k, 3), stamps_s (k,))`` groups: the boat (named
+        `leader`) first, then every other follower in fleet order, each group oldest first."""
+        out = {}
+        for obs in self.observers():
+            ts, boat, quads = self._rows(obs)
+            stamps, q = np.array(ts), np.array(quads)
+            out[obs] = [(leader, np.array(boat), stamps)] + [
+                (g, q[:, j], stamps) for j, g in enumerate(self.names) if g != obs]
+        return out
+
+    @property
+    def leader(self) -> dict[str, list[tuple[float, np.ndarray]]]:
+        """observer -> [(t, [x, y, psi])] of the boat, per sample."""
+        return {o: [(t, z) for t, z, _ in zip(*self._rows(o), strict=True)]
+                for o in self.observers()}
+
+    @property
+    def followers(self) -> dict[str, list[tuple[float, str, np.ndarray]]]:
+        """observer -> [(t, target follower, position (3,))], per sample, in time order."""
+        return {o: [(t, g, q[j]) for t, _, q in zip(*self._rows(o), strict=True)
+                    for j, g in enumerate(self.names) if g != o]
+                for o in self.observers()}
 
 
 class World:
@@ -82,9 +120,9 @@ class World:
         on = dc.enabled
         self.boat_dist = OUProcess(2, dc.boat_sigma if on else 0.0, dc.boat_tau,
                                    dc.boat_bound if on else 0.0, rng)
-        self.quad_dist = [OUProcess(3, dc.quad_sigma if on else 0.0, dc.quad_tau,
-                                    dc.quad_bound if on else 0.0, rng)
-                          for _ in range(sc.followers)]
+        # (M, 3): one process per follower, drawn in follower order
+        self.quad_dist = OUProcess((sc.followers, 3), dc.quad_sigma if on else 0.0,
+                                   dc.quad_tau, dc.quad_bound if on else 0.0, rng)
         self.sub = cfg.plant.substeps
         per = sc.dt * cfg.predictor.meas_rate
         self.meas_every = self.sub // round(per)  # substeps between measurements
@@ -100,20 +138,22 @@ class World:
     def measure(self, observers: list[str]) -> Measurements:
         """Noisy measurements at the current time, one independent draw per observer."""
         pr = self.cfg.predictor
-        m = Measurements()
+        own = [self.names.index(o) if o in self.names else -1 for o in observers]
+        if min(own, default=0) < 0:
+            raise ValueError(f"observers must be followers of the fleet, got {observers}")
+        n = len(self.names)
         pose = np.array([self.xl[0], self.xl[1], self.xl[2]])
         scale = np.array([pr.sigma_p, pr.sigma_p, pr.sigma_psi])
-        pos = self.x[:, models.QPOS]
-        for obs in observers:
-            others = [j for j, name in enumerate(self.names) if name != obs]
-            # one draw per observer: the same stream as a draw per sample (boat x, y, psi,
-            # then each other follower's x, y, z), without 24 generator calls per observer
-            noise = self.rng.standard_normal(3 * (1 + len(others))).reshape(-1, 3)
-            m.leader.setdefault(obs, []).append((self.t, pose + scale * noise[0]))
-            zs = pos[others] + pr.sigma_p * noise[1:]
-            m.followers.setdefault(obs, []).extend(
-                (self.t, self.names[j], zs[i]) for i, j in enumerate(others))
-        return m
+        # per observer the boat's x, y, psi, then each other follower's x, y, z: one draw for
+        # every observer, the same stream as one per observer (or per sample)
+        noise = self.rng.standard_normal(len(observers) * 3 * n).reshape(len(observers), n, 3)
+        # follower j is observer i's sample 1 + j before its own index, j after it
+        j = np.arange(n)
+        row = np.where(j[None, :] < np.array(own)[:, None], j + 1, j)
+        quads = self.x[:, models.QPOS][None, :, :] + pr.sigma_p * np.take_along_axis(
+            noise, row[:, :, None], axis=1)
+        return Measurements(tuple(self.names), [Sweep(self.t, tuple(observers),
+                                                      pose + scale * noise[:, 0], quads)])
 
     def warmup_measurements(self, observers: list[str]) -> Measurements:
         """Measurements the sensors streamed before t = 0 (predictor.warmup seconds).
@@ -152,7 +192,7 @@ class World:
             xl0 = self.xl
             self.xl = models.rk4_np(models.boat_rhs_np, xl0, u_leader, h, self.bp)
             self.xl[0:2] += wb * h  # current drift: a bounded world-frame velocity
-            wq = np.array([d.advance(h) for d in self.quad_dist])  # (M, 3), in follower order
+            wq = self.quad_dist.advance(h)  # (M, 3), in follower order
             flying = [i for i in range(len(self.names)) if i not in self.landed_offset]
             if flying:  # every flying follower in one RK4 step (the model is elementwise)
                 u = np.array([u_followers[i] for i in flying]).T

@@ -199,6 +199,44 @@ def test_ou_process_stays_within_its_bound():
     assert xs.std() == pytest.approx(0.1 * math.sqrt(0.5), rel=0.1)
 
 
+def test_a_bank_of_ou_processes_draws_the_stream_of_separate_ones():
+    a, b = np.random.default_rng(9), np.random.default_rng(9)
+    bank = OUProcess((4, 3), sigma=0.3, tau=0.5, bound=0.2, rng=a)
+    single = [OUProcess(3, sigma=0.3, tau=0.5, bound=0.2, rng=b) for _ in range(4)]
+    for _ in range(50):
+        np.testing.assert_array_equal(bank.advance(0.02),
+                                      np.array([s.advance(0.02) for s in single]))
+
+
+def test_measurements_grouped_per_observer_are_the_per_sample_samples():
+    """The sim's message groups (boat first, then every other follower, each oldest first)
+    hold exactly the samples the one-process runner feeds, in each target's time order."""
+    w = _world("plant.substeps=20")
+    obs = ["f2", "f5"]
+    m = w.warmup_measurements(obs)
+    _, _, step = w.advance(np.array([77.6, 0.0]), _hover_all(w), obs)
+    m.extend(step)
+    groups = m.by_observer("leader")
+    assert list(groups) == obs
+    for o in obs:
+        g = groups[o]
+        assert [t for t, _, _ in g] == ["leader", *[n for n in w.names if n != o]]
+        ts = [t for t, _ in m.leader[o]]
+        assert len(ts) > 4 and np.all(np.diff(ts) > 0)
+        np.testing.assert_array_equal(g[0][2], ts)
+        np.testing.assert_array_equal(g[0][1], np.array([z for _, z in m.leader[o]]))
+        for target, z, st in g[1:]:
+            rows = [(t, p) for t, n, p in m.followers[o] if n == target]
+            np.testing.assert_array_equal(st, [t for t, _ in rows])
+            np.testing.assert_array_equal(z, np.array([p for _, p in rows]))
+        assert sum(len(st) for _, _, st in g) == len(m.leader[o]) + len(m.followers[o])
+
+
+def test_measurements_only_by_the_fleets_followers():
+    with pytest.raises(ValueError, match="observers must be followers"):
+        _world().measure(["leader"])
+
+
 def test_world_disturbances_respect_their_bounds():
     w = _world("disturbance.boat_sigma=5.0", "disturbance.quad_sigma=50.0")
     dc = w.cfg.disturbance
@@ -212,7 +250,7 @@ def test_world_disturbances_respect_their_bounds():
         assert np.all(np.abs(w.x[:, 3:6] - x0[:, 3:6]) <= dc.quad_bound * 0.2 + 1e-9)
     assert np.abs(w.xl[:2]).max() > 0.0 and np.abs(w.x[:, 3:6]).max() > 0.0  # they act
     assert np.abs(w.boat_dist.value).max() <= dc.boat_bound
-    assert max(np.abs(q.value).max() for q in w.quad_dist) <= dc.quad_bound
+    assert np.abs(w.quad_dist.value).max() <= dc.quad_bound
 
 
 def test_ou_process_has_no_world_methods():
