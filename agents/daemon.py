@@ -452,15 +452,20 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
             # (stable: a group split across an observer's chunks arrives in order)
             groups = [g for m in meas for g in m.groups()]
             for target, zs, stamps in sorted(groups, key=lambda g: g[2][0]):
-                for ts, z in zip(stamps.tolist(), zs, strict=True):
-                    if ts <= fused.get(target, -np.inf):
-                        dup_meas += 1  # a restarted sim publishes the step it resumes again
-                        continue
-                    fused[target] = ts
-                    if target == LEADER:
+                # a sample no later than one already fused is not fused again (a restarted
+                # sim publishes the step it resumes again; a group's stamps do not decrease)
+                before = np.maximum.accumulate(np.concatenate(
+                    ([fused.get(target, -np.inf)], stamps[:-1])))
+                new = stamps > before
+                dup_meas += int(new.size - new.sum())
+                if not new.any():
+                    continue
+                fused[target] = float(stamps[new][-1])
+                if target == LEADER:
+                    for ts, z in zip(stamps[new].tolist(), zs[new], strict=True):
                         agent.observe_leader(ts, z)
-                    else:
-                        agent.observe(target, ts, z)
+                else:
+                    agent.observe_many(target, stamps[new], zs[new])
             meas.clear()
             if rt.shaper or realtime:
                 # a plan of a later step than mine waits for that step (a plan is never

@@ -235,6 +235,13 @@ class FollowerAgent:
         self.quads[name].update(t_s, z)
         self.last_meas[name] = np.asarray(z, float).copy()
 
+    def observe_many(self, name: str, ts: np.ndarray, zs: np.ndarray) -> None:
+        """Position measurements zs (k, 3) of follower `name` at times ts (k,), oldest first
+        (one message's group: one call instead of k)."""
+        if len(ts):
+            self.quads[name].update_many(ts, zs)
+            self.last_meas[name] = np.array(zs[-1], float)
+
     def receive(self, plan: ReceivedPlan) -> bool:
         """Store a neighbour's plan (not one of a neighbour whose controller is gone: a copy
         still in flight is not what its vehicle flies)."""

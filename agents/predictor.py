@@ -656,6 +656,38 @@ class QuadPredictor(_PredictorBase):
         self._t = max(t, self._t)
         f.update(z0, z1, z2)
 
+    def update_many(self, ts: np.ndarray, zs: np.ndarray) -> None:
+        """Fuse k position measurements zs (k, 3) taken at times ts (k,), oldest first: the
+        same as k calls of `update` (the same floats), checked in one go."""
+        ts = np.asarray(ts, dtype=float).reshape(-1)
+        zs = np.asarray(zs, dtype=float)
+        if zs.shape != (ts.size, self._dim_z):
+            raise ValueError(f"measurements must be ({ts.size}, {self._dim_z}), got {zs.shape}")
+        if not (np.isfinite(ts).all() and np.isfinite(zs).all()):
+            raise ValueError("non-finite measurement time or value")
+        # refused whole: no sample before the filter time or before an earlier one
+        t_f = -np.inf if self._t is None else self._t
+        latest = np.maximum.accumulate(np.concatenate(([t_f], ts)))[:-1]
+        if np.any(ts < latest - _TIME_TOL):
+            i = int(np.argmax(ts < latest - _TIME_TOL))
+            raise ValueError(f"measurement time t={ts[i]} is before the filter time "
+                             f"{latest[i]}")
+        if not self._native:
+            for t, z in zip(ts, zs, strict=True):
+                super().update(t, z)
+            return
+        for t, (z0, z1, z2) in zip(ts.tolist(), zs.tolist(), strict=True):
+            f = self._axis
+            if f is None:
+                self._axis = _AxisCV([z0, z1, z2], self.sigma_p**2, self.q_acc, self.p0_var)
+                self._t = t
+                continue
+            assert self._t is not None
+            if t - self._t > _TIME_TOL:
+                f.propagate(t - self._t)
+            self._t = max(t, self._t)
+            f.update(z0, z1, z2)
+
     def predict(self, t_now: float, dt: float, N: int) -> Prediction:
         """Open-loop prediction at t_now + k*dt, k = 0..N; see the base class. The native
         filter evaluates the exact constant-velocity solution at every k at once."""

@@ -39,12 +39,16 @@ def _streams(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
 
 
 def _feed(followers: dict[str, FollowerAgent], meas: Measurements) -> None:
-    for obs, items in meas.leader.items():
-        for t, z in items:
-            followers[obs].observe_leader(t, z)
-    for obs, items in meas.followers.items():
-        for t, target, z in items:
-            followers[obs].observe(target, t, z)
+    """Every observer's samples, target by target (the filters are independent), as the
+    agent daemons fuse a measurement message."""
+    for obs, groups in meas.by_observer(LEADER).items():
+        agent = followers[obs]
+        for target, zs, stamps in groups:
+            if target == LEADER:
+                for t, z in zip(stamps.tolist(), zs, strict=True):
+                    agent.observe_leader(t, z)
+            else:
+                agent.observe_many(target, stamps, zs)
 
 
 def run_inproc(cfg: Config, progress: Callable[[int, int], None] | None = None,

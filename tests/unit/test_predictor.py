@@ -285,6 +285,43 @@ def test_native_ekf_equals_filterpy(cls):
     assert np.all(np.linalg.eigvalsh(native.cov) > 0)
 
 
+@pytest.mark.parametrize("ekf", ["native", "filterpy"])
+def test_a_group_of_measurements_fuses_as_one_update_each(ekf):
+    """update_many (a message's group of samples) gives the very floats of one update per
+    sample, including the first sample that starts the filter and repeated stamps."""
+    rng = np.random.default_rng(8)
+    ts = np.cumsum(rng.uniform(0.0, 0.1, 40))
+    ts[7] = ts[6]  # an equal stamp: fused, not propagated
+    zs = np.array([0.4, -0.1, 2.0]) * ts[:, None] + rng.normal(0, 0.1, (40, 3))
+    one, many = QuadPredictor(ekf=ekf), QuadPredictor(ekf=ekf)
+    for t, z in zip(ts, zs, strict=True):
+        one.update(t, z)
+    many.update_many(ts[:15], zs[:15])
+    many.update_many(ts[15:], zs[15:])
+    np.testing.assert_array_equal(many.state, one.state)
+    np.testing.assert_array_equal(many.cov, one.cov)
+    assert many.time == one.time
+    a, b = many.predict(ts[-1] + 0.1, DT, N), one.predict(ts[-1] + 0.1, DT, N)
+    np.testing.assert_array_equal(a.pos, b.pos)
+    np.testing.assert_array_equal(a.lam_max, b.lam_max)
+
+
+def test_a_bad_group_of_measurements_is_refused_and_leaves_the_filter_alone():
+    q = QuadPredictor()
+    q.update_many(np.array([0.0, 0.05]), np.zeros((2, 3)))
+    x, P = q.state, q.cov
+    with pytest.raises(ValueError, match="non-finite"):
+        q.update_many(np.array([0.1, 0.15]), np.array([[0.0, 0.0, 0.0], [np.nan, 0.0, 0.0]]))
+    with pytest.raises(ValueError, match=r"\(2, 3\)"):
+        q.update_many(np.array([0.1, 0.15]), np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="before the filter time"):
+        q.update_many(np.array([0.01]), np.zeros((1, 3)))
+    with pytest.raises(ValueError, match="before the filter time"):  # out of order
+        q.update_many(np.array([0.1, 0.2, 0.15]), np.ones((3, 3)))
+    np.testing.assert_array_equal(q.state, x)
+    np.testing.assert_array_equal(q.cov, P)
+
+
 def test_unknown_ekf_backend_is_refused():
     with pytest.raises(ValueError, match="EKF backend"):
         QuadPredictor(ekf="kalman")
