@@ -644,7 +644,10 @@ class QuadPredictor(_PredictorBase):
         if not self._native:
             return super().update(t, z)
         t, z = self._update_args(t, z)
-        z0, z1, z2 = z.tolist()
+        self._fuse(t, *z.tolist())
+
+    def _fuse(self, t: float, z0: float, z1: float, z2: float) -> None:
+        """The per-axis filter's update with a checked sample (it starts the filter)."""
         f = self._axis
         if f is None:
             self._axis = _AxisCV([z0, z1, z2], self.sigma_p**2, self.q_acc, self.p0_var)
@@ -677,16 +680,7 @@ class QuadPredictor(_PredictorBase):
                 super().update(t, z)
             return
         for t, (z0, z1, z2) in zip(ts.tolist(), zs.tolist(), strict=True):
-            f = self._axis
-            if f is None:
-                self._axis = _AxisCV([z0, z1, z2], self.sigma_p**2, self.q_acc, self.p0_var)
-                self._t = t
-                continue
-            assert self._t is not None
-            if t - self._t > _TIME_TOL:
-                f.propagate(t - self._t)
-            self._t = max(t, self._t)
-            f.update(z0, z1, z2)
+            self._fuse(t, z0, z1, z2)
 
     def predict(self, t_now: float, dt: float, N: int) -> Prediction:
         """Open-loop prediction at t_now + k*dt, k = 0..N; see the base class. The native
