@@ -125,8 +125,12 @@ def positions_velocities(plan: ReceivedPlan,
     A boat plan is placed at the deck height with world velocity R(psi) [u, v] and zero
     vertical speed (the paper's z_l = [x_l, y_l, h_platform], REFERENCE §1).
     """
-    states = _validate_plan(plan, None)
-    if plan.kind == KIND_FOLLOWER:
+    return _positions_velocities(plan.kind, _validate_plan(plan, None), deck_height)
+
+
+def _positions_velocities(kind: str, states: np.ndarray,
+                          deck_height: float) -> tuple[np.ndarray, np.ndarray]:
+    if kind == KIND_FOLLOWER:
         return states[:, FOLLOWER_POS].copy(), states[:, FOLLOWER_VEL].copy()
     n1 = states.shape[0]
     pos = np.empty((n1, 3))
@@ -173,6 +177,10 @@ class DataCollection:
         self.N = int(N)
         self.max_age = max_age
         self._plans: dict[str, ReceivedPlan] = {}
+        # per step a follower merges every neighbour's plan: the shift pattern of an age and
+        # a stored plan's positions and velocities are worked out once
+        self._shifts: dict[int | None, np.ndarray] = {}
+        self._pv: dict[str, tuple[ReceivedPlan, float, np.ndarray, np.ndarray]] = {}
         self.stale_rejected = 0
         self.own_ignored = 0
 
@@ -207,6 +215,7 @@ class DataCollection:
     def forget(self, name: str) -> None:
         """Drop the plan of ``name`` (e.g. a neighbour that left); no-op if none is held."""
         self._plans.pop(name, None)
+        self._pv.pop(name, None)
 
     def age(self, name: str, t: int) -> int | None:
         """Steps since ``name``'s stored plan was computed, or None if none is held.
@@ -224,7 +233,26 @@ class DataCollection:
 
     def indices(self, name: str, t: int) -> np.ndarray:
         """(N+1,) plan index per horizon point, -1 where the EKF is needed (shift_indices)."""
-        return shift_indices(self.age(name, t), self.N, self.max_age)
+        age = self.age(name, t)
+        if age is not None and (age >= self.N - 1
+                                or (self.max_age is not None and age > self.max_age)):
+            age = None  # nothing of the plan is used: the same as no plan
+        idx = self._shifts.get(age)
+        if idx is None:
+            idx = shift_indices(age, self.N, self.max_age)
+            idx.setflags(write=False)
+            self._shifts[age] = idx
+        return idx
+
+    def plan_pv(self, name: str, deck_height: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """The stored plan's positions and velocities (validated when it was stored)."""
+        plan = self._plans[name]
+        held = self._pv.get(name)
+        if held is None or held[0] is not plan or held[1] != deck_height:
+            pos, vel = _positions_velocities(plan.kind, plan.states, deck_height)
+            held = (plan, deck_height, pos, vel)
+            self._pv[name] = held
+        return held[2], held[3]
 
     def needs_prediction(self, name: str, t: int) -> bool:
         """True if any horizon point must come from the EKF (callers skip predict() if not)."""
@@ -252,8 +280,7 @@ class DataCollection:
         lam = np.zeros(self.N + 1)
         age: int | None = None
         if np.any(from_plan):
-            plan = self._plans[name]
-            ppos, pvel = positions_velocities(plan, deck_height)
+            ppos, pvel = self.plan_pv(name, deck_height)
             pos[from_plan] = ppos[idx[from_plan]]
             vel[from_plan] = pvel[idx[from_plan]]
             age = self.age(name, t)

@@ -352,6 +352,54 @@ class FollowerAgent:
         src = src_pred if tr.age is None else ("plan" if tr.age == 0 else "shift")
         return tr, src
 
+    def neighbour_tracks(self, t: int) -> list[tuple[Track, str]]:
+        """`track` of every neighbour, in order: the live ones' EKF predictions and
+        shift-and-predict merges in a few array operations for all of them at once (the
+        same floats as one `track` each)."""
+        out: list[tuple[Track, str] | None] = [None] * len(self.neighbours)
+        live = []
+        for j, name in enumerate(self.neighbours):
+            if not self.cfg.predictor.use_ekf or name in self.gone:
+                out[j] = self.track(name, t)
+            else:
+                live.append(j)
+        if live:
+            N, col = self.N, self.collection
+            names = [self.neighbours[j] for j in live]
+            idx = np.stack([col.indices(n, t) for n in names])
+            ekf = idx < 0
+            need = np.flatnonzero(ekf.any(axis=1))
+            pos, vel = np.empty((len(live), N + 1, 3)), np.empty((len(live), N + 1, 3))
+            lam = np.zeros((len(live), N + 1))
+            src_pred = ["ekf"] * len(live)
+            if need.size:
+                lead = self.leader_prediction(t)
+                p_pos, p_vel, p_lam = QuadPredictor.predict_many(
+                    [self.quads[names[i]] for i in need], t * self.dt, self.dt, N)
+                rel = p_pos[:, 0] - lead.pos[0]
+                # resting on the deck? (the exact test, on the few low over the platform)
+                for r in np.flatnonzero((rel[:, 2] <= DECK_HEIGHT_MAX) & (
+                        np.hypot(rel[:, 0], rel[:, 1]) <= self.cfg.platform.radius)):
+                    pred = Prediction(pos=p_pos[r], vel=p_vel[r],
+                                      pos_cov=p_lam[r][:, None, None] * np.eye(3), lam=p_lam[r])
+                    deck = self._on_deck(pred, lead)
+                    if deck is not None:
+                        p_pos[r], p_vel[r], p_lam[r] = deck.pos, deck.vel, deck.lam_max
+                        src_pred[need[r]] = "deck"
+                pos[need], vel[need], lam[need] = p_pos, p_vel, np.where(ekf[need], p_lam, 0.0)
+            ages: list[int | None] = [None] * len(live)
+            for i, n in enumerate(names):
+                if not ekf[i].all():
+                    ppos, pvel = col.plan_pv(n)
+                    k = ~ekf[i]
+                    pos[i, k], vel[i, k] = ppos[idx[i, k]], pvel[idx[i, k]]
+                    ages[i] = col.age(n, t)
+            for i, j in enumerate(live):
+                a = ages[i]
+                out[j] = (Track(pos=pos[i], vel=vel[i], lam=lam[i], predicted=ekf[i], age=a),
+                          src_pred[i] if a is None else ("plan" if a == 0 else "shift"))
+        return out  # type: ignore[return-value]
+
     def _on_deck(self, pred: Prediction, lead: Prediction) -> Prediction | None:
         """A neighbour seen resting on the deck rides with it: predict it so.
 
@@ -402,8 +450,8 @@ class FollowerAgent:
         nb_rad = np.zeros((len(self.neighbours), N, nf))
         sf = cfg.safety
         tracked: list[tuple[int, Track]] = []  # the neighbours constrained along a track
-        for j, name in enumerate(self.neighbours):
-            tr, src = self.track(name, t)
+        for j, (name, (tr, src)) in enumerate(zip(self.neighbours, self.neighbour_tracks(t),
+                                                  strict=True)):
             sources[name] = src
             if src == "ekf" and sf.unheard == "cell":
                 # known from measurements only: keep to my side of our buffered bisector

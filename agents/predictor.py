@@ -699,6 +699,36 @@ class QuadPredictor(_PredictorBase):
         cov = a[:, None, None] * np.eye(3)
         return Prediction(pos=pos, vel=vel, pos_cov=cov, lam=a)
 
+    @staticmethod
+    def predict_many(preds: list[QuadPredictor], t_now: float, dt: float,
+                     N: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`predict` of every filter in `preds` in one go: positions (n, N+1, 3), velocities
+        (n, N+1, 3) and lambda_max (n, N+1), the very floats of n calls (a follower predicts
+        each of its 23 neighbours every step). Filters not on the per-axis form (generic EKF,
+        not yet started) go through `predict` one by one."""
+        n1 = int(N) + 1
+        pos, vel, lam = np.empty((len(preds), n1, 3)), np.empty((len(preds), n1, 3)), \
+            np.empty((len(preds), n1))
+        rows = [i for i, q in enumerate(preds) if q._axis is not None]
+        for i in sorted(set(range(len(preds))) - set(rows)):
+            p = preds[i].predict(t_now, dt, N)
+            pos[i], vel[i], lam[i] = p.pos, p.vel, p.lam_max
+        if not rows:
+            return pos, vel, lam
+        for i in rows:  # the argument checks of predict (they raise alike)
+            preds[i]._predict_args(t_now, dt, N)
+        t_now, dt = float(t_now), float(dt)
+        fs = [preds[i]._axis for i in rows]
+        gap = t_now - np.array([preds[i]._t for i in rows])
+        tau = np.where(gap > _TIME_TOL, gap, 0.0)[:, None] + dt * np.arange(n1)
+        p0, v0 = np.array([f.p for f in fs]), np.array([f.v for f in fs])
+        col = {k: np.array([getattr(f, k) for f in fs])[:, None] for k in "abcq"}
+        pos[rows] = p0[:, None, :] + tau[:, :, None] * v0[:, None, :]
+        vel[rows] = v0[:, None, :]
+        lam[rows] = (col["a"] + 2.0 * tau * col["b"] + tau * tau * col["c"]
+                     + col["q"] * tau**3 / 3.0)
+        return pos, vel, lam
+
     def _matrices(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
         FQ = self._cv_cache.get(dt)
         if FQ is None:
