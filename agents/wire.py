@@ -514,13 +514,16 @@ def decode(
 # ----------------------------------------------------------------------------- validation
 
 
+# every message passes these on both ends (a plan is checked by the shaper and by each of its
+# 23 recipients): array methods, not the numpy functions' dispatch, keep them cheap
 def _finite(arr: np.ndarray | float, what: str) -> None:
-    if not np.all(np.isfinite(arr)):
+    ok = math.isfinite(arr) if isinstance(arr, float | int) else np.isfinite(arr).all()
+    if not ok:
         raise WireError("nonfinite", f"{what} has NaN/Inf")
 
 
 def _pos(arr: np.ndarray, what: str, lim: Limits) -> None:
-    if arr.size and np.max(np.abs(arr)) > lim.max_pos_m:
+    if arr.size and np.abs(arr).max() > lim.max_pos_m:
         raise WireError("range", f"{what}: |position| > {lim.max_pos_m} m")
 
 
@@ -531,8 +534,8 @@ def _speed(arr: np.ndarray, what: str, lim: Limits) -> None:
 def _norm_le(arr: np.ndarray, bound: float, detail: str) -> None:
     """Raise WireError("range") unless every row norm <= bound; components are bounded first
     so the norm of a huge finite value cannot overflow."""
-    if arr.size and (np.max(np.abs(arr)) > bound
-                     or np.max(np.linalg.norm(arr, axis=-1)) > bound):
+    if arr.size and (np.abs(arr).max() > bound
+                     or (arr * arr).sum(axis=-1).max() > bound * bound):
         raise WireError("range", detail)
 
 
