@@ -42,6 +42,9 @@ SEQUENTIAL_WAIT_S = 5.0
 # before it steps on the sim's truth (counted in its record's state_src)
 TELEMETRY_WAIT_S = 5.0
 WAIT_REPORT_S = 10.0  # a step waited for this long is logged with what it lacks
+# lockstep, after the shaper's or the router's (the sim's) life changed: a step that lacks
+# only plan copies the shaper counted, with nothing heard for this long, goes on without them
+COPIES_STALL_S = 2.0
 # a restarted follower (its first tick is past 0) waits this many steps at least, for its
 # filters to see its neighbours move, and at most this many for their fresh plans
 REJOIN_MIN_STEPS = 2
@@ -185,6 +188,8 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
     # from a restarted shaper's first).
     rejoin: dict[str, int | None] = {"t0": None, "meas": None, "copies": None,
                                      "shaper_life": None, "sim_life": None}
+    # the shaper's or the sim's token came back: counts taken across its gap can be off
+    lives_changed = {"n": 0}
     alive: set[str] = set()
     ever_alive: set[str] = set()
     gone_seen: list[tuple[str, float]] = []  # (agent, CLOCK_MONOTONIC s) tokens seen lost
@@ -205,6 +210,8 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
         if up and who in ever_alive:  # restarted: a new life numbers anew, and it is
             inbox.seq.forget(who)     # not waited for before it is heard again
             back_pending.add(who)
+            if who in (SHAPER, wire.WORLD):
+                lives_changed["n"] += 1
             if who == SHAPER:  # its counts start again from 0
                 rejoin["shaper_life"] = 1
             if who == wire.WORLD:  # it resumes from its checkpoint: my last inputs again
@@ -314,16 +321,24 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
             return False
         return is_leader or lockstep_ready(tick)
 
+    last_msg = time.monotonic()  # when the inbox last handed over anything
     try:
         while True:
             try:
+                # a pending tick wakes the loop now and then, so that a stalled step is
+                # reported with what it lacks before the timeout ends the process
                 batch = [inbox.q.get(timeout=0.01 if realtime and tick is not None
                                      else 0.05 if use_telemetry and tick is not None
-                                     else timeout_s if last_step >= 0 or tick is not None
+                                     else min(timeout_s, COPIES_STALL_S if lives_changed["n"]
+                                              else WAIT_REPORT_S) if tick is not None
+                                     else timeout_s if last_step >= 0
                                      else max(timeout_s, STARTUP_S))]
+                last_msg = time.monotonic()
             except queue.Empty as exc:
+                now = time.monotonic()
                 if tick is not None and (realtime or (
-                        use_telemetry and time.monotonic() - tick_seen < timeout_s)):
+                        now - tick_seen < timeout_s if use_telemetry
+                        else now - last_msg < timeout_s)):
                     batch = []
                 else:
                     raise AgentTimeoutError(f"{name}: nothing heard for {timeout_s} s "
@@ -399,13 +414,29 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
                 # plans of later steps: that tick is past (the world stood in for it), so
                 # wait for a current one rather than plan from stale data
                 tick = None
+            if (not ready_now() and rt.shaper and not realtime and lives_changed["n"]
+                    and tick is not None and tick in ready
+                    and time.monotonic() - last_msg > COPIES_STALL_S):
+                # The baseline of the shaper's counts is taken from its first manifest after
+                # its token came back; copies put while the router was gone are lost, and a
+                # callback thread can hand over a copy ahead of that manifest. Either leaves
+                # the count short for good while the whole fleet waits: go on without them.
+                short = ready[tick] - received - (rejoin["copies"] or 0)
+                if short > 0:
+                    rejoin["copies"] = (rejoin["copies"] or 0) + short
+                    if ready_now():
+                        log.warning("%s: step %d: %d plan copies the shaper counted never "
+                                    "came (its or the router's restart); going on without "
+                                    "them", name, tick, short)
+                    else:
+                        rejoin["copies"] -= short  # something else is missing: wait for it
             if not ready_now():
                 if tick is not None and time.monotonic() - waiting_since > WAIT_REPORT_S:
                     waiting_since = time.monotonic()  # what a stalled step is waiting for
                     log.warning("%s: step %d still waiting: truth %s, measurements %d/%d, "
-                                "copies %d/%s", name, tick, tick in truth,
+                                "copies %d/%s, rejoin %s", name, tick, tick in truth,
                                 n_meas + (rejoin["meas"] or 0), tick_meas,
-                                received + (rejoin["copies"] or 0), ready.get(tick))
+                                received + (rejoin["copies"] or 0), ready.get(tick), rejoin)
                 continue
             waiting_since = time.monotonic()
             t = tick
