@@ -234,14 +234,12 @@ class DataCollection:
     def indices(self, name: str, t: int) -> np.ndarray:
         """(N+1,) plan index per horizon point, -1 where the EKF is needed (shift_indices)."""
         age = self.age(name, t)
-        if age is not None and (age >= self.N - 1
-                                or (self.max_age is not None and age > self.max_age)):
-            age = None  # nothing of the plan is used: the same as no plan
-        idx = self._shifts.get(age)
+        key = age if age is None else min(age, self.N - 1)  # older ones use nothing of it
+        idx = self._shifts.get(key)
         if idx is None:
-            idx = shift_indices(age, self.N, self.max_age)
+            idx = shift_indices(key, self.N, self.max_age)
             idx.setflags(write=False)
-            self._shifts[age] = idx
+            self._shifts[key] = idx
         return idx
 
     def plan_pv(self, name: str, deck_height: float = 0.0) -> tuple[np.ndarray, np.ndarray]:

@@ -492,11 +492,7 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
                 if not new.any():
                     continue
                 fused[target] = float(stamps[new][-1])
-                if target == LEADER:
-                    for ts, z in zip(stamps[new].tolist(), zs[new], strict=True):
-                        agent.observe_leader(ts, z)
-                else:
-                    agent.observe_many(target, stamps[new], zs[new])
+                agent.observe_many(target, stamps[new], zs[new])
             meas.clear()
             if rt.shaper or realtime:
                 # a plan of a later step than mine waits for that step (a plan is never

@@ -236,9 +236,12 @@ class FollowerAgent:
         self.last_meas[name] = np.asarray(z, float).copy()
 
     def observe_many(self, name: str, ts: np.ndarray, zs: np.ndarray) -> None:
-        """Position measurements zs (k, 3) of follower `name` at times ts (k,), oldest first
-        (one message's group: one call instead of k)."""
-        if len(ts):
+        """Measurements zs (k, 3) of `name` at times ts (k,), oldest first (one message's
+        group): the boat's poses [x, y, psi] one by one, a follower's positions in one call."""
+        if name == LEADER:
+            for t, z in zip(np.asarray(ts).tolist(), zs, strict=True):
+                self.observe_leader(t, z)
+        elif len(ts):
             self.quads[name].update_many(ts, zs)
             self.last_meas[name] = np.array(zs[-1], float)
 

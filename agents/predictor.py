@@ -710,14 +710,14 @@ class QuadPredictor(_PredictorBase):
         pos, vel, lam = np.empty((len(preds), n1, 3)), np.empty((len(preds), n1, 3)), \
             np.empty((len(preds), n1))
         rows = [i for i, q in enumerate(preds) if q._axis is not None]
-        for i in sorted(set(range(len(preds))) - set(rows)):
-            p = preds[i].predict(t_now, dt, N)
-            pos[i], vel[i], lam[i] = p.pos, p.vel, p.lam_max
+        for i, q in enumerate(preds):
+            if q._axis is None:
+                p = q.predict(t_now, dt, N)
+                pos[i], vel[i], lam[i] = p.pos, p.vel, p.lam_max
         if not rows:
             return pos, vel, lam
         for i in rows:  # the argument checks of predict (they raise alike)
-            preds[i]._predict_args(t_now, dt, N)
-        t_now, dt = float(t_now), float(dt)
+            t_now, dt, N = preds[i]._predict_args(t_now, dt, N)
         fs = [preds[i]._axis for i in rows]
         gap = t_now - np.array([preds[i]._t for i in rows])
         tau = np.where(gap > _TIME_TOL, gap, 0.0)[:, None] + dt * np.arange(n1)

@@ -44,11 +44,7 @@ def _feed(followers: dict[str, FollowerAgent], meas: Measurements) -> None:
     for obs, groups in meas.by_observer(LEADER).items():
         agent = followers[obs]
         for target, zs, stamps in groups:
-            if target == LEADER:
-                for t, z in zip(stamps.tolist(), zs, strict=True):
-                    agent.observe_leader(t, z)
-            else:
-                agent.observe_many(target, stamps, zs)
+            agent.observe_many(target, stamps, zs)
 
 
 def run_inproc(cfg: Config, progress: Callable[[int, int], None] | None = None,
