@@ -263,8 +263,9 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
     # alive once it can plan: the sim starts the clock when every agent is
     token = bus.declare_token(wire.key_alive(run, name))
     rec: dict[str, list] = {k: [] for k in ("step", "plan", "u", "mode", "solve_ms",
-                                            "iterations", "max_slack", "lam_P", "lam_P0",
-                                            "landing_error_est", "sources", "busy_ms")}
+                                            "solve_cpu_ms", "iterations", "max_slack",
+                                            "lam_P", "lam_P0", "landing_error_est", "sources",
+                                            "busy_ms")}
     # a follower's decisions also go to disk as they are made: a killed process's record
     # survives it (its .npz is written on a clean exit only)
     steplog = None if is_leader else StepLog(out_dir / f"agent_{name}.{os.getpid()}.steps")
@@ -532,7 +533,8 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
             u = np.zeros(4) if out.u is None else out.u
             u_plan = out.inputs if out.inputs is not None else u[None, :]
             for k, v in (("step", t), ("plan", out.plan), ("u", u), ("mode", out.mode),
-                         ("solve_ms", out.solve_ms), ("iterations", out.iterations),
+                         ("solve_ms", out.solve_ms), ("solve_cpu_ms", out.solve_cpu_ms),
+                         ("iterations", out.iterations),
                          ("max_slack", out.max_slack), ("lam_P", out.lam_leader),
                          ("lam_P0", out.lam_leader0),
                          ("landing_error_est", out.landing_error),

@@ -54,7 +54,8 @@ class StepOutput:
     mode: str
     u: np.ndarray | None  # (4,) input to apply, None once landed (the deck carries it)
     plan: np.ndarray  # (N+1, 9) trajectory to broadcast
-    solve_ms: float = float("nan")
+    solve_ms: float = float("nan")  # wall time of the step's solves
+    solve_cpu_ms: float = float("nan")  # their CPU time (the rest was spent waiting for a core)
     iterations: int = 0
     solver_status: str = ""
     max_slack: float = 0.0
@@ -177,6 +178,13 @@ def clearance(states: np.ndarray, nb_pos: np.ndarray, nb_rad: np.ndarray,
 
 
 SETTLED_SPEED = 0.2  # m/s: a failsafe's vehicle this slow has settled into its hover
+
+
+def _after(first: Solution, sol: Solution) -> Solution:
+    """`sol`, solved after `first` in the same step: the step's time and iterations are both's."""
+    return dataclasses.replace(sol, solve_s=sol.solve_s + first.solve_s,
+                               cpu_s=sol.cpu_s + first.cpu_s,
+                               iterations=sol.iterations + first.iterations)
 
 
 def _settled_lam(lam: np.ndarray, vel: np.ndarray, vz_known: float = 0.0) -> np.ndarray:
@@ -492,8 +500,7 @@ class FollowerAgent:
             first = sol
             ocp, s_pos, s_rad = self._grow(nb_pos, nb_rad, unverified[1])
             sol = ocp.solve(x, xref, centre, s_pos, s_rad, u_prev=u_prev)
-            sol = dataclasses.replace(sol, solve_s=sol.solve_s + first.solve_s,
-                                      iterations=sol.iterations + first.iterations)
+            sol = _after(first, sol)
         # On a wall clock a retry that cannot finish before the deadline only makes the
         # step late; in lockstep the rule must not depend on time (runs are reproducible).
         retry_budget = (RETRY_BUDGET_FRAC * self.dt if cfg.runtime.clock == "realtime"
@@ -505,8 +512,7 @@ class FollowerAgent:
             first = sol
             ocp.reset_warm_start()
             sol = ocp.solve(x, xref, centre, s_pos, s_rad, u_prev=u_prev)
-            sol = dataclasses.replace(sol, solve_s=sol.solve_s + first.solve_s,
-                                      iterations=sol.iterations + first.iterations)
+            sol = _after(first, sol)
         sol = self._injected(sol)
         out_common.update(relevant=relevant, slots=ocp.nb)
         return self._decide(t, x, sol, err, sources, out_common)
@@ -640,7 +646,8 @@ class FollowerAgent:
         plan: its controller died, its failsafe brakes it), the clearest of the shifted plan,
         the braking plan and the failed solve's own inputs flown out is taken.
         """
-        stats = {"solve_ms": sol.solve_s * 1e3, "iterations": sol.iterations,
+        stats = {"solve_ms": sol.solve_s * 1e3, "solve_cpu_ms": sol.cpu_s * 1e3,
+                 "iterations": sol.iterations,
                  "solver_status": sol.solver_status, "max_slack": sol.max_slack,
                  "landing_error": err, "sources": sources, **common}
         if sol.ok and np.all(np.isfinite(sol.u0)):

@@ -46,6 +46,9 @@ class Solution:
     violation: float
     max_slack: float
     solver_status: str
+    # CPU time of the solving thread: solve_s is wall time, which on a shared machine also
+    # counts the time other processes held the core
+    cpu_s: float = float("nan")
 
     @property
     def ok(self) -> bool:
@@ -188,21 +191,22 @@ class _StageNLP:
         return self._pack(st, ui)
 
     def _solve(self, pv: np.ndarray, guess: np.ndarray) -> Solution:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         if not (np.all(np.isfinite(pv)) and np.all(np.isfinite(guess))):
             # Never hand non-finite numbers to a solver (fatrop spins on NaN): fail at once.
             self._guess, self._lam_g = None, None
             states, inputs = self._unpack(np.zeros_like(guess))
             return Solution(STATUS_FAILED, np.zeros(self.nu_phys),
                             states[:, : self.nx_phys], inputs[:, : self.nu_phys],
-                            time.perf_counter() - t0, 0, float("inf"), 0.0, "non-finite input")
+                            time.perf_counter() - t0, 0, float("inf"), 0.0, "non-finite input",
+                            time.thread_time() - c0)
         try:
             res = self._call(guess, pv)
         except RuntimeError as exc:  # casadi raises on evaluation errors; never into the loop
             res, solver_status, success, iters = None, f"error: {exc}", False, -1
         else:
             solver_status, success, iters = self._stats()
-        solve_s = time.perf_counter() - t0
+        solve_s, cpu_s = time.perf_counter() - t0, time.thread_time() - c0
         wv = guess if res is None else np.asarray(res["x"]).ravel()
         states, inputs = self._unpack(wv)
         viol = float("inf")
@@ -228,7 +232,8 @@ class _StageNLP:
             status=status, u0=inputs[0, : self.nu_phys].copy(),
             states=states[:, : self.nx_phys].copy(),
             inputs=inputs[:, : self.nu_phys].copy(), solve_s=solve_s, iterations=iters,
-            violation=viol, max_slack=float(slack.max(initial=0.0)), solver_status=solver_status)
+            violation=viol, max_slack=float(slack.max(initial=0.0)), solver_status=solver_status,
+            cpu_s=cpu_s)
 
     def _stats(self) -> tuple[str, bool, int]:
         """(return status, success, iterations) of the last solve."""

@@ -76,6 +76,11 @@ def summary(m: dict) -> str:
     if s["count"]:
         lines.append(f"  follower solves: median {s['median']:.1f} ms, p95 {s['p95']:.1f}, "
                      f"p99 {s['p99']:.1f}, max {s['max']:.1f}; fallbacks {m['solver_failures']}")
+        c = m.get("solve_cpu_ms", {})
+        if c.get("count"):
+            # wall time counts the waits for a core (several processes share this machine)
+            lines.append(f"    CPU time of the solves: median {c['median']:.1f} ms, "
+                         f"p99 {c['p99']:.1f}, max {c['max']:.1f}")
         w = m["solve_ms_steady"]
         if w["count"]:
             lines.append(f"    after the cold first step: median {w['median']:.1f} ms, "

@@ -264,8 +264,8 @@ def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 60
     return _merge(cfg, work)
 
 
-_STEP_KEYS = ("step", "plan", "u", "mode", "solve_ms", "iterations", "max_slack", "lam_P",
-              "lam_P0", "landing_error_est", "sources")
+_STEP_KEYS = ("step", "plan", "u", "mode", "solve_ms", "solve_cpu_ms", "iterations",
+              "max_slack", "lam_P", "lam_P0", "landing_error_est", "sources")
 
 
 def _agent_record(work: Path, name: str) -> dict[str, np.ndarray] | None:
@@ -325,7 +325,8 @@ def _merge(cfg: Config, work: Path) -> LaunchResult:
         "x": sim["x"], "xl": sim["xl"], "fine_p": sim["fine_p"], "fine_pl": sim["fine_pl"],
         "landed": sim["landed"],
         "plans": np.full((steps, M, N + 1, 9), np.nan), "u": np.full((steps, M, 4), np.nan),
-        "solve_ms": np.full((steps, M), np.nan), "iterations": np.zeros((steps, M), int),
+        "solve_ms": np.full((steps, M), np.nan), "solve_cpu_ms": np.full((steps, M), np.nan),
+        "iterations": np.zeros((steps, M), int),
         "max_slack": np.zeros((steps, M)), "lam_P": np.full((steps, M), np.nan),
         "lam_P0": np.full((steps, M), np.nan), "landing_error_est": np.full((steps, M), np.nan),
         "modes": np.full((steps, M), "", dtype="<U20"),
@@ -353,7 +354,7 @@ def _merge(cfg: Config, work: Path) -> LaunchResult:
         for j, t in enumerate(k):
             rec["plans"][t, i] = np.nan if landed[j] else a["plan"][j]
             rec["u"][t, i] = np.nan if landed[j] else a["u"][j]
-        for key in ("solve_ms", "iterations", "max_slack", "lam_P", "lam_P0",
+        for key in ("solve_ms", "solve_cpu_ms", "iterations", "max_slack", "lam_P", "lam_P0",
                     "landing_error_est"):
             rec[key][k, i] = a[key][: len(k)]
         rec["modes"][k, i] = a["mode"][: len(k)]

@@ -59,6 +59,8 @@ def compute_metrics(rec: dict[str, np.ndarray], cfg_dict: dict[str, Any],
     d, pairs = pair_distance_series(rec)
     hc = hc_series(rec)
     fine_t = rec["fine_t"]
+    # CPU time of the solves (records written before it was kept have none)
+    cpu = np.asarray(rec.get("solve_cpu_ms", np.full_like(rec["solve_ms"], np.nan)), float)
     agents = {}
     for i, n in enumerate(names):
         hit = np.flatnonzero(landed[:, i])
@@ -75,6 +77,7 @@ def compute_metrics(rec: dict[str, np.ndarray], cfg_dict: dict[str, Any],
             "min_distance_m": float(np.min(d[:, [k for k, pr in enumerate(pairs) if i in pr]]))
             if M > 1 else None,
             "solve_ms": _pct(rec["solve_ms"][:, i]),
+            "solve_cpu_ms": _pct(cpu[:, i]),
             "fallbacks": int(np.isin(modes, FALLBACK_MODES).sum()),
             "softened_steps": int((rec["max_slack"][:, i] > 1e-4).sum()),
         }
@@ -117,6 +120,7 @@ def compute_metrics(rec: dict[str, np.ndarray], cfg_dict: dict[str, Any],
         "solve_ms": _pct(rec["solve_ms"]),
         # without step 0, the cold sequential initialisation (the paper's remark)
         "solve_ms_steady": _pct(rec["solve_ms"][1:]),
+        "solve_cpu_ms": _pct(cpu),
         "leader_solve_ms": _pct(rec["leader_solve_ms"]),
         "solver_failures": int(np.isin(all_modes, FALLBACK_MODES).sum()),
         "modes": {m: int((all_modes == m).sum())

@@ -98,10 +98,10 @@ def steps_table(run: Run) -> dict[str, list]:
 
     Columns: step, t [s], agent, x y z [m] and vx vy vz [m/s] (world ENU, at the start of the
     step, i.e. the state the follower solved from), landed (bool, after its decision at this
-    step), mode, solve_ms, iterations, max_slack, lam_P and lam_P0 [m^2], landing_error_est [m],
-    and ``src_<name>`` for the leader and every follower: where this follower's picture of that
-    agent came from at this step (plan, shift, ekf, deck, naive; "" for itself, and for every
-    follower once it has landed).
+    step), mode, solve_ms, solve_cpu_ms, iterations, max_slack, lam_P and lam_P0 [m^2],
+    landing_error_est [m], and ``src_<name>`` for the leader and every follower: where this
+    follower's picture of that agent came from at this step (plan, shift, ekf, deck, naive; ""
+    for itself, and for every follower once it has landed).
     """
     rec = run.record
     names = run.names
@@ -116,8 +116,8 @@ def steps_table(run: Run) -> dict[str, list]:
     for k, col in enumerate(("x", "y", "z", "vx", "vy", "vz")):
         table[col] = _col(x[:, :, k])
     table["landed"] = _col(np.asarray(rec["landed"], bool)[:S])
-    for key in ("modes", "solve_ms", "iterations", "max_slack", "lam_P", "lam_P0",
-                "landing_error_est"):
+    for key in ("modes", "solve_ms", "solve_cpu_ms", "iterations", "max_slack", "lam_P",
+                "lam_P0", "landing_error_est"):
         if key in rec:
             table["mode" if key == "modes" else key] = _col(np.asarray(rec[key])[:S])
     if "sources" in rec:
@@ -132,8 +132,8 @@ def agents_table(run: Run) -> dict[str, list]:
 
     Columns: agent, landed, landing_step, landing_time_s, landing_error_m, min_hc [m],
     min_distance_m, fallbacks, softened_steps, solve_ms_median, solve_ms_p99, solve_ms_max,
-    solves, and the counts of each ``src_*`` value over the run (``heard_plan``,
-    ``heard_shift``, ``heard_ekf``: how often its neighbours' plans reached it).
+    solve_cpu_ms_median, solves, and the counts of each ``src_*`` value over the run
+    (``heard_plan``, ``heard_shift``, ``heard_ekf``: how often its neighbours' plans reached it).
     """
     agents = run.metrics.get("agents", {})
     names = run.names
@@ -141,7 +141,7 @@ def agents_table(run: Run) -> dict[str, list]:
     rows: dict[str, list] = {k: [] for k in (
         "agent", "landed", "landing_step", "landing_time_s", "landing_error_m", "min_hc",
         "min_distance_m", "fallbacks", "softened_steps", "solve_ms_median", "solve_ms_p99",
-        "solve_ms_max", "solves", "heard_plan", "heard_shift", "heard_ekf")}
+        "solve_ms_max", "solve_cpu_ms_median", "solves", "heard_plan", "heard_shift", "heard_ekf")}
     for i, n in enumerate(names):
         a = agents.get(n, {})
         sm = a.get("solve_ms", {})
@@ -152,6 +152,7 @@ def agents_table(run: Run) -> dict[str, list]:
         rows["solve_ms_median"].append(sm.get("median"))
         rows["solve_ms_p99"].append(sm.get("p99"))
         rows["solve_ms_max"].append(sm.get("max"))
+        rows["solve_cpu_ms_median"].append(a.get("solve_cpu_ms", {}).get("median"))
         rows["solves"].append(sm.get("count"))
         # follower columns only (column 0 is the leader, never heard in the paper's scenario)
         mine = src[:, i, 1:] if src.ndim == 3 and i < src.shape[1] else np.zeros(0, "<U1")

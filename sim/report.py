@@ -41,14 +41,15 @@ def format_table(headers: Sequence[str], rows: Sequence[Sequence[str]], indent: 
 def _agents(m: dict) -> str:
     rows = []
     for n, a in m.get("agents", {}).items():
-        s = a.get("solve_ms", {})
+        s, c = a.get("solve_ms", {}), a.get("solve_cpu_ms", {})
         rows.append([n, _fmt(a.get("landing_step")), _fmt(a.get("landing_time_s"), ".1f"),
                      _fmt(a.get("landing_error_m"), ".3f"), _fmt(a.get("min_hc"), "+.3f"),
                      _fmt(a.get("min_distance_m"), ".3f"), _fmt(a.get("fallbacks")),
                      _fmt(a.get("softened_steps")), _fmt(s.get("median"), ".1f"),
-                     _fmt(s.get("p99"), ".1f"), _fmt(s.get("count"))])
+                     _fmt(s.get("p99"), ".1f"), _fmt(c.get("median"), ".1f"),
+                     _fmt(s.get("count"))])
     head = ["agent", "landing step", "t [s]", "error [m]", "min h_C [m]", "min dist [m]",
-            "fallbacks", "softened", "solve median", "p99", "solves"]
+            "fallbacks", "softened", "solve median", "p99", "CPU median", "solves"]
     return "followers (solve times in ms)\n" + format_table(head, rows)
 
 
@@ -75,6 +76,10 @@ def _fleet(m: dict) -> str:
     if w.get("count"):
         lines.append(f"    after the cold first step: median {w['median']:.1f} ms, "
                      f"p99 {w['p99']:.1f}, max {w['max']:.1f}")
+    c = m.get("solve_cpu_ms", {})
+    if c.get("count"):
+        lines.append(f"    CPU time (without the waits for a core): median {c['median']:.1f} ms, "
+                     f"p99 {c['p99']:.1f}, max {c['max']:.1f}")
     if ls.get("count"):
         lines.append(f"  leader solves: median {ls['median']:.1f} ms, max {ls['max']:.1f}")
     modes = m.get("modes")

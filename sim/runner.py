@@ -82,6 +82,7 @@ def run_inproc(cfg: Config, progress: Callable[[int, int], None] | None = None,
         "leader_plans": np.full((S, N + 1, models.B_NX), np.nan),
         "u": np.full((S, M, models.Q_NU), np.nan), "ul": np.full((S, models.B_NU), np.nan),
         "landed": np.zeros((S + 1, M), bool), "solve_ms": np.full((S, M), np.nan),
+        "solve_cpu_ms": np.full((S, M), np.nan),
         "iterations": np.zeros((S, M), int), "max_slack": np.zeros((S, M)),
         "lam_P": np.full((S, M), np.nan), "lam_P0": np.full((S, M), np.nan),
         "landing_error_est": np.full((S, M), np.nan),
@@ -138,6 +139,7 @@ def run_inproc(cfg: Config, progress: Callable[[int, int], None] | None = None,
             rec["modes"][t, i] = out.mode
             rec["plans"][t, i] = out.plan if out.mode != MODE_LANDED else np.nan
             rec["solve_ms"][t, i] = out.solve_ms
+            rec["solve_cpu_ms"][t, i] = out.solve_cpu_ms
             rec["iterations"][t, i] = out.iterations
             rec["max_slack"][t, i] = out.max_slack
             rec["lam_P"][t, i], rec["lam_P0"][t, i] = out.lam_leader, out.lam_leader0

@@ -23,9 +23,15 @@ def test_run_writes_metrics_record_and_plots(tmp_path, capsys):
     assert set(m["agents"]) == {f"f{i}" for i in range(1, 7)}
     assert {"landed", "landing_step", "landing_error_m", "min_hc"} <= set(m["agents"]["f1"])
     assert {"median", "p95", "p99", "max"} <= set(m["solve_ms"])
+    # every solve's CPU time is kept beside its wall time, and never exceeds it
+    assert m["solve_cpu_ms"]["count"] == m["solve_ms"]["count"] > 0
     assert m["messages"]["sent"] == m["messages"]["delivered"] + m["messages"]["dropped"] > 0
     rec = dict(np.load(out / "record.npz"))
     assert rec["x"].shape == (5, 6, 9) and rec["fine_p"].shape[0] == 4 * int(rec["substeps"]) + 1
+    solved = np.isfinite(rec["solve_ms"])
+    assert np.array_equal(solved, np.isfinite(rec["solve_cpu_ms"]))
+    assert np.all(rec["solve_cpu_ms"][solved] > 0.0)
+    assert np.all(rec["solve_cpu_ms"][solved] <= rec["solve_ms"][solved] + 0.5)
     assert m["R"] <= m["min_pair_distance_m"] < 5.0  # closing in from the 5 m start hexagon
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["digest"] == m["config_digest"] and cfg["config"]["scenario"]["max_steps"] == 4

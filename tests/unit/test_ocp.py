@@ -369,3 +369,12 @@ def test_compiled_nlps_of_different_slot_counts_never_share_a_library(monkeypatc
     FollowerOCP(cfg, 5)  # the same problem again: the same key
     assert sizes[0] != sizes[5]
     assert len(keys) == 2 and sorted(len(v) for v in keys.values()) == [1, 2]
+
+
+def test_a_solve_reports_its_cpu_time_beside_its_wall_time(focp):
+    """The solving thread's CPU time: wall time also counts the waits for a core."""
+    sol = _solve(focp, (0.0, 0.0, 5.0), (1.0, 0.0, 5.0))
+    assert sol.status == STATUS_OPTIMAL and sol.iterations > 0
+    assert 0.0 < sol.cpu_s <= sol.solve_s + 1e-3
+    bad = focp.solve(*_problem(focp, (np.nan, 0.0, 5.0), (1.0, 0.0, 5.0)))
+    assert bad.status == STATUS_FAILED and 0.0 <= bad.cpu_s <= bad.solve_s + 1e-3

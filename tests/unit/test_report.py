@@ -41,6 +41,7 @@ def test_report_numbers_are_the_metrics(run_dir: Path) -> None:
         assert r[6] == str(a["fallbacks"])
         assert r[8] == f"{a['solve_ms']['median']:.1f}"
         assert r[9] == f"{a['solve_ms']['p99']:.1f}"
+        assert r[10] == f"{a['solve_cpu_ms']['median']:.1f}"
     pi, pj = m["min_pair"]
     assert (f"min pair distance {m['min_pair_distance_m']:.3f} m between {pi} and {pj} "
             f"at t = {m['min_pair_distance_at_s']:.2f} s") in text
