@@ -66,6 +66,8 @@ METRICS_SCHEMA: dict[str, Any] = {
         "hc_margin_m": {"type": "object", "additionalProperties": {"type": "number"},
                         "description": "per follower: min h_C over the step's substeps"},
         "solve_ms": {"type": "object", "additionalProperties": {"type": ["number", "null"]}},
+        "solve_cpu_ms": {"type": "object", "additionalProperties": {"type": ["number", "null"]},
+                         "description": "the same solves' CPU time (no waits for a core)"},
         "iterations": {"type": "object", "additionalProperties": {"type": "integer"}},
         "lam_P": {"type": "object", "additionalProperties": {"type": ["number", "null"]},
                   "description": "lambda_max of the leader prediction covariance, m^2"},
@@ -239,6 +241,8 @@ def _step_metrics(run: Run) -> list[dict[str, Any]]:
              float(rec["r_platform"]))
     landed = np.asarray(rec["landed"], bool)
     msgs = []
+    # records written before the CPU time was kept have none
+    cpu = np.asarray(rec.get("solve_cpu_ms", np.full_like(rec["solve_ms"], np.nan)), float)
     for s in range(S):
         win = slice(s * sub, (s + 1) * sub + 1)
         dmin = d[win].min(axis=0) if pairs else np.zeros(0)
@@ -250,6 +254,7 @@ def _step_metrics(run: Run) -> list[dict[str, Any]]:
             "hc_margin_m": {n: float(v) for n, v in zip(names, hc[win].min(axis=0),
                                                          strict=True)},
             "solve_ms": {n: _num(v) for n, v in zip(names, rec["solve_ms"][s], strict=True)},
+            "solve_cpu_ms": {n: _num(v) for n, v in zip(names, cpu[s], strict=True)},
             "iterations": {n: int(v) for n, v in zip(names, rec["iterations"][s], strict=True)},
             "lam_P": {n: _num(v) for n, v in zip(names, rec["lam_P"][s], strict=True)},
             "mode": {n: str(v) for n, v in zip(names, rec["modes"][s], strict=True)},

@@ -101,6 +101,8 @@ def test_metrics_channel_carries_the_run_metrics(exported: Path, run_dir: Path,
     for i, n in enumerate(str(v) for v in record["names"]):
         want = record["solve_ms"][5, i]
         assert s5["solve_ms"][n] == (None if np.isnan(want) else pytest.approx(want))
+        cpu = record["solve_cpu_ms"][5, i]
+        assert s5["solve_cpu_ms"][n] == (None if np.isnan(cpu) else pytest.approx(cpu))
         assert s5["mode"][n] == record["modes"][5, i]
     assert steps[-1]["landed"] == int(record["landed"][-1].sum())
 
