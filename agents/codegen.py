@@ -57,6 +57,9 @@ def _sources_digest() -> bytes:
 _SOURCES = _sources_digest()
 
 
+COMPILING = "compiling NLP functions"  # how a build is logged (the launcher watches for it)
+
+
 def fingerprint(*parts: Any) -> str:
     """A short key naming one problem: JSON of `parts`, the builders' code, CasADi, flags."""
     h = hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode())
@@ -97,7 +100,7 @@ def _build(make_solver: Callable[[], ca.Function], cc: str, out: Path) -> Path |
             os.chdir(old)
         out.parent.mkdir(parents=True, exist_ok=True)
         part = out.with_suffix(f".{os.getpid()}.part")
-        log.info("compiling NLP functions into %s (once per problem)", out)
+        log.info("%s into %s (once per problem)", COMPILING, out)
         try:
             subprocess.run([cc, *CFLAGS, "-o", str(part), str(src)], check=True,
                            capture_output=True, timeout=600)

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agents import wire
+from agents import codegen, wire
 from agents.bus import free_port
 from agents.config import Config
 from agents.daemon import SHAPER
@@ -182,6 +182,7 @@ def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 60
                   + (f" (with the operator's certificate in {work / 'pki'})"
                      if cfg.runtime.secure else ""), file=sys.stderr)
         end = time.monotonic() + timeout_s
+        notice = _CompileNotice([work / f"{k}.log" for k in procs]) if announce else None
         # a follower or the bridge that dies is the fleet's problem (the others treat the
         # follower as silent; the autopilots' failsafes handle a dead bridge), not the run's
         followers = set(follower_names(cfg.scenario.followers)) | {wire.BRIDGE}
@@ -226,6 +227,8 @@ def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 60
                         procs[k].wait(timeout=5)
                         if k in lives:  # a restart that came too late: not a failure
                             procs[k].returncode = 0
+            if notice is not None:
+                notice.poll(time.monotonic())
             time.sleep(0.05)
         bridge = procs.get(wire.BRIDGE)
         if bridge is not None and bridge.poll() is None:  # stop it so it writes its stats
@@ -292,6 +295,46 @@ def _agent_record(work: Path, name: str) -> dict[str, np.ndarray] | None:
     for k in _STEP_KEYS:
         a[k] = a[k][order]
     return a
+
+
+class _CompileNotice:
+    """Tells the user once that the agents are compiling their NLPs: the first run of a
+    problem structure waits for that (about 20 s a problem), every later one loads the
+    cached library. The processes log it; their logs are read as they grow."""
+
+    WATCH_S = 300.0  # builds happen at start-up: stop looking after this
+
+    def __init__(self, logs: list[Path]) -> None:
+        self._logs = logs
+        self._read: dict[Path, int] = {}
+        self._until = time.monotonic() + self.WATCH_S
+        self._next = 0.0
+        self.told = False
+
+    def poll(self, now: float) -> None:
+        if self.told or now < self._next or now > self._until:
+            return
+        self._next = now + 0.5
+        mark = codegen.COMPILING.encode()
+        for path in self._logs:
+            try:
+                size = path.stat().st_size
+            except OSError:
+                continue
+            # from a little before the last end: a mark split by the last read is found
+            start = max(self._read.get(path, 0) - len(mark), 0)
+            if size <= start + len(mark) - 1:
+                continue
+            with path.open("rb") as f:
+                f.seek(start)
+                chunk = f.read(size - start)
+            self._read[path] = size
+            if mark in chunk:
+                print(f"rdv: compiling the optimal control problems to C (the first run of "
+                      f"this problem structure: about 20 s each; then cached in "
+                      f"{codegen.cache_dir()})", file=sys.stderr)
+                self.told = True
+                return
 
 
 def launch_in_thread(cfg: Config, config_args: list[str], out: Path, run: str, port: int,
