@@ -24,6 +24,47 @@ from sim.bench import machine
 ROOT = Path(__file__).resolve().parents[1]
 FLEETS = {5: "config/paper.toml", 11: "config/scale12.toml", 23: "config/scale24.toml"}
 TARGETS = {"median_ms_5": 3.0, "p99_ms_5": 10.0, "speedup_5": 4.0, "median_ratio_23_5": 2.0}
+PACE_24 = 1.0  # 24 followers as processes in lockstep: at least real time
+
+
+def verdicts(res: dict, startup: dict | None = None) -> list[dict]:
+    """Each target of the performance issue against this run's figures: what, limit,
+    measured, met (targets whose figures the run did not make are left out)."""
+    s, nb, t = res["solver"], res.get("neighbours", {}), res.get("targets", TARGETS)
+    out: list[dict] = []
+
+    def add(what: str, limit: float, value: float, at_most: bool) -> None:
+        out.append({"target": what, "limit": limit, "measured": value,
+                    "met": bool(value <= limit if at_most else value >= limit)})
+
+    if "5" in nb:
+        five = nb["5"]
+        add("5 neighbours: median solve, ms", t["median_ms_5"], five[s]["all"]["median"], True)
+        add("5 neighbours: p99 solve, ms", t["p99_ms_5"], five[s]["all"]["p99"], True)
+        add("5 neighbours: ipopt median / ours", t["speedup_5"], five["ratio_median"], False)
+        if "23" in nb:
+            add("23 neighbours' median / 5 neighbours'", t["median_ratio_23_5"],
+                nb["23"][s]["all"]["median"] / five[s]["all"]["median"], True)
+    loop = res.get("closed_loop", {}).get("24")
+    if loop:
+        add("24 followers as processes, lockstep pace, x real time", PACE_24,
+            loop["lockstep_steady_realtime_factor"], False)
+    if startup:
+        ts = startup["targets"]
+        rows = startup["fleets"].values()
+        add("agent start-up, s (max over fleets)", ts["startup_s"],
+            max(r["startup_s"]["max"] for r in rows), True)
+        add("agent resident memory, MB (max over fleets)", ts["rss_mb"],
+            max(r["rss_mb_max"] for r in rows), True)
+    return out
+
+
+def verdicts_markdown(rows: list[dict]) -> str:
+    lines = ["| target | limit | measured | met |", "|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['target']} | {r['limit']:g} | {r['measured']:.2f} | "
+                     f"{'yes' if r['met'] else 'NO'} |")
+    return "\n".join(lines)
 
 
 class _Recorder:
@@ -198,10 +239,12 @@ def main(args) -> int:
                 overrides=tuple(getattr(args, "overrides", ()) or ()))
     if not getattr(args, "no_loops", False):
         res["closed_loop"] = closed_loops(args.seed)
-        res["targets"] = {**res["targets"], "realtime_factor_24_pace": 1.0}
+        res["targets"] = {**res["targets"], "realtime_factor_24_pace": PACE_24}
     from sim.bench import write_figures
 
-    write_figures(res, markdown(res), Path(args.out))
+    res["verdicts"] = verdicts(res)
+    write_figures(res, markdown(res) + "\n\nTargets, this run:\n\n"
+                  + verdicts_markdown(res["verdicts"]), Path(args.out))
     return 0
 
 
@@ -215,8 +258,10 @@ def suite(args) -> int:
                   overrides=tuple(args.overrides))
     scale["closed_loop"] = closed_loops(args.seed)
     start = bench_startup.bench(args.repeats)
-    write_figures({"solve": scale, "startup": start},
-                  markdown(scale) + "\n\n" + bench_startup.markdown(start), Path(args.out))
+    met = verdicts(scale, start)
+    write_figures({"solve": scale, "startup": start, "targets": met},
+                  markdown(scale) + "\n\n" + bench_startup.markdown(start)
+                  + "\n\nTargets, this run:\n\n" + verdicts_markdown(met), Path(args.out))
     return 0
 
 
