@@ -41,6 +41,9 @@ SEQUENTIAL_WAIT_S = 5.0
 # autopilot plant: how long a follower waits for its vehicle's telemetry sample of a step
 # before it steps on the sim's truth (counted in its record's state_src)
 TELEMETRY_WAIT_S = 5.0
+# realtime: the same wait, bounded by this fraction of a step (the sample is reported at the
+# tick and comes through the bridge within milliseconds; a lost one is not waited out)
+TELEMETRY_WAIT_RT_FRAC = 0.25
 WAIT_REPORT_S = 10.0  # a step waited for this long is logged with what it lacks
 # lockstep, after the shaper's or the router's (the sim's) life changed: a step that lacks
 # only plan copies the shaper counted, with nothing heard for this long, goes on without them
@@ -307,8 +310,9 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
     def ready_now() -> bool:
         if tick is None or tick not in truth:
             return False
-        if (use_telemetry and not realtime and tick not in telemetry and not bridge["gone"]
-                and time.monotonic() - tick_seen < TELEMETRY_WAIT_S):
+        if (use_telemetry and tick not in telemetry and not bridge["gone"]
+                and time.monotonic() - tick_seen < (TELEMETRY_WAIT_RT_FRAC * sc.dt if realtime
+                                                    else TELEMETRY_WAIT_S)):
             return False
         if realtime:
             if (tick == 0 and cfg.comm.sequential_first and not is_leader

@@ -44,7 +44,9 @@ MODE_LANDED = "landed"
 FAILSAFE_APPROACH_S = 0.5
 FAILSAFE_BRAKE_HOLD_S = 2.0
 FAILSAFE_LAND_SPEED = 0.5
-RETRY_BUDGET_FRAC = 0.15  # realtime: retry a failed solve only if it took less than this·dt
+# realtime: a failed solve is retried cold only if it took less than this fraction of the
+# time from the tick to the input's deadline, so that a retry as long still ends before it
+RETRY_BUDGET_FRAC = 0.5
 
 
 @dataclass
@@ -503,7 +505,8 @@ class FollowerAgent:
             sol = _after(first, sol)
         # On a wall clock a retry that cannot finish before the deadline only makes the
         # step late; in lockstep the rule must not depend on time (runs are reproducible).
-        retry_budget = (RETRY_BUDGET_FRAC * self.dt if cfg.runtime.clock == "realtime"
+        retry_budget = (RETRY_BUDGET_FRAC * cfg.runtime.deadline_frac * self.dt
+                        if cfg.runtime.clock == "realtime"
                         else float("inf"))
         if not sol.ok and sol.solve_s < retry_budget:
             # A warm start can mislead the solver after the constraints moved (a cell turns,

@@ -53,7 +53,7 @@ def settings_of(cfg: Config, signing_key: bytes | None = None) -> AutopilotSetti
     return AutopilotSettings(rate_hz=ap.rate_hz, telemetry_hz=ap.telemetry_hz,
                              setpoint_timeout_s=ap.setpoint_timeout_s,
                              gcs_timeout_s=ap.gcs_timeout_s, signing_key=signing_key,
-                             gains=MPC_GAINS, timed_targets=cfg.runtime.clock == "lockstep")
+                             gains=MPC_GAINS, timed_targets=True)
 
 
 class AutopilotWorld(World):

@@ -1,7 +1,8 @@
 """The autopilot plant end to end through real processes: sim (the emulated autopilots on
-JSBSim), shaper, bridge and seven agents over Zenoh and MAVLink/UDP on loopback, in lockstep.
+JSBSim), shaper, bridge and seven agents over Zenoh and MAVLink/UDP on loopback, in lockstep
+(and once on the realtime clock).
 
-CI runs seed 0 and the two fault cases; `pytest -m slow` adds seeds 1 and 2.
+CI runs seed 0 on both clocks and the fault cases; `pytest -m slow` adds seeds 1 and 2.
 """
 
 from __future__ import annotations
@@ -65,6 +66,20 @@ def test_autopilot_plant_lands_the_paper_scenario(tmp_path) -> None:
 def test_autopilot_plant_lands_other_seeds(seed: int, tmp_path) -> None:
     cfg, res, m = _run(seed, tmp_path / "run")
     _check_landing(cfg, res, m)
+
+
+def test_autopilot_plant_lands_on_the_realtime_clock(tmp_path) -> None:
+    """On the wall clock the emulated autopilots fly their timed targets as in lockstep,
+    each solve starts from the step boundary's telemetry sample, and a failed solve is
+    retried while a retry still ends before the deadline. Before (targets chased a step
+    ahead, no retry past 30 ms): 0.44-0.73 m, 10-15 fallbacks, two not landed."""
+    cfg, res, m = _run(0, tmp_path / "run", ("runtime.clock='realtime'", "scenario.max_steps=50"))
+    assert m["all_landed"], {n: a["landed"] for n, a in m["agents"].items()}
+    # lockstep keeps 0.912 m; on two shared cores the wall clock has come to 0.872-0.912 m
+    assert m["min_pair_distance_m"] >= 0.8 * cfg.safety.R, m["min_pair_distance_m"]
+    assert max(a["landing_error_m"] for a in m["agents"].values()) <= 0.25
+    assert m["solver_failures"] <= 5, m["modes"]
+    assert res.runtime["missed_deadlines"] <= 0.05 * 7 * m["steps"]  # a loaded machine
 
 
 def test_inproc_refuses_the_autopilot_plant(tmp_path, capsys) -> None:
