@@ -60,7 +60,8 @@ def verdicts(res: dict, startup: dict | None = None) -> list[dict]:
 
 
 def verdicts_markdown(rows: list[dict]) -> str:
-    lines = ["| target | limit | measured | met |", "|---|---|---|---|"]
+    """The verdicts as the markdown section that ends a benchmark's table."""
+    lines = ["Targets, this run:", "", "| target | limit | measured | met |", "|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['target']} | {r['limit']:g} | {r['measured']:.2f} | "
                      f"{'yes' if r['met'] else 'NO'} |")
@@ -243,8 +244,8 @@ def main(args) -> int:
     from sim.bench import write_figures
 
     res["verdicts"] = verdicts(res)
-    write_figures(res, markdown(res) + "\n\nTargets, this run:\n\n"
-                  + verdicts_markdown(res["verdicts"]), Path(args.out))
+    write_figures(res, markdown(res) + "\n\n" + verdicts_markdown(res["verdicts"]),
+                  Path(args.out))
     return 0
 
 
@@ -259,9 +260,9 @@ def suite(args) -> int:
     scale["closed_loop"] = closed_loops(args.seed)
     start = bench_startup.bench(args.repeats)
     met = verdicts(scale, start)
-    write_figures({"solve": scale, "startup": start, "targets": met},
-                  markdown(scale) + "\n\n" + bench_startup.markdown(start)
-                  + "\n\nTargets, this run:\n\n" + verdicts_markdown(met), Path(args.out))
+    write_figures({"solve": scale, "startup": start, "verdicts": met},
+                  markdown(scale) + "\n\n" + bench_startup.markdown(start) + "\n\n"
+                  + verdicts_markdown(met), Path(args.out))
     return 0
 
 

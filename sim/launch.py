@@ -321,10 +321,11 @@ class _CompileNotice:
                 size = path.stat().st_size
             except OSError:
                 continue
-            # from a little before the last end: a mark split by the last read is found
-            start = max(self._read.get(path, 0) - len(mark), 0)
-            if size <= start + len(mark) - 1:
+            last = self._read.get(path, 0)
+            if size <= last:  # nothing new
                 continue
+            # from a little before the last end: a mark split by the last read is found
+            start = max(last - len(mark) + 1, 0)
             with path.open("rb") as f:
                 f.seek(start)
                 chunk = f.read(size - start)

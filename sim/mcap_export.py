@@ -36,6 +36,7 @@ from foxglove.messages import (
 )
 
 from agents.constraints import h_c, scaled_distance
+from sim.metrics import solve_cpu_ms
 from sim.records import Run, RunDirError, load_run
 
 __all__ = ["METRICS_SCHEMA", "TOPIC_METRICS", "TOPIC_SCENE", "TOPIC_TF", "export_mcap", "main"]
@@ -241,8 +242,7 @@ def _step_metrics(run: Run) -> list[dict[str, Any]]:
              float(rec["r_platform"]))
     landed = np.asarray(rec["landed"], bool)
     msgs = []
-    # records written before the CPU time was kept have none
-    cpu = np.asarray(rec.get("solve_cpu_ms", np.full_like(rec["solve_ms"], np.nan)), float)
+    cpu = solve_cpu_ms(rec)
     for s in range(S):
         win = slice(s * sub, (s + 1) * sub + 1)
         dmin = d[win].min(axis=0) if pairs else np.zeros(0)

@@ -29,6 +29,12 @@ def _pct(values: np.ndarray) -> dict[str, float | None]:
             "p99": float(np.percentile(v, 99)), "max": float(v.max()), "count": int(v.size)}
 
 
+def solve_cpu_ms(rec: dict[str, np.ndarray]) -> np.ndarray:
+    """The record's solve CPU times (S, M), ms; all NaN in a record written before they
+    were kept."""
+    return np.asarray(rec.get("solve_cpu_ms", np.full_like(rec["solve_ms"], np.nan)), float)
+
+
 def pair_distance_series(rec: dict[str, np.ndarray]) -> tuple[np.ndarray, list[tuple[int, int]]]:
     """||C (p_i - p_j)|| at every fine sample: (K, pairs) and the pair list."""
     fp = rec["fine_p"]
@@ -59,8 +65,7 @@ def compute_metrics(rec: dict[str, np.ndarray], cfg_dict: dict[str, Any],
     d, pairs = pair_distance_series(rec)
     hc = hc_series(rec)
     fine_t = rec["fine_t"]
-    # CPU time of the solves (records written before it was kept have none)
-    cpu = np.asarray(rec.get("solve_cpu_ms", np.full_like(rec["solve_ms"], np.nan)), float)
+    cpu = solve_cpu_ms(rec)
     agents = {}
     for i, n in enumerate(names):
         hit = np.flatnonzero(landed[:, i])
