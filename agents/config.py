@@ -96,16 +96,38 @@ class SafetyCfg:
     R: float = _f(1.0, lo=0.0, doc="minimum inter-agent distance R, m (paper: 2 r_safe)")
     c_z: float = _f(1.0, lo=1.0, hi=10.0, doc="C = diag(1, 1, c_z): downwash shape")
     p: float = _f(0.95, lo=0.5, hi=0.9999, doc="probabilistic confidence p; s = -2 ln(1-p)")
-    margin: float = _f(0.1, lo=0.0, hi=1.0,
-                       doc="[choice] added to R in the OCP: covers the model-plant gap, m")
+    margin: float = _f(0.0, lo=0.0, hi=1.0,
+                       doc="[choice] added on top of the separation budget's radius (which "
+                           "is derived from the disturbance and model bounds), m")
     hc_margin: float = _f(0.1, lo=0.0, hi=1.0,
                           doc="[choice] the OCP's funnel is h_s + hc_margin high, m")
     intersample: int = _f(2, lo=1, hi=8, doc="constraint points per step (2: mid-step and end)")
-    predicted_steps: int = _f(4, lo=1, hi=100,
+    predicted_steps: int = _f(1, lo=1, hi=100,
                               doc="[choice] horizon steps over which EKF-predicted neighbour "
-                                  "points are constrained (paper's remark: the sets grow)")
-    intersample_order: int = _f(1, lo=1, hi=2,
-                                doc="Taylor order of the intermediate points (1: p + h v)")
+                                  "points are constrained: where the calibrated prediction "
+                                  "sets hold p (the paper's remark: the sets grow; a "
+                                  "manoeuvring quadrotor's are meters wide 0.8 s ahead)")
+    cell_steps: int = _f(4, lo=1, hi=100,
+                         doc="[choice] horizon steps over which a neighbour known only from "
+                             "measurements is kept to its side of the buffered cell")
+    intersample_order: int = _f(3, lo=1, hi=3,
+                                doc="the intermediate points: Taylor expansions from the step's "
+                                    "start of order 1 (p + h v) or 2, or 3: the cubic Hermite "
+                                    "point of the step's end points (the points the "
+                                    "neighbours interpolate)")
+    compat: bool = _f(True, doc="[choice] compatibility: a follower's new plan stays within its "
+                               "budget of the plan it broadcast last, and a neighbour's plan is "
+                               "avoided by what its replanning may change (false: the paper's "
+                               "constraints, with safety.margin)")
+    compat_weight: float = _f(0.1, lo=0.0, hi=10.0,
+                              doc="[choice] the compatibility slack's penalty relative to "
+                                  "soft_penalty (below 1: a follower breaks its promise "
+                                  "before its own collision constraints)")
+    compat_steps: int = _f(4, lo=0, hi=100,
+                           doc="[choice] lookahead steps over which a neighbour's plan is "
+                               "inflated by every replanning still to come before the point "
+                               "is flown (the avoided sets only shrink as they come closer); "
+                               "beyond, by as many as at this step")
     tighten: bool = _f(True, doc="tighten by sqrt(s lambda_max(P)) against EKF predictions")
     soft_penalty: float = _f(1e4, lo=0.0, doc="L1 exact-penalty weight of constraint slacks")
     unheard: str = _f("cell", choices=("cell", "predict"),
@@ -140,6 +162,14 @@ class SolverCfg:
                                      "a follower stops publishing setpoints, so that its "
                                      "autopilot's setpoint-loss failsafe takes over (0: "
                                      "never)")
+    resumes: int = _f(2, lo=0, hi=100,
+                      doc="[choice] a solve that ran out of iterations is solved on from "
+                          "where it stopped up to this many times, before and after its cold "
+                          "retry (on the realtime clock while the time left allows)")
+    first_resumes: int = _f(4, lo=0, hi=100,
+                            doc="[choice] in the sequential first iteration, a solve that ran "
+                                "out of iterations is solved on from where it stopped up to "
+                                "this many more times (no deadline before the fleet moves)")
     codegen: bool = _f(False, doc="compile the NLP functions to C (cached on disk; "
                                  "the first build of a problem takes ~20 s)")
     mu_init: float = _f(1e-1, lo=1e-9, hi=10.0, doc="initial barrier parameter (warm starts)")
@@ -167,7 +197,15 @@ class PredictorCfg:
     q_u: float = _f(5e-4, lo=0.0, doc="boat surge process noise, m^2/s^3")
     q_v: float = _f(5e-4, lo=0.0, doc="boat sway process noise, m^2/s^3")
     q_r: float = _f(5e-5, lo=0.0, doc="boat yaw process noise, rad^2/s^3")
-    q_acc: float = _f(0.1, lo=0.0, doc="quadrotor white-acceleration density, m^2/s^3")
+    q_acc: float = _f(2.0, lo=0.0,
+                      doc="[choice] quadrotor white-acceleration density, m^2/s^3 (a "
+                          "manoeuvring quadrotor's: the filter follows it without the lag of "
+                          "a smooth one; the prediction sets are calibrated on top)")
+    q_acc_min: float = _f(0.1, lo=0.0, doc="[choice] least adapted white-acceleration density")
+    q_acc_max: float = _f(20.0, lo=0.0, doc="[choice] largest adapted white-acceleration density")
+    q_adapt: float = _f(0.2, lo=0.0, hi=10.0,
+                        doc="[choice] rate at which the quadrotor filter's density follows its "
+                            "innovations (per sample; 0: fixed at q_acc)")
     warmup: float = _f(2.0, lo=0.0, hi=60.0,
                        doc="[choice] seconds of measurements the filters get before t = 0, s")
     max_age: int = _f(19, lo=0, hi=1000, doc="plans older than this (steps) are not used")

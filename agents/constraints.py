@@ -36,6 +36,15 @@ def scaled_distance(pi, pj, c_z: float = 1.0, lib=np):
     return ca.sqrt(d[0] ** 2 + d[1] ** 2 + (c_z * d[2]) ** 2)
 
 
+def hermite_point(p0, v0, p1, v1, s, dt: float):
+    """The cubic Hermite interpolant of one step at fraction s of it: the path a receiver
+    draws between a plan's stage points (positions m, velocities m/s; numpy arrays that
+    broadcast, or CasADi expressions with a float s)."""
+    h00, h10 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s
+    h01, h11 = -2 * s**3 + 3 * s**2, s**3 - s**2
+    return h00 * p0 + h10 * dt * v0 + h01 * p1 + h11 * dt * v1
+
+
 def chi2_scale(p: float) -> float:
     """s = -2 ln(1 - p): the 2-DoF chi-square quantile used by the paper."""
     return -2.0 * math.log(1.0 - p)
@@ -94,6 +103,14 @@ def cell_sphere(p_i: np.ndarray, p_j: np.ndarray, buffer_m: float, c_z: float,
     n /= np.linalg.norm(n)
     mid = 0.5 * (qi + qj)
     offset = min(buffer_m, float(n @ (qi - mid)) - 0.01)
-    touch = mid + offset * n
-    centre = (touch - CELL_RADIUS_M * n) / C
-    return centre, CELL_RADIUS_M
+    return plane_sphere(n, (mid + offset * n) / C, c_z)
+
+
+def plane_sphere(normal: np.ndarray, point: np.ndarray, c_z: float
+                 ) -> tuple[np.ndarray, float]:
+    """The half-space n.q >= n.point (scaled space q = C p, n a unit vector) as the outside
+    of one huge sphere: its centre (unscaled, (..., 3)) and radius, for the OCP's distance
+    constraint (the same construction as `cell_sphere`)."""
+    C = np.array([1.0, 1.0, c_z])
+    q = C * np.asarray(point, float)
+    return (q - CELL_RADIUS_M * np.asarray(normal, float)) / C, CELL_RADIUS_M

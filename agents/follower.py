@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 import zlib
 from dataclasses import dataclass, field
@@ -16,13 +17,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agents import models
+from agents.calibration import Calibration
 from agents.collection import DataCollection, ReceivedPlan, Track
 from agents.config import Config
-from agents.constraints import cell_sphere, chi2_scale, h_c, tightened_radius
+from agents.constraints import cell_sphere, chi2_scale, h_c, hermite_point, plane_sphere
 from agents.fallback import brake_plan, rollout, shifted_plan
-from agents.ocp import FAR, STATUS_FAILED, FollowerOCP, Solution
+from agents.ocp import FAR, STATUS_FAILED, UNBOUND, FollowerOCP, Solution
 from agents.predictor import BoatPredictor, Prediction, QuadPredictor
-from agents.rendezvous import follower_reference, landing_error
+from agents.rendezvous import follower_names, follower_reference, landing_error, landing_spots
+from agents.separation import budget
 
 log = logging.getLogger(__name__)
 
@@ -61,6 +64,7 @@ class StepOutput:
     iterations: int = 0
     solver_status: str = ""
     max_slack: float = 0.0
+    compat_slack: float = 0.0  # how far the plan left the promise of the last one, m
     lam_leader: float = 0.0  # lambda_max of the leader-prediction position covariance, max over k
     lam_leader0: float = 0.0  # the same at k = 0
     landing_error: float = float("nan")
@@ -88,13 +92,8 @@ def hermite_points(track_pos: np.ndarray, track_vel: np.ndarray, fractions: tupl
     """Positions inside every step by cubic Hermite interpolation: (..., N, nf, 3) from
     (..., N+1, 3) (a batch of tracks at once)."""
     p0, p1 = track_pos[..., :-1, None, :], track_pos[..., 1:, None, :]
-    v0, v1 = track_vel[..., :-1, None, :] * dt, track_vel[..., 1:, None, :] * dt
-    s = np.asarray(fractions)[:, None]
-    h00 = 2 * s**3 - 3 * s**2 + 1
-    h10 = s**3 - 2 * s**2 + s
-    h01 = -2 * s**3 + 3 * s**2
-    h11 = s**3 - s**2
-    return h00 * p0 + h10 * v0 + h01 * p1 + h11 * v1
+    v0, v1 = track_vel[..., :-1, None, :], track_vel[..., 1:, None, :]
+    return hermite_point(p0, v0, p1, v1, np.asarray(fractions)[:, None], dt)
 
 
 def reach_box(x: np.ndarray, cfg: Config, taus: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -207,6 +206,9 @@ class FollowerAgent:
 
     def __init__(self, cfg: Config, name: str, spot: np.ndarray, neighbours: list[str]):
         self.cfg, self.name, self.spot = cfg, name, np.asarray(spot, float)
+        # every follower's spot (the assignment is the configuration's, known to all)
+        names = follower_names(cfg.scenario.followers)
+        self._spots = dict(zip(names, landing_spots(cfg), strict=True)) if name in names else {}
         self.neighbours = list(neighbours)
         sc, pr = cfg.scenario, cfg.predictor
         self.N, self.dt = sc.horizon, sc.dt
@@ -224,12 +226,25 @@ class FollowerAgent:
         self.collection = DataCollection(name, self.N, max_age=pr.max_age)
         self.boat = BoatPredictor(sigma_p=max(pr.sigma_p, 1e-3), sigma_psi=max(pr.sigma_psi, 1e-3),
                                   q_u=pr.q_u, q_v=pr.q_v, q_r=pr.q_r, ekf=pr.ekf)
-        self.quads = {n: QuadPredictor(sigma_p=max(pr.sigma_p, 1e-3), q_acc=pr.q_acc, ekf=pr.ekf)
+        self.quads = {n: QuadPredictor(sigma_p=max(pr.sigma_p, 1e-3), q_acc=pr.q_acc, ekf=pr.ekf,
+                                       q_range=(pr.q_acc_min, pr.q_acc_max),
+                                       q_adapt=pr.q_adapt)
                       for n in self.neighbours}
         self.last_meas: dict[str, np.ndarray] = {}
+        # the neighbours' predictions made honest: factors on the filter's covariance from
+        # the errors its own predictions made (agents/calibration.py), checked against the
+        # measurements that arrive at the predicted times
+        sf = cfg.safety
+        self.calibration = Calibration(sf.p, chi2_scale(sf.p), sf.predicted_steps)
+        self._probes: dict[str, list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]] = {}
         self.gone: set[str] = set()  # neighbours whose controller is known dead
         self._gone_plan: dict[str, tuple[int, ReceivedPlan | None]] = {}
         self.prev: tuple[int, np.ndarray, np.ndarray] | None = None  # (step, states, inputs)
+        # the plan broadcast last, (step, states (N+1, 9)): the promise the next plan keeps
+        self.sent: tuple[int, np.ndarray] | None = None
+        self.budget = budget(cfg)
+        fr = self.ocp.fractions
+        self._taus = np.arange(self.N)[:, None] + np.asarray(fr)[None, :]  # (N, nf), steps
         self.landed_step: int | None = None
         self.deck_offset: np.ndarray | None = None
         self._lead_cache: tuple[int, Prediction] | None = None
@@ -242,6 +257,7 @@ class FollowerAgent:
 
     def observe(self, name: str, t_s: float, z: np.ndarray) -> None:
         """Position measurement (3,) of follower `name` at time t_s (s)."""
+        self._check_probes(name, np.array([t_s]), np.asarray(z, float)[None])
         self.quads[name].update(t_s, z)
         self.last_meas[name] = np.asarray(z, float).copy()
 
@@ -252,8 +268,65 @@ class FollowerAgent:
             for t, z in zip(np.asarray(ts).tolist(), zs, strict=True):
                 self.observe_leader(t, z)
         elif len(ts):
+            self._check_probes(name, np.asarray(ts, float), np.asarray(zs, float))
             self.quads[name].update_many(ts, zs)
             self.last_meas[name] = np.array(zs[-1], float)
+
+    # -- honest prediction sets ---------------------------------------------------------
+    def _probe(self, t: int) -> None:
+        """Predict every flying neighbour at the times whose measurements will tell how
+        wrong the prediction was: one sample ahead (k = 0) and k steps ahead (k = 1 ..
+        safety.predicted_steps)."""
+        live = [n for n in self.neighbours if n not in self.gone and n in self.last_meas
+                and self.quads[n].initialised]
+        if not live or self.cfg.predictor.ekf != "native":  # (the reference filter: as is)
+            return
+        k_max = self.calibration.steps
+        ahead = np.concatenate([[1.0 / self.cfg.predictor.meas_rate],
+                                self.dt * np.arange(1, k_max + 1)])
+        lead = self.leader_prediction(t)
+        for n in live:
+            times, pos, lam = self.quads[n].predict_at(t * self.dt + ahead)
+            rel = pos[0] - lead.pos[0]
+            if rel[2] <= DECK_HEIGHT_MAX and np.hypot(rel[0], rel[1]) <= self.cfg.platform.radius:
+                continue  # resting on the deck: the deck's motion, not a flight to predict
+            cls = self.calibration.motion_class(self._speed(n))
+            self._probes.setdefault(n, []).append((cls, times, pos, lam))
+
+    def _speed(self, name: str) -> float:
+        """The estimated speed of neighbour `name`, m/s."""
+        return float(np.linalg.norm(self.quads[name].state[3:6]))
+
+    def _check_probes(self, name: str, ts: np.ndarray, zs: np.ndarray) -> None:
+        """Score the pending predictions of `name` whose times these measurements meet."""
+        probes = self._probes.get(name)
+        if not probes or not ts.size:
+            return
+        var = self.cfg.predictor.sigma_p ** 2
+        for cls, times, pos, lam in probes:
+            hit = np.abs(times[:, None] - ts[None, :]) < 1e-6
+            for k in np.flatnonzero(hit.any(axis=1)):
+                z = zs[int(np.argmax(hit[k]))]
+                # against a measurement the claimed set widens by its noise
+                self.calibration.record(cls, int(k), float(np.sum((z - pos[k]) ** 2)),
+                                        float(lam[k] + var))
+        # a probe is done once its last time has passed
+        self._probes[name] = [p for p in probes if p[1][-1] > ts[-1] + 1e-6]
+
+    def _honest(self, lam: np.ndarray, names: list[str]) -> np.ndarray:
+        """The lambda_max (n, N+1) of the predictions of `names` with the calibrated factors
+        of each one's motion: the sets the measurements showed hold a share p."""
+        lam = np.asarray(lam, float)
+        var = self.cfg.predictor.sigma_p ** 2
+        cls = np.array([self.calibration.motion_class(self._speed(n)) for n in names])
+        c = self.calibration.factors(cls, lam.shape[-1])
+        return np.maximum(c * (lam + var) - var, 0.01 * lam)
+
+    def _quad_prediction(self, name: str, t: int) -> Prediction:
+        pred = self.quads[name].predict(t * self.dt, self.dt, self.N)
+        lam = self._honest(pred.lam_max[None], [name])[0]
+        cov = np.asarray(pred.pos_cov) * (lam / np.maximum(pred.lam_max, 1e-12))[:, None, None]
+        return Prediction(pos=pred.pos, vel=pred.vel, pos_cov=cov, lam=lam)
 
     def receive(self, plan: ReceivedPlan) -> bool:
         """Store a neighbour's plan (not one of a neighbour whose controller is gone: a copy
@@ -308,7 +381,7 @@ class FollowerAgent:
         horizon, and moved to where the EKF sees it now. Every point is tightened by the
         EKF's covariance.
         """
-        pred = self.quads[name].predict(t * self.dt, self.dt, self.N)
+        pred = self._quad_prediction(name, t)
         deck = self._on_deck(pred, self.leader_prediction(t))
         if deck is not None:  # it had landed: the deck carries it
             return Track(pos=np.asarray(deck.pos), vel=np.asarray(deck.vel),
@@ -357,13 +430,38 @@ class FollowerAgent:
             if name == LEADER:
                 pred = self.leader_prediction(t)
             else:
-                pred = self.quads[name].predict(t * self.dt, self.dt, self.N)
+                pred = self._quad_prediction(name, t)
                 deck = self._on_deck(pred, self.leader_prediction(t))
                 if deck is not None:
                     pred, src_pred = deck, "deck"
         tr = self.collection.track(name, t, pred)
         src = src_pred if tr.age is None else ("plan" if tr.age == 0 else "shift")
         return tr, src
+
+    def _measured(self, name: str, t: int) -> tuple[Track, str]:
+        """A follower neighbour as this follower's own measurements predict it, whatever
+        plan of it is held: the EKF's N-step prediction (src "ekf"), or riding the deck."""
+        pred = self._quad_prediction(name, t)
+        src = "ekf"
+        deck = self._on_deck(pred, self.leader_prediction(t))
+        if deck is not None:
+            pred, src = deck, "deck"
+        n = self.N + 1
+        return Track(pos=np.asarray(pred.pos), vel=np.asarray(pred.vel),
+                     lam=np.asarray(pred.lam_max, float).copy(), predicted=np.ones(n, bool),
+                     age=None), src
+
+    def _outlived(self, name: str, track: Track, t: int) -> tuple[Track, str] | None:
+        """The measured track of a neighbour whose plan has aged past the point where the
+        EKF bounds it more tightly (the plan's spread over the step to fly against the EKF's
+        p-set at its end); None while the plan is the tighter bound."""
+        if track.age is None or track.age < 2 or not self.cfg.safety.compat:
+            return None
+        spread = float(self.budget.spread(track.age, np.array(1.0)))
+        measured = self._measured(name, t)
+        if spread > np.sqrt(chi2_scale(self.cfg.safety.p) * measured[0].lam[1]):
+            return measured
+        return None
 
     def neighbour_tracks(self, t: int) -> list[tuple[Track, str]]:
         """`track` of every neighbour, in order: the live ones' EKF predictions and
@@ -389,6 +487,7 @@ class FollowerAgent:
                 lead = self.leader_prediction(t)
                 p_pos, p_vel, p_lam = QuadPredictor.predict_many(
                     [self.quads[names[i]] for i in need], t * self.dt, self.dt, N)
+                p_lam = self._honest(p_lam, [names[i] for i in need])
                 rel = p_pos[:, 0] - lead.pos[0]
                 # resting on the deck? (the exact test, on the few low over the platform)
                 for r in np.flatnonzero((rel[:, 2] <= DECK_HEIGHT_MAX) & (
@@ -435,6 +534,8 @@ class FollowerAgent:
     def step(self, t: int, x: np.ndarray) -> StepOutput:
         """Algorithm 1 for this follower at step t with measured own state x (9,)."""
         cfg, N = self.cfg, self.N
+        if cfg.predictor.use_ekf:
+            self._probe(t)
         lead, lsrc = self.track(LEADER, t)
         lam_pred = self.leader_prediction(t).lam_max if cfg.predictor.use_ekf else np.zeros(N + 1)
         out_common = {"lam_leader": float(np.max(lam_pred)), "lam_leader0": float(lam_pred[0])}
@@ -465,60 +566,197 @@ class FollowerAgent:
         tracked: list[tuple[int, Track]] = []  # the neighbours constrained along a track
         for j, (name, (tr, src)) in enumerate(zip(self.neighbours, self.neighbour_tracks(t),
                                                   strict=True)):
+            spot = None
+            if src == "shift" and tr.age is not None and tr.age >= 2:
+                # an old plan over the platform: the cell between our spots, if it binds
+                # less than the plan's spread
+                spot = self._spot_cell(name, x, tr, lead, centre, tr.age)
+                if spot is None:
+                    tr, src = self._outlived(name, tr, t) or (tr, src)
+                else:
+                    src = "spot"
             sources[name] = src
-            if src == "ekf" and sf.unheard == "cell":
+            if spot is not None or (src == "ekf" and sf.unheard == "cell"):
                 # known from measurements only: keep to my side of our buffered bisector
-                buffer = 0.5 * (sf.R + sf.margin) + np.sqrt(chi2_scale(sf.p) * tr.lam[0])
-                c_cell, rad = cell_sphere(x[:3], tr.pos[0], buffer, sf.c_z, sf.keep_right)
+                cell = spot or self._spot_cell(name, x, tr, lead, centre)
+                if cell is None:
+                    buffer = self.budget.cell_buffer() + np.sqrt(chi2_scale(sf.p) * tr.lam[0])
+                    c_cell, rad = cell_sphere(x[:3], tr.pos[0], buffer, sf.c_z, sf.keep_right)
+                else:
+                    c_cell, rad = cell
                 nb_pos[j] = c_cell
                 # over the first steps only: the cell is redrawn at every step, and holding
                 # the whole horizon inside today's cell would stall the approach
-                nb_rad[j] = np.where(np.arange(N) < sf.predicted_steps, rad, 0.0)[:, None]
+                nb_rad[j] = np.where(np.arange(N) < sf.cell_steps, rad, 0.0)[:, None]
                 continue
             tracked.append((j, tr))
+        own_pos, own_rad = self._promise(t)
         if tracked:  # all at once: 23 neighbours' points and radii in a few array operations
             idx = [j for j, _ in tracked]
-            nb_pos[idx] = hermite_points(np.stack([tr.pos for _, tr in tracked]),
-                                         np.stack([tr.vel for _, tr in tracked]), fr, self.dt)
-            predicted = np.stack([tr.predicted for _, tr in tracked])
-            lam_k = np.stack([tr.lam for _, tr in tracked])
-            # a step is predicted when either of its end points comes from the EKF
-            pred = np.logical_or(predicted[:, :-1], predicted[:, 1:])
-            lam = np.where(pred & sf.tighten, np.maximum(lam_k[:, :-1], lam_k[:, 1:]), 0.0)
-            rad = tightened_radius(sf.R, lam, sf.p, sf.margin)
-            # Beyond predicted_steps an EKF prediction is too uncertain to constrain against
-            # (its tightened set would swallow the platform); the receding horizon replans.
-            far = pred & (np.arange(N) >= sf.predicted_steps)
-            nb_rad[idx] = np.where(far, 0.0, rad)[:, :, None]
+            nb_pos[idx], nb_rad[idx] = self._radii(x, [tr for _, tr in tracked], own_pos)
         xref = follower_reference(lead.pos, lead.vel, self.spot,
                                   cfg.follower.reference_velocity == "leader")
         u_prev = self.prev[2][min(t - self.prev[0], N - 1)] if self.prev is not None else None
         self._nb = (nb_pos, nb_rad, centre)  # what a fallback plan is checked against
         ocp, s_pos, s_rad, relevant, unverified = self._select(t, x, nb_pos, nb_rad)
-        sol = ocp.solve(x, xref, centre, s_pos, s_rad, u_prev=u_prev)
+        promise = {"own_pos": own_pos, "own_rad": own_rad}
+        sol = ocp.solve(x, xref, centre, s_pos, s_rad, u_prev=u_prev, **promise)
         if unverified is not None and not (sol.ok and self._keeps(sol.states, unverified[0])):
             # a neighbour left out would bind (or the solve failed): the full problem after all
             self.selection.escalated += 1
             first = sol
             ocp, s_pos, s_rad = self._grow(nb_pos, nb_rad, unverified[1])
-            sol = ocp.solve(x, xref, centre, s_pos, s_rad, u_prev=u_prev)
+            sol = ocp.solve(x, xref, centre, s_pos, s_rad, u_prev=u_prev, **promise)
             sol = _after(first, sol)
         # On a wall clock a retry that cannot finish before the deadline only makes the
         # step late; in lockstep the rule must not depend on time (runs are reproducible).
         retry_budget = (RETRY_BUDGET_FRAC * cfg.runtime.deadline_frac * self.dt
                         if cfg.runtime.clock == "realtime"
                         else float("inf"))
-        if not sol.ok and sol.solve_s < retry_budget:
-            # A warm start can mislead the solver after the constraints moved (a cell turns,
-            # a neighbour swerves): its shifted multipliers belong to another problem. One
-            # cold retry recovers most of these before the fallback ladder is needed.
-            first = sol
-            ocp.reset_warm_start()
-            sol = ocp.solve(x, xref, centre, s_pos, s_rad, u_prev=u_prev)
-            sol = _after(first, sol)
+        def again(sol: Solution, cold: bool) -> Solution:
+            if cold:
+                ocp.reset_warm_start()
+            elif not ocp.resume():
+                return sol
+            return _after(sol, ocp.solve(x, xref, centre, s_pos, s_rad, u_prev=u_prev,
+                                         **promise))
+
+        # A solve that ran out of iterations is solved on from where it stopped (the
+        # iterations restart the barrier: a stalled dual tail often converges then); then
+        # once cold (a warm start can mislead the solver after the constraints moved, a cell
+        # turns, a neighbour swerves), solved on too. The sequential first iteration, a
+        # handshake before the fleet moves, gets more (a first plan is the promise every
+        # later one keeps).
+        resumes = cfg.solver.first_resumes if t == 0 else cfg.solver.resumes
+        for cold in [False] * resumes + [True] + [False] * resumes:
+            if sol.ok or sol.solve_s >= retry_budget:
+                break
+            sol = again(sol, cold)
         sol = self._injected(sol)
         out_common.update(relevant=relevant, slots=ocp.nb)
-        return self._decide(t, x, sol, err, sources, out_common)
+        out = self._decide(t, x, sol, err, sources, out_common)
+        self.sent = (t, out.plan)
+        return out
+
+    def _spot_cell(self, name: str, x: np.ndarray, track: Track, lead: Track,
+                   centre: np.ndarray, age: int | None = None
+                   ) -> tuple[np.ndarray, float] | None:
+        """On the deck, a cell between our landing spots instead of between our positions.
+
+        Two followers that cannot hear each other settle side by side on spots 1.5 m apart,
+        but a cell drawn between their estimated positions carries both estimates' errors
+        and does not leave them room. When both are over the platform and each is on its
+        own spot's side of the plane bisecting the two spots, they keep to those sides
+        instead: the plane is known to both but for their estimates of the platform, so its
+        buffer carries the platform estimate's share alone. It moves with the platform over
+        the horizon (centre: (N, nf, 2) platform positions at the constraint points).
+        None where the rule does not apply (the positions' cell is used), or, against a plan
+        of `age`, where the plan's spread is the tighter bound.
+        """
+        sf, pc = self.cfg.safety, self.cfg.platform
+        other = self._spots.get(name)
+        if other is None or not np.any(other != self.spot):
+            return None
+        axis = (self.spot - other)[:2]
+        n = np.array([axis[0], axis[1], 0.0]) / np.linalg.norm(axis)
+        mid = 0.5 * (self.spot + other)
+        plat = lead.pos[0]
+        mine = float(n @ (x[models.QPOS] - plat - mid))
+        theirs = float(-n @ (track.pos[0] - plat - mid))
+        over = [np.hypot(*(p - plat)[:2]) <= pc.radius for p in (x[models.QPOS], track.pos[0])]
+        if mine < 0.0 or theirs < 0.0 or not all(over):
+            return None
+        # the platform estimate's share at every constraint point (it grows with the
+        # lookahead), the larger of a step's two ends
+        lam = np.maximum(lead.lam[:-1], lead.lam[1:])[:, None]
+        share = np.sqrt(chi2_scale(sf.p) * lam)
+        if age is not None and float(self.budget.spread(age, np.array(1.0))) <= share[0, 0]:
+            return None  # the plan's tube is the tighter bound
+        buffer = self.budget.cell_buffer() + share
+        # already inside the buffer: the plane where I stand (I may not come closer)
+        offset = np.minimum(buffer, mine - 0.01)[..., None]
+        pts = np.zeros((*centre.shape[:-1], 3))
+        pts[..., :2] = centre
+        return plane_sphere(n, pts + mid + offset * n, sf.c_z)
+
+    def _promise(self, t: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """The plan broadcast last at this step's constraint points, (N, nf, 3), and how far
+        from it the new plan may be, (N, nf) m (the compatibility radius; unbound where the
+        old plan ends). None before the first plan."""
+        if self.sent is None or not self.cfg.safety.compat:
+            return None, None
+        step, states = self.sent
+        b = t - step
+        if b < 0 or b >= self.N:
+            return None, None
+        old = np.vstack([states[b:], np.repeat(states[-1:], b, 0)])
+        pos = hermite_points(old[:, models.QPOS], old[:, models.QVEL], self.ocp.fractions,
+                             self.dt)
+        # the old plan reaches old step N-1, i.e. this plan's step N-1-b
+        covered = self._taus + b <= self.N
+        return pos, np.where(covered, self.budget.compat(self._taus), UNBOUND)
+
+    def _radii(self, x: np.ndarray, tracks: list[Track], own_pos: np.ndarray | None
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """The constraint points (n, N, nf, 3) and collision radii (n, N, nf) against
+        neighbours followed along a track (a plan, shifted, or predicted).
+
+        A point from a plan of age a is avoided by the separation budget's radius for that
+        age; a point from the EKF by the same budget without the plan terms plus its
+        tightening sqrt(s lambda_max(P)), and not at all beyond `safety.predicted_steps`
+        (its set would swallow the platform; the receding horizon replans).
+        """
+        sf, N, bud = self.cfg.safety, self.N, self.budget
+        fr, taus = self.ocp.fractions, self._taus
+        pos = hermite_points(np.stack([tr.pos for tr in tracks]),
+                             np.stack([tr.vel for tr in tracks]), fr, self.dt)
+        predicted = np.stack([tr.predicted for tr in tracks])
+        lam_k = np.stack([tr.lam for tr in tracks])
+        # a step is predicted when either of its end points comes from the EKF
+        pred = np.logical_or(predicted[:, :-1], predicted[:, 1:])
+        lam = np.where(pred & sf.tighten, np.maximum(lam_k[:, :-1], lam_k[:, 1:]), 0.0)
+        far = pred & (np.arange(N) >= sf.predicted_steps)
+        chord = self._chords(x, tracks, pos, own_pos, ~far)
+        rad = np.empty(pos.shape[:3])
+        for age in {tr.age for tr in tracks}:
+            sel = [i for i, tr in enumerate(tracks) if tr.age == age]
+            plan = bud.radius(age, taus, chord[sel])
+            ekf = bud.radius(None, taus, chord[sel]) + np.sqrt(
+                chi2_scale(sf.p) * lam[sel])[:, :, None]
+            rad[sel] = np.where(pred[sel][:, :, None], ekf, plan)
+        return pos, np.where(far[:, :, None], 0.0, rad)
+
+    def _chords(self, x: np.ndarray, tracks: list[Track], pos: np.ndarray,
+                own_pos: np.ndarray | None, steps: np.ndarray) -> np.ndarray:
+        """The relative displacement between consecutive constraint points against each
+        neighbour, (n, N, nf) m, the larger of a point's two segments (a segment to a point
+        of a step that is not constrained, `steps` (n, N) False, does not count).
+
+        From the old plans (this follower's last broadcast one, the neighbour's track),
+        widened at both ends by how far each may have left them when the segment is flown
+        (the compatibility radius and the neighbour's spread within one step: the dip is
+        sized for the step in which it is flown, as every later step sizes its own);
+        without an own plan, by this follower's speed bound.
+        """
+        n, bud, fc = len(tracks), self.budget, self.cfg.follower
+        fr = np.asarray(self.ocp.fractions)
+        pts = pos.reshape(n, -1, 3)
+        start = np.stack([tr.pos[0] for tr in tracks])[:, None]
+        nb_path = np.concatenate([start, pts], axis=1)  # (n, 1 + N nf, 3)
+        if own_pos is None:
+            v_max = math.hypot(fc.vxy_max, fc.vxy_max, max(-fc.vz_min, fc.vz_max))
+            seg = np.linalg.norm(np.diff(nb_path, axis=1), axis=-1) + v_max * bud.h
+        else:
+            own = np.concatenate([x[None, models.QPOS], own_pos.reshape(-1, 3)])
+            seg = np.linalg.norm(np.diff(own[None] - nb_path, axis=1), axis=-1)
+            seg = seg + 2.0 * float(bud.compat(fr).max())
+        wide = np.array([2.0 * float(bud.spread(tr.age, fr).max()) if tr.age is not None
+                         else 0.0 for tr in tracks])
+        seg = seg + wide[:, None]
+        on = np.repeat(steps, pos.shape[2], axis=1)  # (n, N nf) per point
+        nxt = np.where(np.concatenate([on[:, 1:], on[:, -1:] & False], axis=1),
+                       np.concatenate([seg[:, 1:], seg[:, -1:]], axis=1), 0.0)
+        return np.maximum(seg, nxt).reshape(n, self.N, -1)
 
     def _injected(self, sol: Solution) -> Solution:
         """solver.inject_*: turn this solve into a failure or an overrun (tests of the
@@ -652,6 +890,7 @@ class FollowerAgent:
         stats = {"solve_ms": sol.solve_s * 1e3, "solve_cpu_ms": sol.cpu_s * 1e3,
                  "iterations": sol.iterations,
                  "solver_status": sol.solver_status, "max_slack": sol.max_slack,
+                 "compat_slack": sol.compat_slack,
                  "landing_error": err, "sources": sources, **common}
         if sol.ok and np.all(np.isfinite(sol.u0)):
             self.prev = (t, sol.states, sol.inputs)
@@ -660,8 +899,8 @@ class FollowerAgent:
         limit = self.cfg.solver.max_shift_steps
         if any(v == "ekf" for k, v in sources.items() if k != LEADER):
             # a plan is checked against a neighbour known only from measurements over its
-            # first predicted_steps: past those it is not flown blind, the vehicle brakes
-            limit = min(limit, self.cfg.safety.predicted_steps - 1)
+            # first cell_steps: past those it is not flown blind, the vehicle brakes
+            limit = min(limit, self.cfg.safety.cell_steps - 1)
         ladder: list[tuple[str, np.ndarray, np.ndarray]] = []
         if self.prev is not None and t - self.prev[0] <= limit:
             shifted = shifted_plan(self.prev[1], self.prev[2], t - self.prev[0])

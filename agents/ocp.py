@@ -24,13 +24,21 @@ import numpy as np
 from agents import models
 from agents.codegen import compiled_library, fingerprint
 from agents.config import Config
-from agents.constraints import h_c
+from agents.constraints import h_c, hermite_point
 
 STATUS_OPTIMAL = "optimal"
 STATUS_ACCEPTABLE = "acceptable"
 STATUS_FAILED = "failed"
 
 FAR = 1e3  # position of an unused neighbour slot, m
+UNBOUND = 1e3  # a compatibility radius that binds nothing, m
+# per stage, one slack of each kind (exact L1 penalty): collision, funnel, compatibility, and
+# the speed bounds (soft: a drifted start at a bound with the attitude still turning must not
+# make the problem infeasible)
+SLACK_COL, SLACK_HC, SLACK_CMP, SLACK_V = range(4)
+N_SLACKS = 4
+HERMITE = 3  # safety.intersample_order of the cubic Hermite inner points
+
 
 
 @dataclass(frozen=True)
@@ -44,11 +52,16 @@ class Solution:
     solve_s: float
     iterations: int
     violation: float
-    max_slack: float
+    max_slack: float  # the largest slack of the collision and funnel constraints, m
     solver_status: str
     # CPU time of the solving thread: solve_s is wall time, which on a shared machine also
     # counts the time other processes held the core
     cpu_s: float = float("nan")
+    # the largest slack of the compatibility constraints (how far the plan left the promise
+    # of the plan broadcast before it), m
+    compat_slack: float = 0.0
+    # every stage's slacks (N+1, 3): collision, funnel, compatibility, m (None: no slacks)
+    slacks: np.ndarray | None = None
 
     @property
     def ok(self) -> bool:
@@ -81,8 +94,10 @@ _NOT_IN_NLP = {
                  "start_height_step"),
     "leader": ("speed", "heading", "turn_rate"),
     "platform": ("spot_radius", "assignment", "r_safe", "rings", "landing_order"),
-    "safety": ("p", "predicted_steps", "tighten", "unheard", "keep_right", "neighbour_slots",
-               "selection_margin"),
+    "safety": ("p", "predicted_steps", "cell_steps", "tighten", "unheard", "keep_right",
+               "neighbour_slots", "selection_margin", "compat", "compat_steps", "margin", "R"),
+    "solver": ("resumes", "first_resumes", "inject_failures", "inject_timeouts", "max_shift_steps",
+               "max_fallback_steps", "accept_violation"),
 }
 
 
@@ -219,6 +234,7 @@ class _StageNLP:
         feasible = viol <= self.accept_violation
         status = (STATUS_FAILED if not feasible else
                   STATUS_OPTIMAL if success else STATUS_ACCEPTABLE)
+        self._last = wv.copy() if np.all(np.isfinite(wv)) else None
         if feasible or viol < float("inf"):
             # A failed but finite solve still ends near a good plan: warm-start the next one
             # from its last iterate rather than from a cold hover guess.
@@ -228,12 +244,17 @@ class _StageNLP:
         else:
             self._guess, self._lam_g = None, None
         slack = self._slacks(wv)
+        if slack.shape[1]:
+            safety, compat = slack[:, [SLACK_COL, SLACK_HC]], slack[:, SLACK_CMP]
+        else:  # a problem without slacks (the leader's)
+            safety = compat = slack
         return Solution(
             status=status, u0=inputs[0, : self.nu_phys].copy(),
             states=states[:, : self.nx_phys].copy(),
             inputs=inputs[:, : self.nu_phys].copy(), solve_s=solve_s, iterations=iters,
-            violation=viol, max_slack=float(slack.max(initial=0.0)), solver_status=solver_status,
-            cpu_s=cpu_s)
+            violation=viol, max_slack=float(safety.max(initial=0.0)),
+            solver_status=solver_status, cpu_s=cpu_s,
+            compat_slack=float(compat.max(initial=0.0)), slacks=slack)
 
     def _stats(self) -> tuple[str, bool, int]:
         """(return status, success, iterations) of the last solve."""
@@ -247,17 +268,29 @@ class _StageNLP:
     def reset_warm_start(self) -> None:
         self._guess, self._lam_g = None, None
 
+    def resume(self) -> bool:
+        """Start the next solve where the last one stopped (the same step's problem solved
+        on, e.g. a cold solve that ran out of iterations); False without a finite iterate."""
+        last = getattr(self, "_last", None)
+        if last is None:
+            return False
+        self._guess, self._lam_g = last.copy(), None
+        return True
+
 
 class FollowerOCP(_StageNLP):
     """Problem 2 for a follower: track p_l + c_i under the funnel and the inter-agent ellipsoids.
 
     Parameters fed per solve (shapes in `solve`): the measured state, the reference, the
-    platform centre at every constraint point and, per neighbour slot, its positions and
-    collision radius at every constraint point (radius 0 disables a slot).
+    platform centre at every constraint point, per neighbour slot its positions and
+    collision radius at every constraint point (radius 0 disables a slot), and the plan this
+    follower broadcast last with the radius it promised to stay within at every constraint
+    point (the compatibility constraint, docs/CONCEPTS.md "Why two followers keep R").
 
     Stage layout (fatrop-friendly, every constraint local to its stage):
     x_k = quadrotor state (9), u_k = [T, phi_ref, theta_ref, psi_rate_ref, slack_col,
-    slack_hc]; the terminal x_N carries its own two slacks (it has no input). Node k's
+    slack_hc, slack_compat, slack_speed]; the terminal x_N carries its own four slacks (it
+    has no input). Node k's
     constraints and those of the points inside step k use the slacks of stage k. (Held as
     states, 11 instead of 9, the slacks cost a fifth more per fatrop iteration: its Riccati
     recursion runs on the state size.) The points inside step k (fractions < 1) are Taylor
@@ -275,7 +308,7 @@ class FollowerOCP(_StageNLP):
         self.nx_phys, self.nu_phys = nq, models.Q_NU
         # the slacks of stage k (every safety constraint of node k and of step k's inner
         # points) are inputs of stage k: the Riccati recursion runs on 9 states, not 11
-        self.nx, self.nu, self.nx_last = nq, self.nu_phys + 2, nq + 2
+        self.nx, self.nu, self.nx_last = nq, self.nu_phys + N_SLACKS, nq + N_SLACKS
         self.fractions = tuple((i + 1) / sf.intersample for i in range(sf.intersample))
         nf = len(self.fractions)
         qp = models.QuadParams()
@@ -289,7 +322,10 @@ class FollowerOCP(_StageNLP):
         P_nb = ca.SX.sym("nbpos", 3, N * nf * max(nb, 1))
         P_rad = ca.SX.sym("nbrad", N * nf * max(nb, 1))
         P_up = ca.SX.sym("u_prev", self.nu_phys)
-        p = ca.vertcat(P_x0, ca.vec(P_ref), ca.vec(P_ctr), ca.vec(P_nb), P_rad, P_up)
+        P_own = ca.SX.sym("ownpos", 3, N * nf)  # the plan broadcast last, at these points
+        P_cmp = ca.SX.sym("ownrad", N * nf)  # how far from it this plan may be, m
+        p = ca.vertcat(P_x0, ca.vec(P_ref), ca.vec(P_ctr), ca.vec(P_nb), P_rad, P_up,
+                       ca.vec(P_own), P_cmp)
 
         Q = ca.diag(ca.DM(fc.q))
         X = [ca.SX.sym(f"X{k}", self.nx if k < N else self.nx_last) for k in range(N + 1)]
@@ -305,7 +341,7 @@ class FollowerOCP(_StageNLP):
             ubg.append(np.full(n, hi))
             eq.extend([is_eq] * n)
 
-        def safety(pos, col, s_col, s_hc):
+        def safety(pos, col, s_col, s_hc, s_cmp):
             # The margin inflates the funnel height (h_s + margin): it guards the rim and the
             # obstacles around the platform but vanishes on the deck, where the spot is.
             add(h_c(pos, P_ctr[:, col], pc.h_s + sf.hc_margin, pc.beta, pc.radius, lib=ca)
@@ -319,42 +355,71 @@ class FollowerOCP(_StageNLP):
                 # keeps the interior-point iterations well scaled.
                 dist = ca.sqrt(d[0, :] ** 2 + d[1, :] ** 2 + (cz * d[2, :]) ** 2 + 1e-6)
                 add(dist.T - P_rad[idx] + s_col, 0.0, np.inf, False)
+            # compatibility: within the promised radius of the plan broadcast last (a convex
+            # ball; an unset point has a radius far beyond any reach)
+            e = pos - P_own[:, col]
+            add(P_cmp[col] + s_cmp - ca.sqrt(ca.dot(e, e) + 1e-6), 0.0, np.inf, False)
+
+        # the exact penalties: a follower keeps its own collision, funnel and speed bounds
+        # before its promise to the others (the promise then breaks by what it costs them)
+        weights = rho * np.ones(N_SLACKS)
+        weights[SLACK_CMP] = rho * sf.compat_weight
+        v_mid = np.array([0.0, 0.0, 0.5 * (fc.vz_max + fc.vz_min)])
+        v_half = np.array([fc.vxy_max, fc.vxy_max, 0.5 * (fc.vz_max - fc.vz_min)])
+
+        def speed(v, s_v):
+            # |v - v_mid| <= v_half + s_v per axis (convex, smooth)
+            d = v - v_mid
+            add(v_half + s_v - ca.sqrt(d * d + 1e-6), 0.0, np.inf, False)
 
         for k in range(N + 1):
             xk = X[k][:nq]
-            holder = X[k] if k == N else U[k]  # whose last two entries are stage k's slacks
-            s_col, s_hc = holder[-2], holder[-1]
+            holder = X[k] if k == N else U[k]  # whose last entries are stage k's slacks
+            slacks = holder[holder.shape[0] - N_SLACKS:]
+            s_col, s_hc, s_cmp = slacks[SLACK_COL], slacks[SLACK_HC], slacks[SLACK_CMP]
             e = xk - P_ref[:, k]
-            cost += ca.dot(e, Q @ e) + rho * (s_col + s_hc)
+            cost += ca.dot(e, Q @ e) + ca.dot(weights, slacks)
             w.append(X[k])
             if k == N:
-                safety(xk[0:3], (N - 1) * nf + nf - 1, s_col, s_hc)
+                safety(xk[0:3], (N - 1) * nf + nf - 1, s_col, s_hc, s_cmp)
+                speed(xk[models.QVEL], slacks[SLACK_V])
                 break
             w.append(U[k])
             uk = U[k][: self.nu_phys]
             if k == 0:
                 add(xk - P_x0, 0.0, 0.0, True)
-            nxt = F(xk, uk) if k < N - 1 else ca.vertcat(F(xk, uk), U[k][self.nu_phys:])
+            x_next = F(xk, uk)
+            nxt = x_next if k < N - 1 else ca.vertcat(x_next, U[k][self.nu_phys:])
             add(X[k + 1] - nxt, 0.0, 0.0, True)
             if k > 0:  # node k is the end point of step k-1
-                safety(xk[0:3], (k - 1) * nf + nf - 1, s_col, s_hc)
+                safety(xk[0:3], (k - 1) * nf + nf - 1, s_col, s_hc, s_cmp)
+                speed(xk[models.QVEL], slacks[SLACK_V])
             a = rhs(xk, uk)[models.QVEL] if sf.intersample_order == 2 else 0
             for fi, fr in enumerate(self.fractions[:-1]):
-                h = fr * dt
-                safety(xk[0:3] + h * xk[3:6] + 0.5 * h * h * a, k * nf + fi, s_col, s_hc)
+                if sf.intersample_order == HERMITE:
+                    # the cubic Hermite point of the step's end points, the step's end from
+                    # the model (so the point is a function of stage k alone): the very
+                    # point the neighbours interpolate from the broadcast plan
+                    pos = hermite_point(xk[models.QPOS], xk[models.QVEL],
+                                        x_next[models.QPOS], x_next[models.QVEL], fr, dt)
+                else:
+                    h = fr * dt
+                    pos = xk[0:3] + h * xk[3:6] + 0.5 * h * h * a
+                safety(pos, k * nf + fi, s_col, s_hc, s_cmp)
             if rate_w > 0:
                 du = uk - (P_up if k == 0 else U[k - 1][: self.nu_phys])
                 cost += rate_w * ca.dot(du, du)
 
         g_ = qp.g
-        xlo = np.array([-np.inf, -np.inf, 0.0, -fc.vxy_max, -fc.vxy_max, fc.vz_min,
-                        -fc.tilt_max, -fc.tilt_max, -np.inf, 0.0, 0.0])
-        xhi = np.array([np.inf, np.inf, np.inf, fc.vxy_max, fc.vxy_max, fc.vz_max,
-                        fc.tilt_max, fc.tilt_max, np.inf, np.inf, np.inf])
-        ulo = np.array([fc.thrust_min_g * g_, -fc.tilt_max, -fc.tilt_max, -fc.yaw_rate_max,
-                        0.0, 0.0])
-        uhi = np.array([fc.thrust_max_g * g_, fc.tilt_max, fc.tilt_max, fc.yaw_rate_max,
-                        np.inf, np.inf])
+        # the speed bounds are the soft rows above
+        xlo = np.array([-np.inf, -np.inf, 0.0, -np.inf, -np.inf, -np.inf,
+                        -fc.tilt_max, -fc.tilt_max, -np.inf] + [0.0] * N_SLACKS)
+        xhi = np.array([np.inf, np.inf, np.inf, np.inf, np.inf, np.inf,
+                        fc.tilt_max, fc.tilt_max, np.inf] + [np.inf] * N_SLACKS)
+        ulo = np.array([fc.thrust_min_g * g_, -fc.tilt_max, -fc.tilt_max, -fc.yaw_rate_max]
+                       + [0.0] * N_SLACKS)
+        uhi = np.array([fc.thrust_max_g * g_, fc.tilt_max, fc.tilt_max, fc.yaw_rate_max]
+                       + [np.inf] * N_SLACKS)
         self.ulo, self.uhi = ulo[: self.nu_phys], uhi[: self.nu_phys]
         # The measured state is fixed by the initial equality; free its bounds so a disturbed
         # start slightly outside the box stays feasible.
@@ -376,14 +441,20 @@ class FollowerOCP(_StageNLP):
 
     def solve(self, x0: np.ndarray, xref: np.ndarray, centre: np.ndarray,
               nb_pos: np.ndarray, nb_rad: np.ndarray, u_prev: np.ndarray | None = None,
-              guess: np.ndarray | None = None) -> Solution:
+              guess: np.ndarray | None = None, own_pos: np.ndarray | None = None,
+              own_rad: np.ndarray | None = None) -> Solution:
         """One solve.
 
         x0: (9,) measured state; xref: (N+1, 9) reference; centre: (N, nf, 2) platform
         centre at the constraint points (fractions of every step); nb_pos: (nb, N, nf, 3)
-        neighbour positions; nb_rad: (nb, N, nf) collision radii, m (0 = slot unused).
+        neighbour positions; nb_rad: (nb, N, nf) collision radii, m (0 = slot unused);
+        own_pos: (N, nf, 3) the plan broadcast last at the same points and own_rad (N, nf)
+        how far from it this plan may be, m (None: no promise to keep, e.g. the first plan;
+        a radius of UNBOUND or more frees a point).
         """
         N, nf = self.N, len(self.fractions)
+        if own_pos is None or own_rad is None:
+            own_pos, own_rad = np.zeros((N, nf, 3)), np.full((N, nf), UNBOUND)
         nbs = max(self.nb, 1)
         if self.nb == 0:
             nb_pos = np.full((1, N, nf, 3), FAR)
@@ -395,6 +466,7 @@ class FollowerOCP(_StageNLP):
             centre.reshape(N * nf, 2).ravel(),
             nb_pos.reshape(nbs * N * nf, 3).ravel(),
             nb_rad.reshape(nbs * N * nf), u_prev,
+            own_pos.reshape(N * nf, 3).ravel(), np.minimum(own_rad, UNBOUND).reshape(N * nf),
         ])
         if guess is None:
             guess = self._guess if self._guess is not None else self.hover_guess(x0)

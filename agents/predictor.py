@@ -563,12 +563,15 @@ class _AxisCV:
     which a follower with 23 neighbours pays for every measurement sample.
     """
 
-    __slots__ = ("a", "b", "c", "p", "q", "r", "v")
+    __slots__ = ("a", "adapt", "b", "c", "p", "q", "q_range", "r", "v")
 
-    def __init__(self, p: list[float], r: float, q: float, pv: float) -> None:
+    def __init__(self, p: list[float], r: float, q: float, pv: float,
+                 q_range: tuple[float, float] | None = None, adapt: float = 0.0) -> None:
         self.p, self.v = p, [0.0, 0.0, 0.0]
         self.a, self.b, self.c = r, 0.0, pv
         self.r, self.q = r, q
+        self.q_range = q_range or (q, q)
+        self.adapt = adapt
 
     def state(self) -> np.ndarray:
         """[p, v], (6,)."""
@@ -594,6 +597,12 @@ class _AxisCV:
         k0, k1 = a / s, b / s
         p, v = self.p, self.v
         y0, y1, y2 = z0 - p[0], z1 - p[1], z2 - p[2]
+        if self.adapt:
+            # the white-acceleration density follows the innovations: larger while they
+            # exceed what the filter expects (a manoeuvre), smaller while they fall short
+            nis = (y0 * y0 + y1 * y1 + y2 * y2) / (3.0 * s)
+            lo, hi = self.q_range
+            self.q = min(max(self.q * math.exp(self.adapt * (nis - 1.0)), lo), hi)
         self.p = [p[0] + k0 * y0, p[1] + k0 * y1, p[2] + k0 * y2]
         self.v = [v[0] + k1 * y0, v[1] + k1 * y1, v[2] + k1 * y2]
         m = 1.0 - k0  # (I - K H) = [[m, 0], [-k1, 1]]
@@ -613,7 +622,8 @@ class QuadPredictor(_PredictorBase):
     _dim_z = 3
 
     def __init__(self, sigma_p: float = 0.1, q_acc: float = 0.5, p0_var: float = 1.0,
-                 ekf: str = "native") -> None:
+                 ekf: str = "native", q_range: tuple[float, float] | None = None,
+                 q_adapt: float = 0.0) -> None:
         for name, val in (("sigma_p", sigma_p), ("p0_var", p0_var)):
             if not (math.isfinite(val) and val > 0.0):
                 raise ValueError(f"{name} must be positive, got {val}")
@@ -622,6 +632,9 @@ class QuadPredictor(_PredictorBase):
         self.sigma_p = float(sigma_p)
         self.q_acc = float(q_acc)
         self.p0_var = float(p0_var)
+        # the native filter's density adapts within q_range at this rate per sample (0: fixed)
+        self.q_range = q_range
+        self.q_adapt = float(q_adapt)
         self._cv_cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
         super().__init__(ekf)
         self._ekf.R = sigma_p**2 * np.eye(3)
@@ -650,7 +663,8 @@ class QuadPredictor(_PredictorBase):
         """The per-axis filter's update with a checked sample (it starts the filter)."""
         f = self._axis
         if f is None:
-            self._axis = _AxisCV([z0, z1, z2], self.sigma_p**2, self.q_acc, self.p0_var)
+            self._axis = _AxisCV([z0, z1, z2], self.sigma_p**2, self.q_acc, self.p0_var,
+                                 self.q_range, self.q_adapt)
             self._t = t
             return
         assert self._t is not None
@@ -698,6 +712,19 @@ class QuadPredictor(_PredictorBase):
         a = f.a + 2.0 * tau * f.b + tau * tau * f.c + f.q * tau**3 / 3.0
         cov = a[:, None, None] * np.eye(3)
         return Prediction(pos=pos, vel=vel, pos_cov=cov, lam=a)
+
+    def predict_at(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The open-loop prediction at the given times (s, none before the filter's):
+        (times (n,), positions (n, 3), lambda_max (n,)). Native per-axis filter only; the
+        generic filter's prediction for the others."""
+        times = np.asarray(times, float)
+        f = self._axis
+        if f is None or self._t is None:
+            raise ValueError("predict_at needs a started native filter")
+        tau = np.maximum(times - self._t, 0.0)
+        pos = np.array(f.p) + tau[:, None] * np.array(f.v)
+        lam = f.a + 2.0 * tau * f.b + tau * tau * f.c + f.q * tau**3 / 3.0
+        return times, pos, lam
 
     @staticmethod
     def predict_many(preds: list[QuadPredictor], t_now: float, dt: float,
