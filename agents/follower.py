@@ -242,6 +242,7 @@ class FollowerAgent:
         self.prev: tuple[int, np.ndarray, np.ndarray] | None = None  # (step, states, inputs)
         # the plan broadcast last, (step, states (N+1, 9)): the promise the next plan keeps
         self.sent: tuple[int, np.ndarray] | None = None
+        self.reanchored = 0  # steps an autopilot's vehicle was found off its tracking bound
         self.budget = budget(cfg)
         fr = self.ocp.fractions
         self._taus = np.arange(self.N)[:, None] + np.asarray(fr)[None, :]  # (N, nf), steps
@@ -556,6 +557,8 @@ class FollowerAgent:
             return StepOutput(MODE_LANDED, None, plan, landing_error=err,
                               sources={LEADER: lsrc}, **out_common)
 
+        x_meas, x = x, self._start(t, x)
+        self._t_now = t
         sources = {LEADER: lsrc}
         nf = len(self.ocp.fractions)
         fr = self.ocp.fractions
@@ -570,7 +573,7 @@ class FollowerAgent:
             if src == "shift" and tr.age is not None and tr.age >= 2:
                 # an old plan over the platform: the cell between our spots, if it binds
                 # less than the plan's spread
-                spot = self._spot_cell(name, x, tr, lead, centre, tr.age)
+                spot = self._spot_cell(name, x_meas, tr, lead, centre, tr.age)
                 if spot is None:
                     tr, src = self._outlived(name, tr, t) or (tr, src)
                 else:
@@ -578,10 +581,11 @@ class FollowerAgent:
             sources[name] = src
             if spot is not None or (src == "ekf" and sf.unheard == "cell"):
                 # known from measurements only: keep to my side of our buffered bisector
-                cell = spot or self._spot_cell(name, x, tr, lead, centre)
+                cell = spot or self._spot_cell(name, x_meas, tr, lead, centre)
                 if cell is None:
                     buffer = self.budget.cell_buffer() + np.sqrt(chi2_scale(sf.p) * tr.lam[0])
-                    c_cell, rad = cell_sphere(x[:3], tr.pos[0], buffer, sf.c_z, sf.keep_right)
+                    c_cell, rad = cell_sphere(x_meas[:3], tr.pos[0], buffer, sf.c_z,
+                                              sf.keep_right)
                 else:
                     c_cell, rad = cell
                 nb_pos[j] = c_cell
@@ -637,6 +641,36 @@ class FollowerAgent:
         out = self._decide(t, x, sol, err, sources, out_common)
         self.sent = (t, out.plan)
         return out
+
+    def _start(self, t: int, x: np.ndarray) -> np.ndarray:
+        """The state the OCP plans from: the measured one, or, under an autopilot, the
+        plan's own (nominal) state.
+
+        An autopilot flies x̂*(1|t) with its own controllers, and its vehicle is off the
+        MPC's model by a tracking error that its controllers keep bounded: planning from
+        the plan's own state keeps the plans consistent (the last plan, shifted, is a
+        candidate of the next: no start drift), and the bound on how far the vehicle is
+        from its plan (`autopilot.tracking_m`) sizes the separation budget. A vehicle found
+        farther than that from its plan is planned from where it is (re-anchored, counted).
+        """
+        if (self.cfg.plant.kind != "autopilot" or self.sent is None
+                or not self.cfg.safety.compat):
+            return x
+        step, states = self.sent
+        if t - step != 1:
+            return x
+        nominal = states[1].copy()
+        gap = float(np.linalg.norm(nominal[models.QPOS] - x[models.QPOS]))
+        bound = float(self.budget.slip(np.linalg.norm(states[1, models.QVEL]
+                                                      - states[0, models.QVEL]) / self.dt))
+        if gap > bound:
+            self.reanchored += 1
+            log.info("%s: step %d: %.2f m from its plan (tracking bound %.2f m): planned "
+                     "from its measured state", self.name, t, gap, bound)
+            return x
+        # where the vehicle is, flying the plan's velocity and attitude
+        nominal[models.QPOS] = x[models.QPOS]
+        return nominal
 
     def _spot_cell(self, name: str, x: np.ndarray, track: Track, lead: Track,
                    centre: np.ndarray, age: int | None = None
@@ -694,7 +728,8 @@ class FollowerAgent:
                              self.dt)
         # the old plan reaches old step N-1, i.e. this plan's step N-1-b
         covered = self._taus + b <= self.N
-        return pos, np.where(covered, self.budget.compat(self._taus), UNBOUND)
+        acc = np.linalg.norm(np.diff(old[:, models.QVEL], axis=0), axis=-1)[:, None] / self.dt
+        return pos, np.where(covered, self.budget.compat(self._taus, acc), UNBOUND)
 
     def _radii(self, x: np.ndarray, tracks: list[Track], own_pos: np.ndarray | None
                ) -> tuple[np.ndarray, np.ndarray]:
@@ -717,14 +752,32 @@ class FollowerAgent:
         lam = np.where(pred & sf.tighten, np.maximum(lam_k[:, :-1], lam_k[:, 1:]), 0.0)
         far = pred & (np.arange(N) >= sf.predicted_steps)
         chord = self._chords(x, tracks, pos, own_pos, ~far)
+        acc_own, acc_nb = self._accelerations(tracks)
         rad = np.empty(pos.shape[:3])
         for age in {tr.age for tr in tracks}:
             sel = [i for i, tr in enumerate(tracks) if tr.age == age]
-            plan = bud.radius(age, taus, chord[sel])
-            ekf = bud.radius(None, taus, chord[sel]) + np.sqrt(
+            plan = bud.radius(age, taus, chord[sel], acc_own, acc_nb[sel])
+            ekf = bud.radius(None, taus, chord[sel], acc_own) + np.sqrt(
                 chi2_scale(sf.p) * lam[sel])[:, :, None]
             rad[sel] = np.where(pred[sel][:, :, None], ekf, plan)
         return pos, np.where(far[:, :, None], 0.0, rad)
+
+    def _accelerations(self, tracks: list[Track]) -> tuple[np.ndarray, np.ndarray]:
+        """The accelerations (m/s^2) this follower's last plan, (N, 1), and each
+        neighbour's track, (n, N, 1), ask for in every step: what an autopilot's tracking
+        bound grows with (nothing to compute on the direct plant)."""
+        n, N = len(tracks), self.N
+        if self.budget.track <= 0.0:
+            return np.zeros((N, 1)), np.zeros((n, N, 1))
+        vel = np.stack([tr.vel for tr in tracks])
+        acc_nb = np.linalg.norm(np.diff(vel, axis=1), axis=-1)[..., None] / self.dt
+        acc_own = np.zeros((N, 1))
+        if self.sent is not None:
+            step, states = self.sent
+            b = min(max(self._t_now - step, 0), N)
+            v = np.vstack([states[b:, models.QVEL], np.repeat(states[-1:, models.QVEL], b, 0)])
+            acc_own = np.linalg.norm(np.diff(v, axis=0), axis=-1)[:, None] / self.dt
+        return acc_own, acc_nb
 
     def _chords(self, x: np.ndarray, tracks: list[Track], pos: np.ndarray,
                 own_pos: np.ndarray | None, steps: np.ndarray) -> np.ndarray:

@@ -50,27 +50,45 @@ class Budget:
     hermite: float  # a plan's Hermite points (what the neighbours draw) to the model path
     same_points: bool  # the OCP's inner points are the Hermite points themselves
     curvature: float  # a pair's relative path to its chord between two constraint points
+    track: float  # an autopilot's vehicle to its plan at rest (0: the direct plant: drift)
+    track_per_acc: float  # and per m/s^2 of the plan's acceleration (s^2)
     nested: int  # lookahead steps over which every replanning still to come is counted
     margin: float  # safety.margin, on top
     enabled: bool = True  # safety.compat: false gives the paper's radius R + margin alone
 
-    def compat(self, tau: np.ndarray) -> np.ndarray:
+    def slip(self, acc: np.ndarray | float = 0.0) -> np.ndarray | float:
+        """An autopilot's tracking error: how far its vehicle may be from the plan it
+        flies, growing with the acceleration `acc` (m/s^2) the plan asks for (0 on the
+        direct plant)."""
+        return self.track + self.track_per_acc * np.abs(acc) if self.track > 0 else 0.0 * acc
+
+    def compat(self, tau: np.ndarray, acc: np.ndarray | float = 0.0) -> np.ndarray:
         """How far a new plan may be from the last broadcast one at tau (> 0), m.
 
         The old plan's inputs flown from the drifted start stay within drift_p + drift_v tau
-        dt of it (so that path always keeps the promise); with Taylor inner points, their
-        error and the Hermite points' come on top at the inner points.
+        dt of it (so that path always keeps the promise); under an autopilot the new plan
+        starts where the vehicle is, the old one moved by its tracking error (`slip`); with
+        Taylor inner points, their error and the Hermite points' come on top at the inner
+        points.
         """
         tau = np.asarray(tau, float)
         extra = 0.0 if self.same_points else self.point + self.hermite
-        return self.drift_p + self.drift_v * tau * self.dt + np.where(_inner(tau), extra, 0.0)
+        return (self.drift_p + self.slip(acc) + self.drift_v * tau * self.dt
+                + np.where(_inner(tau), extra, 0.0))
 
-    def own(self, tau: np.ndarray) -> np.ndarray:
+    def flown(self, tau: np.ndarray, acc: np.ndarray | float = 0.0) -> np.ndarray:
+        """A vehicle's true position to the plan it flies, at tau within the step: the
+        drift from the step's start, or an autopilot's tracking bound, which grows with the
+        acceleration `acc` (m/s^2) the plan asks for there."""
+        f = _frac(tau)
+        return self.slip(acc) + f * 0.0 if self.track > 0 else self.drift_p * f * f
+
+    def own(self, tau: np.ndarray, acc: np.ndarray | float = 0.0) -> np.ndarray:
         """A follower's true position to its own constraint point at tau."""
         tau = np.asarray(tau, float)
-        return self.drift_p * _frac(tau) ** 2 + np.where(_inner(tau), self.point, 0.0)
+        return self.flown(tau, acc) + np.where(_inner(tau), self.point, 0.0)
 
-    def spread(self, age: int, tau: np.ndarray) -> np.ndarray:
+    def spread(self, age: int, tau: np.ndarray, acc: np.ndarray | float = 0.0) -> np.ndarray:
         """How far a neighbour's true position at tau may be from its plan of `age` steps.
 
         The point lies in step s (= ceil(tau) - 1) at fraction f (a node ends its step, f =
@@ -92,13 +110,18 @@ class Budget:
         # differ too, once more per plan but the first
         link = self.drift_p + self.drift_v * f * self.dt
         between = n * link + self.drift_v * self.dt * n * (n - 1) / 2.0
+        # under an autopilot every past replanning also moved the plan to where the vehicle
+        # was (its tracking error); those to come are not counted (they would nest the
+        # sets in steps of the tracking error, more than a landing beside a neighbour
+        # leaves: the step flown now is bounded, later steps are planned again)
+        between = between + max(age, 0) * self.slip(acc)
         if not self.same_points:
             between = between + np.where(inner, (2 * n - 1).clip(0) * (self.point
                                                                          + self.hermite), 0)
         # the plan it flies, to its true path: its drift, and the error of the point it
         # constrained (the Hermite point of a plan it flies unchanged, n = 0)
         last = np.where(n > 0, self.point, self.hermite)
-        return between + self.drift_p * f * f + np.where(inner, last, 0.0)
+        return between + self.flown(tau, acc) + np.where(inner, last, 0.0)
 
     def dip(self, rho: np.ndarray, chord: np.ndarray) -> np.ndarray:
         """How far the distance may dip between two constraint points that both keep rho,
@@ -108,14 +131,18 @@ class Budget:
         half = np.minimum(0.5 * np.asarray(chord, float), rho)
         return rho - np.sqrt(rho * rho - half * half) + self.curvature
 
-    def radius(self, age: int | None, tau: np.ndarray, chord: np.ndarray) -> np.ndarray:
+    def radius(self, age: int | None, tau: np.ndarray, chord: np.ndarray,
+               acc_own: np.ndarray | float = 0.0, acc_nb: np.ndarray | float = 0.0
+               ) -> np.ndarray:
         """The collision radius against a neighbour's plan of `age` at tau; age None: a
-        predicted point, whose spread the caller adds (the EKF's tightening)."""
+        predicted point, whose spread the caller adds (the EKF's tightening). acc_own and
+        acc_nb: the accelerations both plans ask for there (an autopilot's tracking bound
+        grows with them)."""
         tau = np.asarray(tau, float)
         if not self.enabled:
             return np.full(np.broadcast_shapes(tau.shape, np.shape(chord)), self.R + self.margin)
-        other = self.spread(age, tau) if age is not None else np.zeros_like(tau)
-        rho = self.R + self.margin + self.own(tau) + other
+        other = self.spread(age, tau, acc_nb) if age is not None else np.zeros_like(tau)
+        rho = self.R + self.margin + self.own(tau, acc_own) + other
         return rho + self.dip(rho, chord)
 
     def cell_buffer(self) -> float:
@@ -177,5 +204,8 @@ def budget(cfg: Config) -> Budget:
     point = {1: 0.5 * acc * h * h, 2: jerk * h ** 3 / 6.0}.get(sf.intersample_order, hermite)
     return Budget(R=sf.R, dt=dt, h=h, drift_p=0.5 * a_d * dt * dt, drift_v=a_d * dt,
                   point=point, hermite=hermite, same_points=sf.intersample_order == 3,
-                  curvature=2.0 * (acc + a_d) * h * h / 8.0, nested=sf.compat_steps,
+                  curvature=2.0 * (acc + a_d) * h * h / 8.0,
+                  track=cfg.autopilot.tracking_m if cfg.plant.kind == "autopilot" else 0.0,
+                  track_per_acc=cfg.autopilot.tracking_per_acc_s2,
+                  nested=sf.compat_steps,
                   margin=sf.margin, enabled=sf.compat)

@@ -12,7 +12,7 @@ import pytest
 
 from agents import models
 from agents.config import load_config
-from agents.constraints import h_c
+from agents.constraints import h_c, hermite_point
 from agents.ocp import (
     FAR,
     STATUS_FAILED,
@@ -91,14 +91,12 @@ def _solve(ocp: FollowerOCP, *args, **kw) -> Solution:
 
 
 def _constraint_points(ocp: FollowerOCP, sol: Solution) -> np.ndarray:
-    """Every point the OCP constrains: the node ends and the in-step Taylor points."""
+    """Every point the OCP constrains: the node ends and the in-step Hermite points."""
     dt = ocp.cfg.scenario.dt
-    pts = [sol.states[1:, :3]]
+    st = sol.states
+    pts = [st[1:, :3]]
     for fr in ocp.fractions[:-1]:
-        h = fr * dt
-        acc = np.array([models.quad_rhs_np(x, u, QP)[3:6]
-                        for x, u in zip(sol.states[:-1], sol.inputs, strict=True)])
-        pts.append(sol.states[:-1, :3] + h * sol.states[:-1, 3:6] + 0.5 * h * h * acc)
+        pts.append(hermite_point(st[:-1, :3], st[:-1, 3:6], st[1:, :3], st[1:, 3:6], fr, dt))
     return np.vstack(pts)
 
 
@@ -207,6 +205,51 @@ def test_funnel_at_a_landing_spot_lets_the_follower_down_to_the_deck(focp, defau
     deck = (pc.h_s + sf.hc_margin) / (1 + math.exp(pc.beta * (pc.radius**2 - 1.5**2)))
     assert deck == pytest.approx(0.0378, abs=1e-4)
     assert sol.states[-1, 2] == pytest.approx(deck, abs=1e-2)
+
+
+# --- (c') the promise and the speed bounds --------------------------------------------------
+def _promise(ocp: FollowerOCP, path: np.ndarray, radius: float) -> dict:
+    """A promise to stay within `radius` of a static path point (3,) at every point."""
+    N, nf = ocp.N, len(ocp.fractions)
+    return {"own_pos": np.broadcast_to(path, (N, nf, 3)).copy(),
+            "own_rad": np.full((N, nf), radius)}
+
+
+def test_a_promise_holds_the_plan_near_the_last_one(focp):
+    """Asked to fly 2 m away but promised to stay within 5 cm of where it hovers, the plan
+    stays (the promise is met, not paid for); without the promise it goes."""
+    prob = _problem(focp, (0.0, 0.0, 5.0), (2.0, 0.0, 5.0))
+    focp.reset_warm_start()
+    held = focp.solve(*prob, **_promise(focp, np.array([0.0, 0.0, 5.0]), 0.05))
+    assert held.ok and held.compat_slack < 1e-4
+    d = np.linalg.norm(_constraint_points(focp, held) - [0.0, 0.0, 5.0], axis=1)
+    assert d.max() < 0.05 + 1e-3
+    assert d.max() > 0.04  # it leans into the promise towards the reference
+    focp.reset_warm_start()
+    free = focp.solve(*prob)
+    assert np.linalg.norm(free.states[-1, :3] - [2.0, 0.0, 5.0]) < 0.05
+
+
+def test_a_promise_the_start_breaks_is_paid_for_and_reported(focp):
+    """Started 30 cm from a 5 cm promise the NLP stays feasible and says by how much."""
+    prob = _problem(focp, (0.3, 0.0, 5.0), (0.3, 0.0, 5.0))
+    focp.reset_warm_start()
+    sol = focp.solve(*prob, **_promise(focp, np.array([0.0, 0.0, 5.0]), 0.05))
+    assert sol.ok
+    assert sol.compat_slack == pytest.approx(0.25, abs=0.03)
+    assert sol.max_slack < 1e-4  # the collision and funnel slacks are not touched
+
+
+def test_a_start_beyond_the_speed_bound_stays_feasible(focp, default_cfg):
+    """A drifted start slightly over the speed bound: the plan brings the speed back within
+    it instead of failing (soft speed bounds); the later nodes keep the bound."""
+    x0, xref, ctr, pos, rad = _problem(focp, (0.0, 0.0, 5.0), (0.0, 0.0, 5.0))
+    x0[3] = default_cfg.follower.vxy_max + 0.2
+    x0[7] = default_cfg.follower.tilt_max * 0.98  # tilted to accelerate further at first
+    focp.reset_warm_start()
+    sol = focp.solve(x0, xref, ctr, pos, rad)
+    assert sol.ok
+    assert np.all(np.abs(sol.states[4:, 3]) <= default_cfg.follower.vxy_max + 1e-3)
 
 
 # --- (d) failure is a status, never an exception ----------------------------------------------
