@@ -73,6 +73,11 @@ class StepOutput:
     inputs: np.ndarray | None = None  # (N, 4) planned inputs from this step on (row 0 is u)
     relevant: int = 0  # neighbours whose constraints can bind at this step
     slots: int = 0  # neighbour slots of the OCP that solved (grows past safety.neighbour_slots)
+    # the EKF's honest prediction of every neighbour (in neighbour order) over the lookaheads
+    # whose sets constrain, k = 0..safety.predicted_steps: positions (n, K+1, 3) m and the
+    # claimed lambda_max (n, K+1) m^2 (what the consistency figure checks)
+    pred_pos: np.ndarray | None = None
+    pred_lam: np.ndarray | None = None
 
 
 @dataclass
@@ -293,6 +298,19 @@ class FollowerAgent:
                 continue  # resting on the deck: the deck's motion, not a flight to predict
             cls = self.calibration.motion_class(self._speed(n))
             self._probes.setdefault(n, []).append((cls, times, pos, lam))
+
+    def _claims(self, t: int) -> dict[str, np.ndarray]:
+        """Every neighbour's honest prediction over the constrained lookaheads (StepOutput's
+        pred_pos, pred_lam; NaN for a neighbour not yet measured)."""
+        n, K = len(self.neighbours), self.cfg.safety.predicted_steps
+        pos, lam = np.full((n, K + 1, 3), np.nan), np.full((n, K + 1), np.nan)
+        live = [j for j, nb in enumerate(self.neighbours) if self.quads[nb].initialised]
+        if self.cfg.predictor.use_ekf and live:
+            names = [self.neighbours[j] for j in live]
+            p, _, lm = QuadPredictor.predict_many([self.quads[nb] for nb in names],
+                                                  t * self.dt, self.dt, self.N)
+            pos[live], lam[live] = p[:, : K + 1], self._honest(lm, names)[:, : K + 1]
+        return {"pred_pos": pos, "pred_lam": lam}
 
     def _speed(self, name: str) -> float:
         """The estimated speed of neighbour `name`, m/s."""
@@ -539,7 +557,8 @@ class FollowerAgent:
             self._probe(t)
         lead, lsrc = self.track(LEADER, t)
         lam_pred = self.leader_prediction(t).lam_max if cfg.predictor.use_ekf else np.zeros(N + 1)
-        out_common = {"lam_leader": float(np.max(lam_pred)), "lam_leader0": float(lam_pred[0])}
+        out_common = {"lam_leader": float(np.max(lam_pred)), "lam_leader0": float(lam_pred[0]),
+                      **self._claims(t)}
         err = landing_error(x, lead.pos[0], self.spot)
         # The test is on the estimated platform position, whose error is horizontal only (the
         # deck height is known): keep eps_sigmas standard deviations of the estimate inside

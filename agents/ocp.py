@@ -37,6 +37,11 @@ UNBOUND = 1e3  # a compatibility radius that binds nothing, m
 # make the problem infeasible)
 SLACK_COL, SLACK_HC, SLACK_CMP, SLACK_V = range(4)
 N_SLACKS = 4
+# The nodes whose speed bounds are soft: a start at a bound with the attitude still pushing
+# past it (tilt at its limit) overshoots until the attitude has turned, t = tau ln 2 (0.14 s
+# at tau = 0.2 s), by g tilt (2 tau (1 - e^(-t/tau)) - t), about 0.3 m/s, and is back inside
+# within 0.25 s: by the second node. Later nodes keep the hard box (cheaper for the solver).
+SOFT_SPEED_NODES = 2
 HERMITE = 3  # safety.intersample_order of the cubic Hermite inner points
 
 
@@ -382,7 +387,8 @@ class FollowerOCP(_StageNLP):
             w.append(X[k])
             if k == N:
                 safety(xk[0:3], (N - 1) * nf + nf - 1, s_col, s_hc, s_cmp)
-                speed(xk[models.QVEL], slacks[SLACK_V])
+                if k <= SOFT_SPEED_NODES:
+                    speed(xk[models.QVEL], slacks[SLACK_V])
                 break
             w.append(U[k])
             uk = U[k][: self.nu_phys]
@@ -393,7 +399,8 @@ class FollowerOCP(_StageNLP):
             add(X[k + 1] - nxt, 0.0, 0.0, True)
             if k > 0:  # node k is the end point of step k-1
                 safety(xk[0:3], (k - 1) * nf + nf - 1, s_col, s_hc, s_cmp)
-                speed(xk[models.QVEL], slacks[SLACK_V])
+                if k <= SOFT_SPEED_NODES:
+                    speed(xk[models.QVEL], slacks[SLACK_V])
             a = rhs(xk, uk)[models.QVEL] if sf.intersample_order == 2 else 0
             for fi, fr in enumerate(self.fractions[:-1]):
                 if sf.intersample_order == HERMITE:
@@ -411,11 +418,12 @@ class FollowerOCP(_StageNLP):
                 cost += rate_w * ca.dot(du, du)
 
         g_ = qp.g
-        # the speed bounds are the soft rows above
-        xlo = np.array([-np.inf, -np.inf, 0.0, -np.inf, -np.inf, -np.inf,
+        xlo = np.array([-np.inf, -np.inf, 0.0, -fc.vxy_max, -fc.vxy_max, fc.vz_min,
                         -fc.tilt_max, -fc.tilt_max, -np.inf] + [0.0] * N_SLACKS)
-        xhi = np.array([np.inf, np.inf, np.inf, np.inf, np.inf, np.inf,
+        xhi = np.array([np.inf, np.inf, np.inf, fc.vxy_max, fc.vxy_max, fc.vz_max,
                         fc.tilt_max, fc.tilt_max, np.inf] + [np.inf] * N_SLACKS)
+        soft_lo, soft_hi = xlo.copy(), xhi.copy()  # the first nodes' speed bounds are rows
+        soft_lo[models.QVEL], soft_hi[models.QVEL] = -np.inf, np.inf
         ulo = np.array([fc.thrust_min_g * g_, -fc.tilt_max, -fc.tilt_max, -fc.yaw_rate_max]
                        + [0.0] * N_SLACKS)
         uhi = np.array([fc.thrust_max_g * g_, fc.tilt_max, fc.tilt_max, fc.yaw_rate_max]
@@ -424,9 +432,15 @@ class FollowerOCP(_StageNLP):
         # The measured state is fixed by the initial equality; free its bounds so a disturbed
         # start slightly outside the box stays feasible.
         x0lo, x0hi = np.full(nq, -np.inf), np.full(nq, np.inf)
-        stage_lo, stage_hi = np.concatenate([xlo[:nq], ulo]), np.concatenate([xhi[:nq], uhi])
-        self.lbx = np.concatenate([x0lo, ulo] + [stage_lo] * (N - 1) + [xlo])
-        self.ubx = np.concatenate([x0hi, uhi] + [stage_hi] * (N - 1) + [xhi])
+        lbx, ubx = [np.concatenate([x0lo, ulo])], [np.concatenate([x0hi, uhi])]
+        for k in range(1, N + 1):
+            lo, hi = (soft_lo, soft_hi) if k <= SOFT_SPEED_NODES else (xlo, xhi)
+            lbx.append(lo[:nq] if k < N else lo)
+            ubx.append(hi[:nq] if k < N else hi)
+            if k < N:
+                lbx.append(ulo)
+                ubx.append(uhi)
+        self.lbx, self.ubx = np.concatenate(lbx), np.concatenate(ubx)
         self._finish(cfg, w, g, lbg, ubg, eq, cost, p)
 
     def hover_guess(self, x0: np.ndarray) -> np.ndarray:
