@@ -76,8 +76,9 @@ def intersample_cut(R: float, v_rel: float, dt: float) -> float:
 CELL_RADIUS_M = 1e3  # the sphere standing in for a half-space (flat to 5 cm over 10 m)
 
 
-def cell_sphere(p_i: np.ndarray, p_j: np.ndarray, buffer_m: float, c_z: float,
-                keep_right: float) -> tuple[np.ndarray, float]:
+def cell_sphere(p_i: np.ndarray, p_j: np.ndarray, buffer_m, c_z: float,
+                keep_right: float, keep: np.ndarray | None = None
+                ) -> tuple[np.ndarray, float]:
     """A buffered Voronoi half-space between i and j, as the outside of one huge sphere.
 
     In the scaled space q = C p the half-space is n.q >= n.(q_i + q_j)/2 + buffer_m, with n
@@ -89,7 +90,10 @@ def cell_sphere(p_i: np.ndarray, p_j: np.ndarray, buffer_m: float, c_z: float,
 
     When i is already inside the buffer the boundary is put where i stands (less 1 cm): it
     may not come closer, and the constraint stays satisfiable, so its slack (shared by every
-    distance constraint of a stage) does not excuse the others.
+    distance constraint of a stage) does not excuse the others. With `keep` ((..., 3) points,
+    e.g. the plan i promised at every constraint point) the boundary is drawn per point so
+    that each of them stays inside: the cell never asks i to break its promise. The centres
+    then have keep's shape.
     """
     C = np.array([1.0, 1.0, c_z])
     qi, qj = C * np.asarray(p_i, float), C * np.asarray(p_j, float)
@@ -102,8 +106,9 @@ def cell_sphere(p_i: np.ndarray, p_j: np.ndarray, buffer_m: float, c_z: float,
     n = np.array([c * n[0] - s * n[1], s * n[0] + c * n[1], n[2]])
     n /= np.linalg.norm(n)
     mid = 0.5 * (qi + qj)
-    offset = min(buffer_m, float(n @ (qi - mid)) - 0.01)
-    return plane_sphere(n, (mid + offset * n) / C, c_z)
+    held = qi if keep is None else C * np.asarray(keep, float)
+    offset = np.minimum(buffer_m, (held - mid) @ n - 0.01)
+    return plane_sphere(n, (mid + np.asarray(offset)[..., None] * n) / C, c_z)
 
 
 def plane_sphere(normal: np.ndarray, point: np.ndarray, c_z: float

@@ -577,6 +577,7 @@ class FollowerAgent:
                               sources={LEADER: lsrc}, **out_common)
 
         x_meas, x = x, self._start(t, x)
+        own_pos, own_rad = self._promise(t)
         self._t_now = t
         sources = {LEADER: lsrc}
         nf = len(self.ocp.fractions)
@@ -592,7 +593,7 @@ class FollowerAgent:
             if src == "shift" and tr.age is not None and tr.age >= 2:
                 # an old plan over the platform: the cell between our spots, if it binds
                 # less than the plan's spread
-                spot = self._spot_cell(name, x_meas, tr, lead, centre, tr.age)
+                spot = self._spot_cell(name, x_meas, tr, lead, centre, tr.age, own_pos)
                 if spot is None:
                     tr, src = self._outlived(name, tr, t) or (tr, src)
                 else:
@@ -600,11 +601,11 @@ class FollowerAgent:
             sources[name] = src
             if spot is not None or (src == "ekf" and sf.unheard == "cell"):
                 # known from measurements only: keep to my side of our buffered bisector
-                cell = spot or self._spot_cell(name, x_meas, tr, lead, centre)
+                cell = spot or self._spot_cell(name, x_meas, tr, lead, centre, own=own_pos)
                 if cell is None:
                     buffer = self.budget.cell_buffer() + np.sqrt(chi2_scale(sf.p) * tr.lam[0])
                     c_cell, rad = cell_sphere(x_meas[:3], tr.pos[0], buffer, sf.c_z,
-                                              sf.keep_right)
+                                              sf.keep_right, keep=own_pos)
                 else:
                     c_cell, rad = cell
                 nb_pos[j] = c_cell
@@ -613,7 +614,6 @@ class FollowerAgent:
                 nb_rad[j] = np.where(np.arange(N) < sf.cell_steps, rad, 0.0)[:, None]
                 continue
             tracked.append((j, tr))
-        own_pos, own_rad = self._promise(t)
         if tracked:  # all at once: 23 neighbours' points and radii in a few array operations
             idx = [j for j, _ in tracked]
             nb_pos[idx], nb_rad[idx] = self._radii(x, [tr for _, tr in tracked], own_pos)
@@ -692,8 +692,8 @@ class FollowerAgent:
         return nominal
 
     def _spot_cell(self, name: str, x: np.ndarray, track: Track, lead: Track,
-                   centre: np.ndarray, age: int | None = None
-                   ) -> tuple[np.ndarray, float] | None:
+                   centre: np.ndarray, age: int | None = None,
+                   own: np.ndarray | None = None) -> tuple[np.ndarray, float] | None:
         """On the deck, a cell between our landing spots instead of between our positions.
 
         Two followers that cannot hear each other settle side by side on spots 1.5 m apart,
@@ -726,10 +726,12 @@ class FollowerAgent:
         if age is not None and float(self.budget.spread(age, np.array(1.0))) <= share[0, 0]:
             return None  # the plan's tube is the tighter bound
         buffer = self.budget.cell_buffer() + share
-        # already inside the buffer: the plane where I stand (I may not come closer)
-        offset = np.minimum(buffer, mine - 0.01)[..., None]
         pts = np.zeros((*centre.shape[:-1], 3))
         pts[..., :2] = centre
+        # already inside the buffer: the plane where I stand, or where I promised to be at
+        # each point (I may not come closer; the cell never asks me to break my promise)
+        held = mine if own is None else (own - pts - mid) @ n
+        offset = np.minimum(buffer, held - 0.01)[..., None]
         return plane_sphere(n, pts + mid + offset * n, sf.c_z)
 
     def _promise(self, t: int) -> tuple[np.ndarray | None, np.ndarray | None]:
