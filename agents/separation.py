@@ -53,6 +53,7 @@ class Budget:
     track: float  # an autopilot's vehicle to its plan at rest (0: the direct plant: drift)
     track_per_acc: float  # and per m/s^2 of the plan's acceleration (s^2)
     nested: int  # lookahead steps over which every replanning still to come is counted
+    settle: float  # steps after which a drifted start's velocity error is nulled
     margin: float  # safety.margin, on top
     enabled: bool = True  # safety.compat: false gives the paper's radius R + margin alone
 
@@ -65,16 +66,18 @@ class Budget:
     def compat(self, tau: np.ndarray, acc: np.ndarray | float = 0.0) -> np.ndarray:
         """How far a new plan may be from the last broadcast one at tau (> 0), m.
 
-        The old plan's inputs flown from the drifted start stay within drift_p + drift_v tau
-        dt of it (so that path always keeps the promise); under an autopilot the new plan
+        The old plan flown from the drifted start, its velocity error nulled once the
+        attitude has turned (`settle` steps: a correction of drift_v over that time, a few
+        hundredths of the tilt authority), stays within drift_p + drift_v min(tau, settle)
+        dt of it (so that path keeps the promise); under an autopilot the new plan
         starts where the vehicle is, the old one moved by its tracking error (`slip`); with
         Taylor inner points, their error and the Hermite points' come on top at the inner
         points.
         """
         tau = np.asarray(tau, float)
         extra = 0.0 if self.same_points else self.point + self.hermite
-        return (self.drift_p + self.slip(acc) + self.drift_v * tau * self.dt
-                + np.where(_inner(tau), extra, 0.0))
+        return (self.drift_p + self.slip(acc) + self.drift_v * np.minimum(tau, self.settle)
+                * self.dt + np.where(_inner(tau), extra, 0.0))
 
     def flown(self, tau: np.ndarray, acc: np.ndarray | float = 0.0) -> np.ndarray:
         """A vehicle's true position to the plan it flies, at tau within the step: the
@@ -108,8 +111,10 @@ class Budget:
         # the plans in between: the sum over m < n of compat(f + m), in closed form (compat
         # is affine in tau); with Taylor inner points each plan's Taylor and Hermite points
         # differ too, once more per plan but the first
-        link = self.drift_p + self.drift_v * f * self.dt
-        between = n * link + self.drift_v * self.dt * n * (n - 1) / 2.0
+        # sum over m < n of min(f + m, settle) in closed form: the first k terms below it
+        k = np.clip(np.ceil(self.settle - f), 0, n)
+        lead = k * f + k * (k - 1) / 2.0 + (n - k) * self.settle
+        between = n * self.drift_p + self.drift_v * self.dt * lead
         # under an autopilot every past replanning also moved the plan to where the vehicle
         # was (its tracking error); those to come are not counted (they would nest the
         # sets in steps of the tracking error, more than a landing beside a neighbour
@@ -192,6 +197,14 @@ def _snap_bound(cfg: Config) -> float:
                                      + fc.yaw_rate_max * rate)
 
 
+def _settle_steps(cfg: Config) -> float:
+    """Steps until a follower has nulled a drifted start's velocity error: its attitude
+    turns in two time constants, then one step of a correction of drift_v / dt (a few
+    hundredths of the tilt authority)."""
+    qp = models.QuadParams()
+    return 2.0 * max(qp.tau_phi, qp.tau_theta) / cfg.scenario.dt + 1.0
+
+
 def budget(cfg: Config) -> Budget:
     """The separation budget of a configuration (module docstring)."""
     sc, sf, dc = cfg.scenario, cfg.safety, cfg.disturbance
@@ -207,5 +220,5 @@ def budget(cfg: Config) -> Budget:
                   curvature=2.0 * (acc + a_d) * h * h / 8.0,
                   track=cfg.autopilot.tracking_m if cfg.plant.kind == "autopilot" else 0.0,
                   track_per_acc=cfg.autopilot.tracking_per_acc_s2,
-                  nested=sf.compat_steps,
+                  nested=sf.compat_steps, settle=_settle_steps(cfg),
                   margin=sf.margin, enabled=sf.compat)

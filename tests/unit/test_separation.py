@@ -34,9 +34,11 @@ def test_the_drift_terms_come_from_the_disturbance_bound():
     assert b1.drift_v == pytest.approx(a * 0.2)
 
 
-def test_compat_is_the_drift_flown_out_with_the_old_inputs(bud):
-    taus = np.array([0.5, 1.0, 2.0, 7.5, 19.0])
-    want = bud.drift_p + bud.drift_v * taus * bud.dt
+def test_compat_is_the_drift_flown_out_until_the_attitude_has_nulled_it(bud):
+    # two attitude time constants and a step: 3 steps at tau = 0.2 s, dt = 0.2 s
+    assert bud.settle == pytest.approx(3.0)
+    taus = np.array([0.5, 1.0, 2.0, 3.0, 7.5, 19.0])
+    want = bud.drift_p + bud.drift_v * np.minimum(taus, 3.0) * bud.dt
     assert np.allclose(bud.compat(taus), want)  # Hermite inner points: nothing on top
 
 
