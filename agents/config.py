@@ -119,10 +119,14 @@ class SafetyCfg:
                                "budget of the plan it broadcast last, and a neighbour's plan is "
                                "avoided by what its replanning may change (false: the paper's "
                                "constraints, with safety.margin)")
-    compat_weight: float = _f(0.1, lo=0.0, hi=10.0,
+    compat_weight: float = _f(1.0, lo=0.0, hi=10.0,
                               doc="[choice] the compatibility slack's penalty relative to "
-                                  "soft_penalty (below 1: a follower breaks its promise "
-                                  "before its own collision constraints)")
+                                  "soft_penalty")
+    cell_weight: float = _f(0.1, lo=0.0, hi=10.0,
+                            doc="[choice] the penalty of the cells' slack relative to "
+                                "soft_penalty (below 1: a follower keeps its promise, which "
+                                "the neighbours that hear it avoid, before a cell against one "
+                                "that cannot)")
     compat_steps: int = _f(4, lo=0, hi=100,
                            doc="[choice] lookahead steps over which a neighbour's plan is "
                                "inflated by every replanning still to come before the point "

@@ -24,7 +24,7 @@ import numpy as np
 from agents import models
 from agents.codegen import compiled_library, fingerprint
 from agents.config import Config
-from agents.constraints import h_c, hermite_point
+from agents.constraints import CELL_RADIUS_M, h_c, hermite_point
 
 STATUS_OPTIMAL = "optimal"
 STATUS_ACCEPTABLE = "acceptable"
@@ -35,8 +35,8 @@ UNBOUND = 1e3  # a compatibility radius that binds nothing, m
 # per stage, one slack of each kind (exact L1 penalty): collision, funnel, compatibility, and
 # the speed bounds (soft: a drifted start at a bound with the attitude still turning must not
 # make the problem infeasible)
-SLACK_COL, SLACK_HC, SLACK_CMP, SLACK_V = range(4)
-N_SLACKS = 4
+SLACK_COL, SLACK_HC, SLACK_CMP, SLACK_V, SLACK_CELL = range(5)
+N_SLACKS = 5
 # The nodes whose speed bounds are soft: a start at a bound with the attitude still pushing
 # past it (tilt at its limit) overshoots until the attitude has turned, t = tau ln 2 (0.14 s
 # at tau = 0.2 s), by g tilt (2 tau (1 - e^(-t/tau)) - t), about 0.3 m/s, and is back inside
@@ -250,7 +250,8 @@ class _StageNLP:
             self._guess, self._lam_g = None, None
         slack = self._slacks(wv)
         if slack.shape[1]:
-            safety, compat = slack[:, [SLACK_COL, SLACK_HC]], slack[:, SLACK_CMP]
+            safety = slack[:, [SLACK_COL, SLACK_HC, SLACK_CELL]]
+            compat = slack[:, SLACK_CMP]
         else:  # a problem without slacks (the leader's)
             safety = compat = slack
         return Solution(
@@ -326,10 +327,13 @@ class FollowerOCP(_StageNLP):
         P_ctr = ca.SX.sym("centre", 2, N * nf)
         P_nb = ca.SX.sym("nbpos", 3, N * nf * max(nb, 1))
         P_rad = ca.SX.sym("nbrad", N * nf * max(nb, 1))
+        # 1 where a slot's point is a cell of a neighbour known from measurements only: its
+        # own, cheaper slack may relax it (a follower keeps its promise before a cell)
+        P_soft = ca.SX.sym("nbcell", N * nf * max(nb, 1))
         P_up = ca.SX.sym("u_prev", self.nu_phys)
         P_own = ca.SX.sym("ownpos", 3, N * nf)  # the plan broadcast last, at these points
         P_cmp = ca.SX.sym("ownrad", N * nf)  # how far from it this plan may be, m
-        p = ca.vertcat(P_x0, ca.vec(P_ref), ca.vec(P_ctr), ca.vec(P_nb), P_rad, P_up,
+        p = ca.vertcat(P_x0, ca.vec(P_ref), ca.vec(P_ctr), ca.vec(P_nb), P_rad, P_soft, P_up,
                        ca.vec(P_own), P_cmp)
 
         Q = ca.diag(ca.DM(fc.q))
@@ -346,7 +350,7 @@ class FollowerOCP(_StageNLP):
             ubg.append(np.full(n, hi))
             eq.extend([is_eq] * n)
 
-        def safety(pos, col, s_col, s_hc, s_cmp):
+        def safety(pos, col, s_col, s_hc, s_cmp, s_cell):
             # The margin inflates the funnel height (h_s + margin): it guards the rim and the
             # obstacles around the platform but vanishes on the deck, where the spot is.
             add(h_c(pos, P_ctr[:, col], pc.h_s + sf.hc_margin, pc.beta, pc.radius, lib=ca)
@@ -359,7 +363,7 @@ class FollowerOCP(_StageNLP):
                 # Distance form (not squared): slacks and multipliers stay in metres, which
                 # keeps the interior-point iterations well scaled.
                 dist = ca.sqrt(d[0, :] ** 2 + d[1, :] ** 2 + (cz * d[2, :]) ** 2 + 1e-6)
-                add(dist.T - P_rad[idx] + s_col, 0.0, np.inf, False)
+                add(dist.T - P_rad[idx] + s_col + P_soft[idx] * s_cell, 0.0, np.inf, False)
             # compatibility: within the promised radius of the plan broadcast last (a convex
             # ball; an unset point has a radius far beyond any reach)
             e = pos - P_own[:, col]
@@ -369,6 +373,7 @@ class FollowerOCP(_StageNLP):
         # before its promise to the others (the promise then breaks by what it costs them)
         weights = rho * np.ones(N_SLACKS)
         weights[SLACK_CMP] = rho * sf.compat_weight
+        weights[SLACK_CELL] = rho * sf.cell_weight
         v_mid = np.array([0.0, 0.0, 0.5 * (fc.vz_max + fc.vz_min)])
         v_half = np.array([fc.vxy_max, fc.vxy_max, 0.5 * (fc.vz_max - fc.vz_min)])
 
@@ -382,11 +387,12 @@ class FollowerOCP(_StageNLP):
             holder = X[k] if k == N else U[k]  # whose last entries are stage k's slacks
             slacks = holder[holder.shape[0] - N_SLACKS:]
             s_col, s_hc, s_cmp = slacks[SLACK_COL], slacks[SLACK_HC], slacks[SLACK_CMP]
+            s_cell = slacks[SLACK_CELL]
             e = xk - P_ref[:, k]
             cost += ca.dot(e, Q @ e) + ca.dot(weights, slacks)
             w.append(X[k])
             if k == N:
-                safety(xk[0:3], (N - 1) * nf + nf - 1, s_col, s_hc, s_cmp)
+                safety(xk[0:3], (N - 1) * nf + nf - 1, s_col, s_hc, s_cmp, s_cell)
                 if k <= SOFT_SPEED_NODES:
                     speed(xk[models.QVEL], slacks[SLACK_V])
                 break
@@ -398,7 +404,7 @@ class FollowerOCP(_StageNLP):
             nxt = x_next if k < N - 1 else ca.vertcat(x_next, U[k][self.nu_phys:])
             add(X[k + 1] - nxt, 0.0, 0.0, True)
             if k > 0:  # node k is the end point of step k-1
-                safety(xk[0:3], (k - 1) * nf + nf - 1, s_col, s_hc, s_cmp)
+                safety(xk[0:3], (k - 1) * nf + nf - 1, s_col, s_hc, s_cmp, s_cell)
                 if k <= SOFT_SPEED_NODES:
                     speed(xk[models.QVEL], slacks[SLACK_V])
             a = rhs(xk, uk)[models.QVEL] if sf.intersample_order == 2 else 0
@@ -412,7 +418,7 @@ class FollowerOCP(_StageNLP):
                 else:
                     h = fr * dt
                     pos = xk[0:3] + h * xk[3:6] + 0.5 * h * h * a
-                safety(pos, k * nf + fi, s_col, s_hc, s_cmp)
+                safety(pos, k * nf + fi, s_col, s_hc, s_cmp, s_cell)
             if rate_w > 0:
                 du = uk - (P_up if k == 0 else U[k - 1][: self.nu_phys])
                 cost += rate_w * ca.dot(du, du)
@@ -479,7 +485,9 @@ class FollowerOCP(_StageNLP):
             x0, xref.ravel(),
             centre.reshape(N * nf, 2).ravel(),
             nb_pos.reshape(nbs * N * nf, 3).ravel(),
-            nb_rad.reshape(nbs * N * nf), u_prev,
+            nb_rad.reshape(nbs * N * nf),
+            # a cell is the outside of a kilometre-wide sphere: its points are the soft ones
+            (nb_rad >= 0.5 * CELL_RADIUS_M).astype(float).reshape(nbs * N * nf), u_prev,
             own_pos.reshape(N * nf, 3).ravel(), np.minimum(own_rad, UNBOUND).reshape(N * nf),
         ])
         if guess is None:

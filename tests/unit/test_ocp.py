@@ -30,8 +30,8 @@ R_EFF = 1.1
 # --- fixtures: every OCP is built once per module ----------------------------------------
 @pytest.fixture(scope="module")
 def ref_cfg():
-    """Defaults solved to 1e-4 (the run default, 1e-3, is looser than these known answers)."""
-    return load_config(overrides=["solver.tol=1e-4"])
+    """Defaults solved to 1e-5 (the run default, 1e-3, is looser than these known answers)."""
+    return load_config(overrides=["solver.tol=1e-5"])
 
 
 @pytest.fixture(scope="module")
