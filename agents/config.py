@@ -122,11 +122,9 @@ class SafetyCfg:
     compat_weight: float = _f(1.0, lo=0.0, hi=10.0,
                               doc="[choice] the compatibility slack's penalty relative to "
                                   "soft_penalty")
-    cell_weight: float = _f(0.1, lo=0.0, hi=10.0,
+    cell_weight: float = _f(1.0, lo=0.0, hi=10.0,
                             doc="[choice] the penalty of the cells' slack relative to "
-                                "soft_penalty (below 1: a follower keeps its promise, which "
-                                "the neighbours that hear it avoid, before a cell against one "
-                                "that cannot)")
+                                "soft_penalty")
     compat_steps: int = _f(4, lo=0, hi=100,
                            doc="[choice] lookahead steps over which a neighbour's plan is "
                                "inflated by every replanning still to come before the point "

@@ -249,6 +249,12 @@ class FollowerAgent:
         self.sent: tuple[int, np.ndarray] | None = None
         self.reanchored = 0  # steps an autopilot's vehicle was found off its tracking bound
         self.budget = budget(cfg)
+        # a neighbour known from measurements only whose cell can bind within the cell's
+        # horizon (the pair closing at both horizontal speed bounds): then this follower keeps
+        # the cell, not its promise, for reacting is what keeps the two apart
+        fc = cfg.follower
+        self._free_range = 2.0 * (self.budget.cell_buffer() + math.sqrt(2.0) * fc.vxy_max
+                                  * cfg.safety.cell_steps * self.dt)
         fr = self.ocp.fractions
         self._taus = np.arange(self.N)[:, None] + np.asarray(fr)[None, :]  # (N, nf), steps
         self.landed_step: int | None = None
@@ -587,13 +593,14 @@ class FollowerAgent:
         nb_rad = np.zeros((len(self.neighbours), N, nf))
         sf = cfg.safety
         tracked: list[tuple[int, Track]] = []  # the neighbours constrained along a track
+        free = False  # a neighbour known from measurements only is near: no promise kept
         for j, (name, (tr, src)) in enumerate(zip(self.neighbours, self.neighbour_tracks(t),
                                                   strict=True)):
             spot = None
             if src == "shift" and tr.age is not None and tr.age >= 2:
                 # an old plan over the platform: the cell between our spots, if it binds
                 # less than the plan's spread
-                spot = self._spot_cell(name, x_meas, tr, lead, centre, tr.age, own_pos)
+                spot = self._spot_cell(name, x_meas, tr, lead, centre, tr.age)
                 if spot is None:
                     tr, src = self._outlived(name, tr, t) or (tr, src)
                 else:
@@ -601,17 +608,19 @@ class FollowerAgent:
             sources[name] = src
             if spot is not None or (src == "ekf" and sf.unheard == "cell"):
                 # known from measurements only: keep to my side of our buffered bisector
-                cell = spot or self._spot_cell(name, x_meas, tr, lead, centre, own=own_pos)
+                cell = spot or self._spot_cell(name, x_meas, tr, lead, centre)
                 if cell is None:
                     buffer = self.budget.cell_buffer() + np.sqrt(chi2_scale(sf.p) * tr.lam[0])
                     c_cell, rad = cell_sphere(x_meas[:3], tr.pos[0], buffer, sf.c_z,
-                                              sf.keep_right, keep=own_pos)
+                                              sf.keep_right)
                 else:
                     c_cell, rad = cell
                 nb_pos[j] = c_cell
                 # over the first steps only: the cell is redrawn at every step, and holding
                 # the whole horizon inside today's cell would stall the approach
                 nb_rad[j] = np.where(np.arange(N) < sf.cell_steps, rad, 0.0)[:, None]
+                if np.linalg.norm(tr.pos[0] - x_meas[:3]) <= self._free_range:
+                    free = True
                 continue
             tracked.append((j, tr))
         if tracked:  # all at once: 23 neighbours' points and radii in a few array operations
@@ -622,7 +631,8 @@ class FollowerAgent:
         u_prev = self.prev[2][min(t - self.prev[0], N - 1)] if self.prev is not None else None
         self._nb = (nb_pos, nb_rad, centre)  # what a fallback plan is checked against
         ocp, s_pos, s_rad, relevant, unverified = self._select(t, x, nb_pos, nb_rad)
-        promise = {"own_pos": own_pos, "own_rad": own_rad}
+        promise = {"own_pos": None, "own_rad": None} if free else \
+            {"own_pos": own_pos, "own_rad": own_rad}
         sol = ocp.solve(x, xref, centre, s_pos, s_rad, u_prev=u_prev, **promise)
         if unverified is not None and not (sol.ok and self._keeps(sol.states, unverified[0])):
             # a neighbour left out would bind (or the solve failed): the full problem after all
