@@ -28,10 +28,11 @@ from agents.leader import LeaderAgent
 from agents.models import QPOS, QVEL, QuadParams, quad_rhs_np
 from agents.rendezvous import follower_names, landing_spots
 from agents.steplog import StepLog
+from agents.wallclock import first_seq
 
 log = logging.getLogger(__name__)
 
-SHAPER = "shaper"
+SHAPER = wire.SHAPER
 # start-up (imports, and the first build of a compiled solver, ~20 s per problem on a loaded
 # machine) is allowed longer than a step: a run's first wait uses this, not the step timeout
 STARTUP_S = 600.0
@@ -114,7 +115,7 @@ class Inbox:
 
 class _Publisher:
     def __init__(self, bus: Bus, name: str):
-        self.bus, self.name, self.seq = bus, name, wire.first_seq()
+        self.bus, self.name, self.seq = bus, name, first_seq()
         self.last: dict[str, deque[bytes]] = {}  # key -> the last payloads put on it
 
     def put(self, key: str, make) -> None:
@@ -145,13 +146,13 @@ def watch_alive(bus: Bus, run: str, inbox: Inbox) -> tuple[set[str], Any]:
     seen: set[str] = set()
 
     def on_alive(key: str, up: bool) -> None:
-        who = key.rsplit("/", 1)[-1]
+        who = wire.process_of(key)
         if up and who in seen:
             inbox.seq.forget(who)
         (alive.add if up else alive.discard)(who)
         seen.add(who)
 
-    return alive, bus.watch_liveliness(f"rdv/{run}/alive/*", on_alive)
+    return alive, bus.watch_liveliness(wire.any_alive(run), on_alive)
 
 
 def setpoint_of(plan: np.ndarray, u_plan: np.ndarray, qp: QuadParams) -> tuple:
@@ -202,13 +203,13 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
     if not is_leader:
         subs.append(bus.subscribe(wire.key_meas(run, name), inbox))
         if rt.shaper:
-            subs.append(bus.subscribe(f"rdv/{run}/link/{name}/*/traj", inbox))
+            subs.append(bus.subscribe(wire.links_to(run, name), inbox))
         else:  # the published plans themselves (no shaper in between)
-            subs.append(bus.subscribe(f"rdv/{run}/traj/*", inbox))
+            subs.append(bus.subscribe(wire.any_traj(run), inbox))
 
     # every agent: who is gone (its token lost after it was seen), and who came back
     def on_alive(key: str, up: bool) -> None:
-        who = key.rsplit("/", 1)[-1]
+        who = wire.process_of(key)
         (alive.add if up else alive.discard)(who)
         if up and who in ever_alive:  # restarted: a new life numbers anew, and it is
             inbox.seq.forget(who)     # not waited for before it is heard again
@@ -227,7 +228,7 @@ def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,
 
     # whose controller is gone (its token lost after it was seen): its vehicle is in
     # failsafe, so its last plan is no longer what it flies
-    subs.append(bus.watch_liveliness(f"rdv/{run}/alive/*", on_alive))
+    subs.append(bus.watch_liveliness(wire.any_alive(run), on_alive))
     # autopilot plant: a follower's own state is its vehicle's telemetry (through the bridge),
     # the sample of the step boundary (vehicle time t·dt); the sim's truth only if the bridge
     # is gone

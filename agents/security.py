@@ -4,9 +4,10 @@ control so that every process may publish only on its own keys.
 `make_pki` issues a CA and one certificate per process (CN = the process name: leader, f1..,
 sim, shaper, bridge, operator) with the `openssl` command line. `tls_extra` gives a process
 its BusConfig insertions; `access_control` is the router's policy: default deny for
-publications, each agent allowed its own trajectory/input/setpoint/status keys, the shaper
-the delivery keys, the sim the world's keys, the bridge telemetry, the operator the shaper's
-control key; everyone may subscribe. Multicast scouting stays off in every profile.
+publications, each process allowed the keys the key space allots it (agents/wire/keys.py:
+an agent its own trajectory/input/setpoint/status keys, the shaper the delivery keys, the sim
+the world's keys, the bridge telemetry, the operator the shaper's control key); everyone may
+subscribe. Multicast scouting stays off in every profile.
 """
 
 from __future__ import annotations
@@ -14,10 +15,15 @@ from __future__ import annotations
 import subprocess
 from pathlib import Path
 
+from agents import wire
+from agents.bus import key_matches
 from agents.rendezvous import follower_names
 
-WORLD_KEYS = ("meas/*", "truth/*", "clock", "manifest/sim", "ack/sim")
-AGENT_KEYS = ("traj/{a}", "input/{a}", "setpoint/{a}", "status/{a}")
+# the processes other than agents: their rule's id and the messages it allows on their keys
+_PROCESS_RULES = ((wire.WORLD, "world", ("put",)),
+                  (wire.SHAPER, "shaper", ("put", "declare_queryable", "reply")),
+                  (wire.BRIDGE, "bridge", ("put",)),
+                  (wire.OPERATOR, "operator", ("put", "query")))
 
 
 class PKIError(RuntimeError):
@@ -58,7 +64,9 @@ def make_pki(out: Path, names: list[str], days: int = 7, ca_name: str = "rdv-ca"
 
 
 def process_names(followers: int) -> list[str]:
-    return ["sim", "shaper", "bridge", "operator", "leader", *follower_names(followers)]
+    """Every process of a fleet of `followers`, each a certificate's common name."""
+    return [wire.WORLD, wire.SHAPER, wire.BRIDGE, wire.OPERATOR, "leader",
+            *follower_names(followers)]
 
 
 def tls_extra(pki: Path, name: str, listen: bool) -> dict[str, object]:
@@ -72,36 +80,43 @@ def tls_extra(pki: Path, name: str, listen: bool) -> dict[str, object]:
 
 
 def access_control(followers: int, run: str = "*") -> dict:
-    """The router's policy for a run (`run` = "*": any run id)."""
-    pre = f"rdv/{run}/"
+    """The router's policy for a run (`run` = "*": any run id): default deny for
+    publications; each process may put only on the keys the key space allots it
+    (`wire.allotted`); everyone may subscribe and watch liveliness."""
+    everything = f"{wire.PREFIX}/{run}/**"
     rules = [
         {"id": "subscribe", "permission": "allow", "flows": ["ingress", "egress"],
          "messages": ["declare_subscriber", "liveliness_token",
                       "declare_liveliness_subscriber", "liveliness_query"],
-         "key_exprs": [f"{pre}**"]},
+         "key_exprs": [everything]},
         {"id": "forward", "permission": "allow", "flows": ["egress"],
-         "messages": ["put", "query", "reply"], "key_exprs": [f"{pre}**"]},
-        {"id": "world", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
-         "key_exprs": [pre + k for k in WORLD_KEYS]},
-        {"id": "shaper", "permission": "allow", "flows": ["ingress"],
-         "messages": ["put", "declare_queryable", "reply"],
-         "key_exprs": [f"{pre}link/**", f"{pre}manifest/shaper", f"{pre}shaper/config"]},
-        {"id": "bridge", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
-         "key_exprs": [f"{pre}telemetry/*", f"{pre}mavlink/**"]},
-        {"id": "operator", "permission": "allow", "flows": ["ingress"],
-         "messages": ["put", "query"], "key_exprs": [f"{pre}shaper/config"]},
+         "messages": ["put", "query", "reply"], "key_exprs": [everything]},
     ]
     subjects = [{"id": n, "cert_common_names": [n]} for n in process_names(followers)]
     policies = [{"id": "all", "rules": ["subscribe", "forward"],
-                 "subjects": [s["id"] for s in subjects]},
-                {"id": "sim", "rules": ["world"], "subjects": ["sim"]},
-                {"id": "shaper", "rules": ["shaper"], "subjects": ["shaper"]},
-                {"id": "bridge", "rules": ["bridge"], "subjects": ["bridge"]},
-                {"id": "operator", "rules": ["operator"], "subjects": ["operator"]}]
+                 "subjects": [s["id"] for s in subjects]}]
+    for who, rule, messages in _PROCESS_RULES:
+        rules.append({"id": rule, "permission": "allow", "flows": ["ingress"],
+                      "messages": list(messages), "key_exprs": wire.allotted(who, run)})
+        policies.append({"id": who, "rules": [rule], "subjects": [who]})
     for a in ["leader", *follower_names(followers)]:
         rules.append({"id": f"own-{a}", "permission": "allow", "flows": ["ingress"],
-                      "messages": ["put"], "key_exprs": [pre + k.format(a=a)
-                                                         for k in AGENT_KEYS]})
+                      "messages": ["put"], "key_exprs": wire.allotted(a, run)})
         policies.append({"id": a, "rules": [f"own-{a}"], "subjects": [a]})
     return {"enabled": True, "default_permission": "deny", "rules": rules,
             "subjects": subjects, "policies": policies}
+
+
+def may_put(policy: dict, subject: str, key: str) -> bool:
+    """Whether the router's `policy` lets `subject` (a certificate's common name) put on
+    the concrete `key`: an allow rule of one of its policies covers the key for "put"."""
+    rules = {r["id"]: r for r in policy["rules"]}
+    for p in policy["policies"]:
+        if subject not in p["subjects"]:
+            continue
+        for rid in p["rules"]:
+            r = rules[rid]
+            if (r["permission"] == "allow" and "ingress" in r["flows"] and "put" in r["messages"]
+                    and any(key_matches(e, key) for e in r["key_exprs"])):
+                return True
+    return False

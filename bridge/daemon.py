@@ -39,6 +39,7 @@ import numpy as np
 
 from agents import wire
 from agents.bus import Bus
+from agents.wallclock import first_seq
 from bridge.link import (
     DEFAULT_COMPONENT,
     URL_SCHEMES,
@@ -60,21 +61,13 @@ from bridge.setpoints import (
 
 log = logging.getLogger(__name__)
 
-__all__ = ["INFO_MESSAGES", "STALE_ACTIONS", "BridgeSettings", "key_mavlink", "main",
+__all__ = ["INFO_MESSAGES", "STALE_ACTIONS", "BridgeSettings", "main",
            "run_bridge"]
 
 INFO_MESSAGES: tuple[str, ...] = ("SYS_STATUS", "COMMAND_ACK", "STATUSTEXT",
                                   "EXTENDED_SYS_STATE")
 STALE_ACTIONS: tuple[str, ...] = ("auto", "none", "brake", "loiter")
 _SCHEMES = tuple(s.rstrip(":") for s in URL_SCHEMES)
-
-
-def key_mavlink(run: str, agent: str, msg_name: str) -> str:
-    """Informational republication of a vehicle's MAVLink message."""
-    wire.key_telemetry(run, agent)  # validates run and agent
-    if not msg_name.isidentifier():
-        raise ValueError(f"bad MAVLink message name {msg_name!r}")
-    return f"rdv/{run}/mavlink/{agent}/{msg_name}"
 
 
 # ----------------------------------------------------------------------------- settings
@@ -217,7 +210,7 @@ def _summary_ms(xs: list[float]) -> dict[str, float]:
 class _TelemetrySeq:
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._seq = wire.first_seq()
+        self._seq = first_seq()
 
     def next(self) -> int:
         with self._lock:
@@ -416,7 +409,7 @@ class _Vehicle:
         body = {k: v for k, v in msg.to_dict().items() if k != "mavpackettype"}
         payload = msgpack.packb({"sender": wire.BRIDGE, "agent": self.agent, "msg": mtype,
                                  "stamp": time.monotonic(), "fields": body}, use_bin_type=True)
-        self.bus.put(key_mavlink(self.run, self.agent, mtype), payload)
+        self.bus.put(wire.key_mavlink(self.run, self.agent, mtype), payload)
         self.info_published += 1
 
     def _publish_telemetry(self, now: float) -> None:
@@ -524,11 +517,11 @@ def run_bridge(settings: BridgeSettings, bus: Bus, run: str, agents: Sequence[st
         by_agent = {v.agent: v for v in vehicles}
 
         def on_alive(k: str, up: bool) -> None:
-            v = by_agent.get(k.rsplit("/", 1)[-1])
+            v = by_agent.get(wire.process_of(k))
             if v is not None:
                 v.on_alive(up)
 
-        subs.append(bus.watch_liveliness(f"rdv/{run}/alive/*", on_alive))
+        subs.append(bus.watch_liveliness(wire.any_alive(run), on_alive))
         if not settings.lockstep:
             token = bus.declare_token(wire.key_alive(run, wire.BRIDGE))
         for v in vehicles:

@@ -12,7 +12,7 @@ the signature, so one forged packet with a huge timestamp makes every later real
 stream "old" (REFERENCE §5). :class:`VehicleLink` replaces it, per connection, with a check that
 verifies the signature first and only then compares and stores the timestamp.
 
-Clock skew: a link's signing clock starts at ``wire.wallclock()`` (so ``$RDV_CLOCK_OFFSET_S``
+Clock skew: a link's signing clock starts at ``wallclock()`` (so ``$RDV_CLOCK_OFFSET_S``
 skews it) and advances with ``time.monotonic()`` (:class:`SigningClock`). The first validly
 signed packet of a new stream gives the peer's apparent clock offset (its timestamp minus ours,
 s), kept in ``peer_clock_offset_s`` and logged as a warning above 0.25 s (docs/SECURITY.md).
@@ -35,7 +35,7 @@ from typing import Any
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from agents import wire
+from agents.wallclock import wallclock
 from bridge.setpoints import (
     PX4_OFFBOARD_MAIN,
     NonFiniteError,
@@ -86,9 +86,9 @@ SKEW_WARN_S = 0.25
 
 
 def signing_timestamp_now() -> int:
-    """``wire.wallclock()`` as a MAVLink 2 signing timestamp (10 us units since 2015-01-01
+    """``wallclock()`` as a MAVLink 2 signing timestamp (10 us units since 2015-01-01
     UTC), so a process's ``$RDV_CLOCK_OFFSET_S`` skews its signing clock too."""
-    return max(0, int((wire.wallclock() - MAVLINK_EPOCH_S) * 100_000))
+    return max(0, int((wallclock() - MAVLINK_EPOCH_S) * 100_000))
 
 
 class SigningClock:

@@ -193,7 +193,7 @@ class EmulatedAutopilot:
         self.conn.mav = mavlink2.MAVLink(self.conn, srcSystem=self.sysid, srcComponent=1)
         self.conn.WIRE_PROTOCOL_VERSION = "2.0"
         self.conn.first_byte = False
-        self._sign_clock = SigningClock()  # wire.wallclock() at start, then monotonic
+        self._sign_clock = SigningClock()  # agents.wallclock at start, then monotonic
         self.peer_clock_offsets: dict[tuple[int, int, int], float] = {}
         self._rejected_streams: set[tuple[int, int, int]] = set()
         if s.signing_key is not None:

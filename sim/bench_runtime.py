@@ -28,7 +28,7 @@ def codec_us(n: int = 5000) -> dict[str, float]:
         data = wire.encode(msg)
     t1 = time.perf_counter()
     for _ in range(n):
-        wire.decode_for_key("rdv/b/traj/f1", data)
+        wire.decode_for_key(wire.key_traj("b", "f1"), data)
     t2 = time.perf_counter()
     return {"bytes": len(data), "encode_us": (t1 - t0) / n * 1e6,
             "decode_validate_us": (t2 - t1) / n * 1e6}
@@ -73,8 +73,9 @@ def latency(config: str, work: Path, n: int = 1000, rate_hz: float = 200.0) -> d
         client = BusConfig(mode="client", connect=(ep,))
         with ZenohBus(client) as pub_bus, ZenohBus(client) as sub_bus:
             for label, src_key, dst_key in (
-                    ("shaper_off", "rdv/bench/traj/f1", "rdv/bench/traj/f1"),
-                    ("shaper_zero_loss", "rdv/bench/traj/f1", "rdv/bench/link/f2/f1/traj")):
+                    ("shaper_off", wire.key_traj("bench", "f1"), wire.key_traj("bench", "f1")),
+                    ("shaper_zero_loss", wire.key_traj("bench", "f1"),
+                     wire.key_link("bench", "f2", "f1"))):
                 if label == "shaper_zero_loss":
                     tokens = [pub_bus.declare_token(wire.key_alive("bench", a))
                               for a in ("leader", "f1", "f2", "f3")]

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agents import wire
 from sim.bench_runtime import stop_process
 from sim.fuzz import _rss_kb
 
@@ -44,7 +45,7 @@ def measure(config: str, agent: str, repeats: int, hold_s: float = 2.0) -> dict:
         up = threading.Event()
         with ZenohBus(BusConfig(mode="router", listen=(f"tcp/127.0.0.1:{port}",))) as bus, \
                 tempfile.TemporaryDirectory() as work:
-            bus.watch_liveliness(f"rdv/{run}/alive/{agent}",
+            bus.watch_liveliness(wire.key_alive(run, agent),
                                  lambda _k, alive, up=up: alive and up.set())
             t0 = time.monotonic()
             p = subprocess.Popen([sys.executable, "-m", "sim.cli", "agent", agent,

@@ -52,7 +52,7 @@ def mutate(rng: np.random.Generator, cls: str, key: str, genuine: bytes,
     """One hostile payload of class `cls` for `key`; None when the class does not apply
     (e.g. no array field, or a replay on a plan key)."""
     obj = _obj(genuine)
-    kind = key.split("/")[2]
+    kind = wire.section_of(key)
     if cls == "truncated":
         return genuine[: int(rng.integers(0, max(1, len(genuine) - 1)))]
     if cls == "trailing":
@@ -122,13 +122,13 @@ class Fuzzer:
 
     def targets(self) -> list[str]:
         with self.lock:
-            return [k for k in self.seen if k.split("/")[2] in
+            return [k for k in self.seen if wire.section_of(k) in
                     ("link", "traj", "truth", "meas", "manifest", "input", "ack")]
 
     def one(self, key: str) -> tuple[str, bytes] | None:
         with self.lock:
             got = list(self.seen[key])
-            others = [k for k in self.seen if k != key and k.split("/")[2] == key.split("/")[2]
+            others = [k for k in self.seen if k != key and wire.section_of(k) == wire.section_of(key)
                       and wire.agent_of_key(k) != wire.agent_of_key(key)]
             other = self.seen[str(self.rng.choice(others))][-1] if others else None
         if len(got) < 2:
@@ -183,7 +183,7 @@ def campaign(cfg, config_args: list[str], out: Path, n_messages: int, seed: int 
     rss: dict[str, list[int]] = defaultdict(list)
     t0 = time.monotonic()
     with open_client(f"tcp/127.0.0.1:{port}") as bus:
-        bus.subscribe(f"rdv/{run}/**", fz.capture)
+        bus.subscribe(wire.run_keys(run), fz.capture)
         pids: dict[str, int] = {}
         last_rss = 0.0
         t_fire, t_done = None, None

@@ -30,6 +30,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
+from agents import wire
 from sim.faults import LIVE, MIN_DISTANCE_R, MIN_HC_M, ROWS, run_row_processes, violations
 
 # workers start fresh: this process may hold Zenoh sessions and their threads
@@ -390,7 +391,6 @@ def _kill_run(ctx: Context, fault: ProcessFault, step: int, out: Path) -> tuple[
     """One run through processes with `fault` applied at `step` (as
     tests/integration/test_runtime.py); returns the launch result, the metrics and the
     step the signal was sent at."""
-    from agents import wire
     from agents.bus import free_port
     from agents.config import load_config
     from sim.launch import launch
@@ -501,10 +501,12 @@ def zenoh_security(ctx: Context) -> list[ClassResult]:
                 mtls.caught += 1
                 lines.append(f"{label}: refused ({type(exc).__name__})")
         mtls.notes = "; ".join(lines)
-        attacks = {"f1": ["rdv/r1/traj/f2", "rdv/r1/truth/f2", "rdv/r1/link/f2/f1/traj",
-                          "rdv/r1/manifest/sim", "rdv/r1/input/f2"],
-                   "shaper": ["rdv/r1/traj/f1", "rdv/r1/truth/f2"]}
-        controls = {"f1": ["rdv/r1/traj/f1"], "shaper": ["rdv/r1/link/f2/f1/traj"]}
+        attacks = {"f1": [wire.key_traj("r1", "f2"), wire.key_truth("r1", "f2"),
+                          wire.key_link("r1", "f2", "f1"), wire.key_manifest("r1", wire.WORLD),
+                          wire.key_input("r1", "f2")],
+                   "shaper": [wire.key_traj("r1", "f1"), wire.key_truth("r1", "f2")]}
+        controls = {"f1": [wire.key_traj("r1", "f1")],
+                    "shaper": [wire.key_link("r1", "f2", "f1")]}
         seen: set[str] = set()
         lock = threading.Lock()
 
@@ -514,7 +516,7 @@ def zenoh_security(ctx: Context) -> list[ClassResult]:
 
         passed, missing = [], []
         with _client(ep, pki, "f2") as f2:
-            f2.subscribe("rdv/r1/**", got)
+            f2.subscribe(wire.run_keys("r1"), got)
             for who, keys in attacks.items():  # one publisher at a time: keys overlap
                 with lock:
                     seen.clear()

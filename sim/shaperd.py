@@ -26,6 +26,7 @@ from agents.follower import LEADER
 from agents.links import CommModel, arrival_step
 from agents.rendezvous import follower_names
 from agents.shaper import DeliveryQueue
+from agents.wallclock import first_seq
 
 
 def _comm_rng(seed: int) -> np.random.Generator:
@@ -103,13 +104,13 @@ def run_shaper(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float 
     comm = CommModel(cfg.comm, _comm_rng(sc.seed), sc.dt)
     control = Control(comm)
     inbox = Inbox(targets=set(agents))
-    subs = [bus.subscribe(f"rdv/{run}/traj/*", inbox),
+    subs = [bus.subscribe(wire.any_traj(run), inbox),
             bus.subscribe(wire.key_ack(run, wire.WORLD), inbox),
             bus.subscribe(wire.key_manifest(run, wire.WORLD), inbox),
             bus.subscribe(wire.key_shaper_config(run), control.on_put),
             bus.declare_queryable(wire.key_shaper_config(run), control)]
     token = bus.declare_token(wire.key_alive(run, SHAPER))
-    seq = {"n": wire.first_seq()}
+    seq = {"n": first_seq()}
     sent = np.zeros(len(names))  # plan copies sent to each follower so far
 
     def forward(dst: str, src: str, data: bytes) -> None:

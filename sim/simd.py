@@ -24,6 +24,7 @@ from agents.daemon import SHAPER, STARTUP_S, AgentTimeoutError, Inbox, wait_for,
 from agents.fallback import brake_input
 from agents.follower import LEADER
 from agents.rendezvous import follower_names
+from agents.wallclock import first_seq
 from sim.world import Measurements, World
 
 log = logging.getLogger(__name__)
@@ -104,7 +105,7 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
     autopilot = cfg.plant.kind == "autopilot"
     world = _make_world(cfg, out_dir) if autopilot else World(cfg, _world_rng(sc.seed))
     inbox = Inbox()
-    subs = [bus.subscribe(f"rdv/{run}/input/*", inbox)]
+    subs = [bus.subscribe(wire.any_input(run), inbox)]
     alive, watch = watch_alive(bus, run, inbox)
     subs.append(watch)
     bus.prepare([wire.key_meas(run, o) for o in names]
@@ -112,7 +113,7 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
                 + [wire.key_clock(run), wire.key_ack(run, wire.WORLD),
                    wire.key_manifest(run, wire.WORLD)])
     token = bus.declare_token(wire.key_alive(run, wire.WORLD))
-    seq = {"n": wire.first_seq()}
+    seq = {"n": first_seq()}
 
     def put(key: str, msg_of_header, step: int, stamp: float) -> None:
         bus.put(key, wire.encode(msg_of_header(wire.Header(wire.WORLD, seq["n"], step,

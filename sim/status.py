@@ -39,7 +39,7 @@ class StatusBoard:
 
     def on_alive(self, key: str, up: bool) -> None:
         with self.lock:
-            self.alive[key.rsplit("/", 1)[-1]] = up
+            self.alive[wire.process_of(key)] = up
 
     def on_sample(self, key: str, payload: bytes) -> None:
         try:
@@ -47,13 +47,13 @@ class StatusBoard:
         except wire.WireError as exc:
             self.rejects.record(exc)
             return
-        kind = key.split("/")[2]
+        kind = wire.section_of(key)
         with self.lock:
             h = msg.header
             if isinstance(msg, wire.Manifest) and h.sender == wire.WORLD:
                 self.step = max(self.step or 0, h.step)
             elif isinstance(msg, wire.Truth):
-                self.pos[key.rsplit("/", 1)[-1]] = msg.state[:3] if msg.agent_kind == \
+                self.pos[wire.process_of(key)] = msg.state[:3] if msg.agent_kind == \
                     "follower" else np.array([msg.state[0], msg.state[1], 0.0])
             elif isinstance(msg, wire.Status):
                 self.status[h.sender] = msg
@@ -63,7 +63,7 @@ class StatusBoard:
                 if h.sender not in self.pos:
                     self.pos[h.sender] = msg.states[0, :3]
             elif isinstance(msg, wire.Trajectory) and kind == "link":
-                dst = key.split("/")[3]
+                dst, _ = wire.link_ends(key)
                 self.delivered[(h.sender, dst)].append(h.step)
 
     def link_delivery(self) -> dict[str, float]:
@@ -122,10 +122,10 @@ def main(args) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     r = args.run_id
     with ZenohBus(BusConfig(mode="client", connect=(args.connect,))) as bus:
-        for expr in (f"rdv/{r}/manifest/sim", f"rdv/{r}/truth/*", f"rdv/{r}/status/*",
-                     f"rdv/{r}/traj/*", f"rdv/{r}/link/*/*/traj"):
+        for expr in (wire.key_manifest(r, wire.WORLD), wire.any_truth(r), wire.any_status(r),
+                     wire.any_traj(r), wire.any_link(r)):
             bus.subscribe(expr, board.on_sample)
-        bus.watch_liveliness(f"rdv/{r}/alive/*", board.on_alive)
+        bus.watch_liveliness(wire.any_alive(r), board.on_alive)
         if args.once:
             stop.wait(args.duration)
             print(board.render())

@@ -23,7 +23,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from agents import wire
 from agents.bus import ZenohBus, free_port, loopback_peer
-from bridge.daemon import BridgeSettings, key_mavlink, run_bridge
+from bridge.daemon import BridgeSettings, run_bridge
 from bridge.link import VehicleLink
 from bridge.setpoints import arducopter_mode_number
 
@@ -271,7 +271,7 @@ def test_stream_staleness_rejects_and_telemetry() -> None:
                 telem.append((key, wire.decode_for_key(key, payload)))
 
             abus.subscribe(f"rdv/{RUN}/telemetry/*", on_tel)
-            abus.subscribe(key_mavlink(RUN, "f1", "COMMAND_ACK"), lambda k, p: info.append(k))
+            abus.subscribe(wire.key_mavlink(RUN, "f1", "COMMAND_ACK"), lambda k, p: info.append(k))
             settings = BridgeSettings(vehicles=tuple(v.url for v in vehicles), rate_hz=20.0,
                                       stale_s=0.5, ack_timeout_s=0.5)
             bridge = Bridge(settings, bbus, ["f1", "f2"])

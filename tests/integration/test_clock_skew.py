@@ -1,6 +1,6 @@
 """Clock trouble: peers whose wall clocks are skewed by +-0.5 s and +-90 s.
 
-``RDV_CLOCK_OFFSET_S`` skews a process's ``wire.wallclock()`` (message numbering, MAVLink
+``RDV_CLOCK_OFFSET_S`` skews a process's ``wallclock()`` (message numbering, MAVLink
 signing). Staleness is judged by step, never by a wall-clock stamp, so a skewed agent changes
 nothing; a skewed MAVLink signing clock is reported (``peer_clock_offset_s``) and healed by the
 protocol (the side behind adopts the larger timestamp of the first packet it accepts).
@@ -28,6 +28,7 @@ import pytest
 from agents import wire
 from agents.bus import ZenohBus, free_port, loopback_peer
 from agents.daemon import Inbox
+from agents.wallclock import CLOCK_OFFSET_ENV
 from bridge.link import (
     Startup,
     StartupConfig,
@@ -40,7 +41,7 @@ from sim.autopilot import AutopilotSettings, EmulatedAutopilot
 
 KEY = bytes(range(32))
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
-ENV = wire.CLOCK_OFFSET_ENV
+ENV = CLOCK_OFFSET_ENV
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -245,7 +246,7 @@ PUBLISHER = textwrap.dedent(
     from agents.bus import ZenohBus, loopback_peer
     port, run, name = int(sys.argv[1]), sys.argv[2], sys.argv[3]
     bus = ZenohBus(loopback_peer(None, [port]))
-    seq = wire.first_seq()
+    seq = first_seq()
     for step in range(400):  # 20 s at most; the test ends it sooner
         h = wire.Header(name, seq, step, step * 0.1)
         bus.put(wire.key_status(run, name), wire.encode(wire.Status(h, "optimal", 1.0, 3, 2.0)))

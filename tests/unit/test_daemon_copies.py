@@ -16,6 +16,7 @@ from agents.config import load_config
 from agents.daemon import COPIES_STALL_S, SHAPER, run_agent
 from agents.follower import LEADER
 from agents.rendezvous import follower_names, start_positions
+from agents.wallclock import first_seq
 
 RUN = "copies"
 
@@ -26,7 +27,7 @@ class _World:
     def __init__(self, hub: MemoryHub, cfg) -> None:
         self.bus, self.cfg = MemoryBus(hub), cfg
         self.names = follower_names(cfg.scenario.followers)
-        self.seq = wire.first_seq()
+        self.seq = first_seq()
         self.meas_sent, self.copies_sent = 0, 0
         self.inputs: list[int] = []
         self.bus.subscribe(wire.key_input(RUN, "f1"),

@@ -69,7 +69,7 @@ def reason(data: bytes, **kw) -> str:
 def assert_same(a: w.Message, b: w.Message) -> None:
     assert type(a) is type(b)
     assert a.header == b.header
-    for name in w._SPECS[w.KIND_TAGS[type(a)]][1]:
+    for name in w.fields_of(w.KIND_TAGS[type(a)]):
         x, y = getattr(a, name), getattr(b, name)
         if isinstance(x, np.ndarray):
             assert x.dtype == y.dtype == np.float64 and x.shape == y.shape

@@ -1,0 +1,130 @@
+"""Every daemon puts only on the keys the key space allots it, and subscribes only within its
+run: a short run of the sim, the shaper, the leader and two followers on the in-memory bus,
+each bus recording what its daemon did, held against the router's access control (which is
+derived from the same allotment)."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterable
+
+import pytest
+
+from agents import wire
+from agents.bus import MemoryBus, MemoryHub, key_matches
+from agents.config import load_config
+from agents.daemon import run_agent
+from agents.security import access_control, may_put
+from sim.shaperd import run_shaper
+from sim.simd import run_sim
+
+RUN = "acl"
+
+
+class RecordingBus:
+    """A bus that does what `inner` does and remembers every key it was asked to use."""
+
+    def __init__(self, inner: MemoryBus) -> None:
+        self.inner = inner
+        self.used: dict[str, set[str]] = {k: set() for k in (
+            "put", "subscribe", "token", "watch", "queryable", "prepare")}
+        self.lock = threading.Lock()
+
+    def _note(self, what: str, key: str) -> None:
+        with self.lock:
+            self.used[what].add(key)
+
+    def put(self, key: str, payload: bytes) -> None:
+        self._note("put", key)
+        self.inner.put(key, payload)
+
+    def prepare(self, keys: Iterable[str]) -> None:
+        keys = list(keys)
+        for k in keys:
+            self._note("prepare", k)
+        self.inner.prepare(keys)
+
+    def subscribe(self, key_expr, callback):
+        self._note("subscribe", key_expr)
+        return self.inner.subscribe(key_expr, callback)
+
+    def declare_token(self, key):
+        self._note("token", key)
+        return self.inner.declare_token(key)
+
+    def watch_liveliness(self, key_expr, callback):
+        self._note("watch", key_expr)
+        return self.inner.watch_liveliness(key_expr, callback)
+
+    def declare_queryable(self, key, handler):
+        self._note("queryable", key)
+        return self.inner.declare_queryable(key, handler)
+
+    def get(self, key, payload=None, timeout_s=2.0):
+        return self.inner.get(key, payload, timeout_s)
+
+    def close(self) -> None:
+        self.inner.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+@pytest.fixture(scope="module")
+def used(tmp_path_factory) -> dict[str, dict[str, set[str]]]:
+    """What each process of a 3-step, 2-follower run used, by process name."""
+    cfg = load_config(overrides=["scenario.followers=2", "scenario.max_steps=3",
+                                 "comm.silent=[]", "solver.codegen=false"])
+    out = tmp_path_factory.mktemp("acl")
+    hub = MemoryHub()
+    buses = {who: RecordingBus(MemoryBus(hub)) for who in
+             (wire.WORLD, wire.SHAPER, "leader", "f1", "f2")}
+    runs = {wire.WORLD: lambda b: run_sim(cfg, b, RUN, out, 60.0),
+            wire.SHAPER: lambda b: run_shaper(cfg, b, RUN, out, 60.0)}
+    for a in ("leader", "f1", "f2"):
+        runs[a] = lambda b, a=a: run_agent(cfg, a, b, RUN, out, 60.0)
+    rcs: dict[str, object] = {}
+    threads = [threading.Thread(target=lambda w=w: rcs.setdefault(w, runs[w](buses[w])),
+                                daemon=True, name=f"acl-{w}") for w in runs]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join(120.0)
+    assert not any(th.is_alive() for th in threads), "a daemon did not stop"
+    assert rcs == dict.fromkeys(runs, 0)
+    return {who: b.used for who, b in buses.items()}
+
+
+def test_every_put_is_allotted_to_its_process(used):
+    acl = access_control(2, RUN)
+    for who, u in used.items():
+        assert u["put"], f"{who} put nothing"
+        refused = sorted(k for k in u["put"] | u["prepare"] if not may_put(acl, who, k))
+        assert not refused, f"{who} puts on keys the access control refuses: {refused}"
+
+
+def test_subscriptions_tokens_and_queryables_stay_in_the_run(used):
+    run = wire.run_keys(RUN)
+    for who, u in used.items():
+        for what in ("subscribe", "watch", "token", "queryable"):
+            outside = sorted(k for k in u[what] if not key_matches(run, k))
+            assert not outside, f"{who} {what} outside its run: {outside}"
+        assert wire.key_alive(RUN, who) in u["token"]
+    assert used[wire.SHAPER]["queryable"] == {wire.key_shaper_config(RUN)}
+
+
+def test_the_allotment_refuses_what_belongs_to_another():
+    acl = access_control(2, RUN)
+    assert may_put(acl, "f1", wire.key_traj(RUN, "f1"))
+    assert not may_put(acl, "f1", wire.key_traj(RUN, "f2"))
+    assert not may_put(acl, "f1", wire.key_truth(RUN, "f1"))
+    assert not may_put(acl, wire.SHAPER, wire.key_traj(RUN, "f1"))
+    assert may_put(acl, wire.SHAPER, wire.key_link(RUN, "f2", "f1"))
+    assert may_put(acl, wire.BRIDGE, wire.key_telemetry(RUN, "f1"))
+    assert may_put(acl, wire.BRIDGE, wire.key_mavlink(RUN, "f1", "STATUSTEXT"))
+    assert not may_put(acl, wire.BRIDGE, wire.key_setpoint(RUN, "f1"))
+    assert may_put(acl, wire.OPERATOR, wire.key_shaper_config(RUN))
+    assert not may_put(acl, "nobody", wire.key_traj(RUN, "f1"))
