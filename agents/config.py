@@ -6,7 +6,6 @@ key and what was allowed. Values marked [choice] in the docs are ours, not the p
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import hashlib
 import json
@@ -16,17 +15,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from agents.fields import Checked, ConfigError, build, rule_text, section_type, setting
 
-class ConfigError(ValueError):
-    """A configuration value is missing, unknown, of the wrong type or out of range."""
+__all__ = ["BRIDGE_PROFILES", "MAVLINK_SCHEMES", "SETPOINT_CONTENTS", "STALE_ACTIONS",
+           "AutopilotCfg", "BridgeCfg", "CommCfg", "Config", "ConfigError", "DisturbanceCfg",
+           "FollowerCfg", "LeaderCfg", "PlantCfg", "PlatformCfg", "PredictorCfg", "RuntimeCfg",
+           "SafetyCfg", "ScenarioCfg", "SolverCfg", "iter_fields", "load_config",
+           "parse_override", "validate"]
 
+_f = setting  # every section's field helper: default, rule and meaning together
 
-def _f(default, *, lo=None, hi=None, choices=None, doc=""):
-    """A config field with its validation rule kept beside its default."""
-    meta = {"lo": lo, "hi": hi, "choices": choices, "doc": doc}
-    if isinstance(default, list | dict):
-        return field(default_factory=lambda: copy.deepcopy(default), metadata=meta)
-    return field(default=default, metadata=meta)
 
 
 @dataclass(frozen=True)
@@ -205,22 +203,146 @@ class PlantCfg:
                        "(JSBSim)")
 
 
+# the MAVLink edge's vocabulary, as the bridge and autopilot sections allow it
+BRIDGE_PROFILES = ("emulator", "ardupilot", "px4")  # which autopilot the bridge talks to
+SETPOINT_CONTENTS = ("pos", "pos_vel", "pos_vel_acc")  # what a position target carries
+STALE_ACTIONS = ("auto", "none", "brake", "loiter")  # asked of a vehicle whose setpoints stop
+MAVLINK_SCHEMES = ("udpout", "udpin", "tcp", "tcpin")  # pymavlink URL schemes of a vehicle
+
+
 @dataclass(frozen=True)
-class AutopilotCfg:
+class AutopilotCfg(Checked):
+    """The emulated ArduCopter-like autopilots (sim/world/autopilot.py) and how the followers
+    use them. Their timeouts are ArduCopter's parameters (GUID_TIMEOUT, FS_GCS_TIMEOUT, ...)."""
+
+    SECTION = "autopilot"
+
     base_port: int = _f(0, lo=0, hi=65000,
                         doc="UDP port of vehicle 1's MAVLink endpoint (vehicle i: +10 (i-1)); "
                             "0: free ports picked by the launcher")
     rate_hz: float = _f(400.0, lo=100.0, hi=2000.0, doc="flight dynamics rate (JSBSim), Hz")
-    telemetry_hz: float = _f(20.0, lo=10.0, hi=50.0, doc="LOCAL_POSITION_NED etc. rate, Hz")
-    setpoint_timeout_s: float = _f(1.0, lo=0.1, hi=30.0,
-                                   doc="setpoint loss before the failsafe (BRAKE, then LAND), s")
-    gcs_timeout_s: float = _f(5.0, lo=0.5, hi=60.0, doc="GCS heartbeat loss before LAND, s")
-    bridge_rate_hz: float = _f(20.0, lo=1.0, hi=100.0, doc="setpoint stream rate of the bridge")
-    bridge_stale_s: float = _f(0.5, lo=0.05, hi=10.0,
-                               doc="a setpoint older than this is not forwarded, s")
+    control_decimation: int = _f(2, lo=1, hi=8,
+                                 doc="the controller runs every n-th flight-dynamics step")
+    telemetry_hz: float = _f(20.0, lo=1.0, hi=50.0,
+                             doc="SYS_STATUS, ATTITUDE, LOCAL_POSITION_NED etc. rate, Hz")
+    heartbeat_hz: float = _f(1.0, lo=0.2, hi=10.0, doc="HEARTBEAT rate, Hz")
+    setpoint_timeout_s: float = _f(1.0, lo=0.0, hi=60.0,
+                                   doc="setpoint loss in GUIDED before the failsafe (BRAKE, "
+                                       "then LAND), s; 0: off")
+    brake_hold_s: float = _f(2.0, lo=0.0, hi=60.0,
+                             doc="the setpoint-loss failsafe's BRAKE before LAND, s")
+    gcs_timeout_s: float = _f(5.0, lo=0.0, hi=600.0,
+                              doc="GCS heartbeat loss before LAND, s; 0: off")
+    fence_radius_m: float = _f(500.0, lo=0.0, hi=100000.0,
+                               doc="horizontal geofence about home, m; 0: off")
+    fence_alt_max_m: float = _f(120.0, lo=0.0, hi=10000.0,
+                                doc="geofence height above home, m; 0: off")
+    land_speed_mps: float = _f(0.5, lo=0.1, hi=3.0, doc="LAND descent speed, m/s")
+    rtl_alt_m: float = _f(15.0, lo=1.0, hi=500.0, doc="RTL height above home, m")
+    auto_disarm_s: float = _f(10.0, lo=0.0, hi=600.0,
+                              doc="armed on the ground without taking off, then disarmed, s; "
+                                  "0: off")
+    max_target_distance_m: float = _f(5000.0, lo=1.0, hi=1e6,
+                                      doc="a position target farther than this is invalid, m")
+    max_target_speed_mps: float = _f(20.0, lo=0.1, hi=100.0,
+                                     doc="a velocity target faster than this is invalid, m/s")
+    max_target_accel_mps2: float = _f(20.0, lo=0.1, hi=100.0,
+                                      doc="an acceleration target above this is invalid, m/s^2")
     signing: bool = _f(False, doc="MAVLink 2 signing on every bridge-autopilot link")
     state_from: str = _f("telemetry", choices=("telemetry", "truth"),
                          doc="a follower's own state: its autopilot's telemetry, or the sim")
+
+    def check(self) -> None:
+        if self.rate_hz / self.control_decimation < 100.0:
+            raise ConfigError(f"autopilot.control_decimation: {self.control_decimation} leaves "
+                              f"the controller below 100 Hz at autopilot.rate_hz "
+                              f"{self.rate_hz}")
+
+
+@dataclass(frozen=True)
+class BridgeCfg(Checked):
+    """The MAVLink bridge (`rdv bridge`): which vehicles, what it streams, how it starts them.
+
+    Vehicles: either ``vehicles`` (one MAVLink URL per follower, in follower order), or
+    ``base_port`` with vehicle i at ``<base_scheme>:<base_host>:<base_port + port_spacing*i>``
+    (ArduPilot SITL instance N: ``tcp`` on 5760 + 10 N).
+    """
+
+    SECTION = "bridge"
+
+    profile: str = _f("emulator", choices=BRIDGE_PROFILES,
+                      doc="the autopilot: our emulator, ArduPilot (GUIDED) or PX4 (OFFBOARD)")
+    vehicles: list = _f([], doc="one MAVLink URL per follower (udpout:H:P, udpin:H:P, tcp:H:P, "
+                                "tcpin:H:P); empty: base_port")
+    base_port: int = _f(0, lo=0, hi=65535,
+                        doc="vehicle 1's port (vehicle i: + port_spacing (i-1)); 0: none")
+    base_scheme: str = _f("udpout", choices=MAVLINK_SCHEMES, doc="with base_port")
+    base_host: str = _f("127.0.0.1", doc="with base_port: the vehicles' host")
+    port_spacing: int = _f(10, lo=1, hi=1000, doc="with base_port: ports between vehicles")
+    rate_hz: float = _f(20.0, lo=1.0, hi=100.0, doc="setpoint stream rate, Hz")
+    stale_s: float = _f(0.5, lo=0.0, hi=10.0, lo_open=True,
+                        doc="a setpoint that arrived longer ago than this is dead (not "
+                            "forwarded), s")
+    telemetry_hz: float = _f(10.0, lo=0.5, hi=100.0,
+                             doc="Telemetry published per vehicle at most, Hz (lockstep: "
+                                 "every sample)")
+    heartbeat_hz: float = _f(1.0, lo=0.2, hi=10.0, doc="GCS heartbeat rate, Hz")
+    signing_key_file: str = _f("", doc="MAVLink 2 signing key (32 bytes or 64 hex digits); "
+                                       "empty: unsigned")
+    component: int = _f(190, lo=1, hi=255,
+                        doc="our MAVLink component id (190: MAV_COMP_ID_MISSIONPLANNER)")
+    content: str = _f("pos_vel_acc", choices=SETPOINT_CONTENTS,
+                      doc="what each SET_POSITION_TARGET_LOCAL_NED carries")
+    use_yaw: bool = _f(True, doc="send the setpoints' yaw")
+    frame: int = _f(1, choices=(1,), doc="MAV_FRAME of the targets: LOCAL_NED only")
+    stale_action: str = _f("auto", choices=STALE_ACTIONS,
+                           doc="asked of a vehicle whose setpoints go stale (auto: brake on "
+                               "ardupilot, none otherwise; px4 has its own failsafe)")
+    takeoff: bool = _f(True, doc="emulator/ardupilot: NAV_TAKEOFF before streaming")
+    takeoff_min_m: float = _f(1.0, lo=0.0, hi=100.0, doc="lowest takeoff height, m")
+    takeoff_timeout_s: float = _f(20.0, lo=1.0, hi=300.0, doc="climb confirmed within, s")
+    ack_timeout_s: float = _f(1.0, lo=0.05, hi=30.0, doc="a command is re-sent after, s")
+    retries: int = _f(3, lo=0, hi=20, doc="re-sends of an unconfirmed command")
+    heartbeat_timeout_s: float = _f(30.0, lo=0.5, hi=600.0,
+                                    doc="wait for the vehicle's heartbeat, s")
+    prestream_s: float = _f(1.2, lo=1.0, hi=10.0, lo_open=True,
+                            doc="px4: stream setpoints this long before OFFBOARD, s")
+    lockstep: bool = _f(False, doc="a lockstep simulator: every telemetry sample published, the "
+                                   "setpoint's stamp in time_boot_ms, alive once every link "
+                                   "streams (docs/BRIDGE.md)")
+
+    def check(self) -> None:
+        schemes = tuple(f"{s}:" for s in MAVLINK_SCHEMES)
+        for url in self.vehicles:
+            if not isinstance(url, str) or not url.startswith(schemes):
+                raise ConfigError(f"bridge.vehicles: {url!r} must start with one of {schemes}")
+        if not self.base_host or ":" in self.base_host:
+            raise ConfigError(f"bridge.base_host: {self.base_host!r} must be a host name")
+        if self.profile == "px4" and self.stale_action in ("brake", "loiter"):
+            raise ConfigError("bridge.stale_action must be 'auto' or 'none' for px4 (PX4's own "
+                              "offboard-loss failsafe COM_OF_LOSS_T acts)")
+
+    def resolved_stale_action(self) -> str:
+        """none, brake or loiter: "auto" is brake on ArduPilot, none on the others."""
+        if self.stale_action != "auto":
+            return self.stale_action
+        return "brake" if self.profile == "ardupilot" else "none"
+
+    def urls(self, n: int) -> list[str]:
+        """The MAVLink URL of each of ``n`` vehicles."""
+        if self.vehicles:
+            if len(self.vehicles) != n:
+                raise ConfigError(f"bridge.vehicles has {len(self.vehicles)} URLs for {n} "
+                                  "followers")
+            return list(self.vehicles)
+        if not self.base_port:
+            raise ConfigError("bridge: give vehicles (URLs) or base_port")
+        last = self.base_port + self.port_spacing * (n - 1)
+        if last > 65535:
+            raise ConfigError(f"bridge.base_port {self.base_port} + {self.port_spacing}"
+                              f"*{n - 1} = {last} > 65535")
+        return [f"{self.base_scheme}:{self.base_host}:{self.base_port + self.port_spacing * i}"
+                for i in range(n)]
 
 
 @dataclass(frozen=True)
@@ -259,6 +381,7 @@ class Config:
     plant: PlantCfg = field(default_factory=PlantCfg)
     runtime: RuntimeCfg = field(default_factory=RuntimeCfg)
     autopilot: AutopilotCfg = field(default_factory=AutopilotCfg)
+    bridge: BridgeCfg = field(default_factory=BridgeCfg)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -267,69 +390,6 @@ class Config:
         """Short stable hash of the resolved configuration."""
         blob = json.dumps(self.to_dict(), sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
-
-
-def _check_value(key: str, f: dataclasses.Field, value: Any) -> Any:
-    meta, ftype = f.metadata, f.type
-    if ftype in ("bool", bool):
-        if not isinstance(value, bool):
-            raise ConfigError(f"{key}: expected true or false, got {value!r}")
-        return value
-    if ftype in ("int", int):
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{key}: expected an integer, got {value!r}")
-    elif ftype in ("float", float):
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{key}: expected a number, got {value!r}")
-        value = float(value)
-        if value != value or value in (float("inf"), float("-inf")):
-            raise ConfigError(f"{key}: must be finite, got {value!r}")
-    elif ftype in ("str", str):
-        if not isinstance(value, str):
-            raise ConfigError(f"{key}: expected a string, got {value!r}")
-    elif ftype in ("dict", dict):
-        if not isinstance(value, dict):
-            raise ConfigError(f"{key}: expected a table, got {value!r}")
-    elif ftype in ("list", list):
-        if not isinstance(value, list):
-            raise ConfigError(f"{key}: expected a list, got {value!r}")
-        # numbers as floats, so that equal configs hash equally (10 == 10.0)
-        value = [float(v) if isinstance(v, int) and not isinstance(v, bool) else v
-                 for v in value]
-    lo, hi, choices = meta.get("lo"), meta.get("hi"), meta.get("choices")
-    if choices is not None and value not in choices:
-        raise ConfigError(f"{key}: {value!r} is not one of {', '.join(map(repr, choices))}")
-    if (lo is not None and value < lo) or (hi is not None and value > hi):
-        rng = f"[{lo if lo is not None else '-inf'}, {hi if hi is not None else 'inf'}]"
-        raise ConfigError(f"{key}: {value!r} is outside the allowed range {rng}")
-    return value
-
-
-def _build(cls: type, data: dict[str, Any], prefix: str):
-    if not isinstance(data, dict):
-        raise ConfigError(f"{prefix or 'config'}: expected a table, got {data!r}")
-    known = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(known))
-    if unknown:
-        where = f"{prefix}." if prefix else ""
-        raise ConfigError(
-            f"unknown key {where}{unknown[0]}; allowed: {', '.join(sorted(known))}")
-    kwargs = {}
-    for name, f in known.items():
-        key = f"{prefix}.{name}" if prefix else name
-        if name not in data:
-            continue
-        sub = _section_type(f)
-        kwargs[name] = (_build(sub, data[name], key) if sub is not None
-                        else _check_value(key, f, data[name]))
-    return cls(**kwargs)
-
-
-def _section_type(f: dataclasses.Field) -> type | None:
-    t = f.type
-    if isinstance(t, str):
-        t = globals().get(t)
-    return t if isinstance(t, type) and dataclasses.is_dataclass(t) else None
 
 
 def parse_override(item: str) -> tuple[list[str], Any]:
@@ -372,7 +432,7 @@ def load_config(path: str | Path | None = None, overrides: typing.Sequence[str] 
         _apply(data, *parse_override(item))
     if seed is not None:
         _apply(data, ["scenario", "seed"], seed)
-    cfg = _build(Config, data, "")
+    cfg = build(Config, data, "")
     validate(cfg)
     return cfg
 
@@ -467,14 +527,8 @@ def iter_fields(cls: type = Config, prefix: str = ""):
     inst = cls()
     for f in dataclasses.fields(cls):
         key = f"{prefix}.{f.name}" if prefix else f.name
-        sub = _section_type(f)
+        sub = section_type(cls, f)
         if sub is not None:
             yield from iter_fields(sub, key)
             continue
-        m = f.metadata
-        lo, hi = m.get("lo"), m.get("hi")
-        rule = (f"one of {', '.join(m['choices'])}" if m.get("choices") else
-                f"[{lo}, {hi}]" if lo is not None and hi is not None else
-                f">= {lo}" if lo is not None else f"<= {hi}" if hi is not None else "")
-        yield key, str(f.type), getattr(inst, f.name), rule, m.get("doc", "")
-
+        yield key, str(f.type), getattr(inst, f.name), rule_text(f), f.metadata.get("doc", "")

@@ -2,7 +2,8 @@
 
 Each model exists twice, from one definition of its continuous dynamics: as CasADi
 functions (RK4 over a step, for the OCP) and as numpy functions (for the plant and tests).
-Frames are ENU, z up. State layouts are named slices, never bare indices.
+Frames are ENU, z up. State layouts are named slices (agents/layout.py), never bare
+indices.
 """
 
 from __future__ import annotations
@@ -12,21 +13,24 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-# --- quadrotor: x = [p(3), v(3), phi, theta, psi], u = [T, phi_ref, theta_ref, psi_rate_ref]
-QPOS = slice(0, 3)
-QVEL = slice(3, 6)
-QATT = slice(6, 9)
-Q_NX = 9
-Q_NU = 4
-U_THRUST, U_PHI, U_THETA, U_YAWRATE = 0, 1, 2, 3
-
-# --- boat: x = [x, y, psi, u, v, r] (eta = world pose, nu = body velocities), u = [tau_X, tau_N]
-BPOS = slice(0, 2)
-BETA = slice(0, 3)
-BNU = slice(3, 6)
-B_PSI = 2
-B_NX = 6
-B_NU = 2
+# the state layouts (names re-exported here: models.QPOS is layout.QPOS)
+from agents.layout import (  # noqa: F401
+    B_NU,
+    B_NX,
+    B_PSI,
+    BETA,
+    BNU,
+    BPOS,
+    Q_NU,
+    Q_NX,
+    QATT,
+    QPOS,
+    QVEL,
+    U_PHI,
+    U_THETA,
+    U_THRUST,
+    U_YAWRATE,
+)
 
 
 @dataclass(frozen=True)

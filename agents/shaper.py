@@ -19,11 +19,13 @@ import dataclasses
 import heapq
 import math
 import zlib
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+from agents.fields import Checked, ConfigError, build, check_keys, setting
 
 JITTER_DISTS = ("uniform", "normal", "pareto")
 
@@ -35,37 +37,6 @@ _N_DRAWS = 9
 _PARETO_A = 3.0
 _PARETO_MEAN = _PARETO_A / (_PARETO_A - 1.0)
 _PARETO_STD = math.sqrt(_PARETO_A / ((_PARETO_A - 1.0) ** 2 * (_PARETO_A - 2.0)))
-
-
-# --------------------------------------------------------------------------- validation
-
-
-def _number(d: Mapping[str, Any], name: str, default: float) -> float:
-    v = d.get(name, default)
-    if isinstance(v, bool) or not isinstance(v, int | float):
-        raise ValueError(f"{name}: expected a number, got {v!r}")
-    return float(v)
-
-
-def _check_prob(name: str, v: float) -> None:
-    if not (isinstance(v, int | float) and not isinstance(v, bool)) or not 0.0 <= v <= 1.0:
-        raise ValueError(f"{name}: must be a probability in [0, 1], got {v!r}")
-
-
-def _check_nonneg(name: str, v: float) -> None:
-    if not (isinstance(v, int | float) and not isinstance(v, bool)) or not (
-        math.isfinite(v) and v >= 0.0
-    ):
-        raise ValueError(f"{name}: must be a finite number >= 0, got {v!r}")
-
-
-def _check_keys(what: str, d: Mapping[str, Any], allowed: Iterable[str]) -> None:
-    if not isinstance(d, Mapping):
-        raise ValueError(f"{what}: expected a table/object, got {type(d).__name__}")
-    allowed = tuple(allowed)
-    for k in d:
-        if k not in allowed:
-            raise ValueError(f"{k}: unknown field of {what} (allowed: {', '.join(allowed)})")
 
 
 def ge_from_loss_and_burst(loss_rate: float, mean_burst: float) -> tuple[float, float]:
@@ -99,7 +70,7 @@ def ge_stationary_loss(p: float, r: float, one_h: float = 1.0, one_k: float = 0.
 
 
 @dataclass(frozen=True)
-class LinkModel:
+class LinkModel(Checked):
     """Impairments of one directed link. Probabilities in [0, 1], delays in ms, >= 0.
 
     Gilbert–Elliott (active when ``ge_p > 0``) uses netem's ``loss gemodel p r 1-h 1-k``:
@@ -107,26 +78,16 @@ class LinkModel:
     ``ge_1k`` loss probability in the good state. It combines with ``loss`` (either loses).
     """
 
-    loss: float = 0.0
-    ge_p: float = 0.0
-    ge_r: float = 0.0
-    ge_1h: float = 1.0
-    ge_1k: float = 0.0
-    delay_ms: float = 0.0
-    jitter_ms: float = 0.0
-    jitter_dist: str = "uniform"
-    reorder: float = 0.0
-    duplicate: float = 0.0
-
-    def __post_init__(self) -> None:
-        for name in ("loss", "ge_p", "ge_r", "ge_1h", "ge_1k", "reorder", "duplicate"):
-            _check_prob(name, getattr(self, name))
-        for name in ("delay_ms", "jitter_ms"):
-            _check_nonneg(name, getattr(self, name))
-        if self.jitter_dist not in JITTER_DISTS:
-            raise ValueError(
-                f"jitter_dist: must be one of {', '.join(JITTER_DISTS)}, got {self.jitter_dist!r}"
-            )
+    loss: float = setting(0.0, lo=0, hi=1, doc="Bernoulli loss probability")
+    ge_p: float = setting(0.0, lo=0, hi=1, doc="Gilbert-Elliott good -> bad probability")
+    ge_r: float = setting(0.0, lo=0, hi=1, doc="Gilbert-Elliott bad -> good probability")
+    ge_1h: float = setting(1.0, lo=0, hi=1, doc="loss probability in the bad state")
+    ge_1k: float = setting(0.0, lo=0, hi=1, doc="loss probability in the good state")
+    delay_ms: float = setting(0.0, lo=0, doc="mean delay, ms")
+    jitter_ms: float = setting(0.0, lo=0, doc="delay jitter, ms")
+    jitter_dist: str = setting("uniform", choices=JITTER_DISTS, doc="jitter distribution")
+    reorder: float = setting(0.0, lo=0, hi=1, doc="probability a copy skips the delay")
+    duplicate: float = setting(0.0, lo=0, hi=1, doc="probability of a second copy")
 
     @property
     def ge_active(self) -> bool:
@@ -139,16 +100,7 @@ class LinkModel:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> LinkModel:
         """Build from a plain dict (TOML table, JSON object); unknown keys are errors."""
-        _check_keys("link model", d, cls.fields())
-        kw: dict[str, Any] = {}
-        for f in dataclasses.fields(cls):
-            if f.name not in d:
-                continue
-            if f.name == "jitter_dist":
-                kw[f.name] = d[f.name]
-            else:
-                kw[f.name] = _number(d, f.name, f.default)
-        return cls(**kw)
+        return build(cls, d)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -162,7 +114,7 @@ class LinkModel:
 
 
 @dataclass(frozen=True)
-class Blackout:
+class Blackout(Checked):
     """Every message on the matching links is dropped inside the window.
 
     Links: ``src``/``dst`` restrict the direction (None = any); ``agent`` matches every link
@@ -170,38 +122,22 @@ class Blackout:
     ``from_s <= t_s < until_s``; a None bound is open, so all None = permanent.
     """
 
-    src: str | None = None
-    dst: str | None = None
-    agent: str | None = None
-    from_step: int | None = None
-    until_step: int | None = None
-    from_s: float | None = None
-    until_s: float | None = None
+    src: str | None = setting(None, doc="only links from this agent")
+    dst: str | None = setting(None, doc="only links to this agent")
+    agent: str | None = setting(None, doc="every link to and from this agent")
+    from_step: int | None = setting(None, doc="first step of the window")
+    until_step: int | None = setting(None, doc="the window ends before this step")
+    from_s: float | None = setting(None, doc="start of the window, s")
+    until_s: float | None = setting(None, doc="the window ends before this time, s")
 
-    def __post_init__(self) -> None:
+    def check(self) -> None:
         for name in ("src", "dst", "agent"):
-            v = getattr(self, name)
-            if v is not None and (not isinstance(v, str) or not v):
-                raise ValueError(f"{name}: must be a non-empty agent name or None, got {v!r}")
-        for name in ("from_step", "until_step"):
-            v = getattr(self, name)
-            if v is not None and (isinstance(v, bool) or not isinstance(v, int)):
-                raise ValueError(f"{name}: must be an integer step or None, got {v!r}")
-        for name in ("from_s", "until_s"):
-            v = getattr(self, name)
-            if v is not None and (
-                isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v)
-            ):
-                raise ValueError(f"{name}: must be a finite time in seconds or None, got {v!r}")
+            if getattr(self, name) == "":
+                raise ConfigError(f"{name}: must be a non-empty agent name or None, got ''")
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> Blackout:
-        _check_keys("blackout", d, (f.name for f in dataclasses.fields(cls)))
-        kw = dict(d)
-        for name in ("from_s", "until_s"):
-            if isinstance(kw.get(name), int) and not isinstance(kw.get(name), bool):
-                kw[name] = float(kw[name])
-        return cls(**kw)
+        return build(cls, d, "blackout")
 
     def to_dict(self) -> dict[str, Any]:
         return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
@@ -271,7 +207,7 @@ class ShaperModel:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> ShaperModel:
         """``{"default": {...}, "links": {"f1->f2": {...}}, "blackouts": [{...}]}``."""
-        _check_keys("shaper model", d, _MODEL_KEYS)
+        check_keys("shaper model", d, _MODEL_KEYS)
         return cls().updated(d)
 
     def updated(self, d: Mapping[str, Any]) -> ShaperModel:
@@ -281,7 +217,7 @@ class ShaperModel:
         on its current model (a new override starts from the new default), ``null`` removes
         the override; ``blackouts``: replaces the list; ``add_blackouts``: appends to it.
         """
-        _check_keys("shaper model update", d, _UPDATE_KEYS)
+        check_keys("shaper model update", d, _UPDATE_KEYS)
         default = self.default.merged(d["default"]) if "default" in d else self.default
         links = dict(self.links)
         if "links" in d:

@@ -13,34 +13,38 @@ yaw_ned = pi/2 - yaw_enu.
 
 from __future__ import annotations
 
-import hashlib
-import hmac
 import logging
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
-from pymavlink import mavutil
-from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from bridge.link import SigningClock, check_stream_timestamp, note_stream_offset
+from agents.config import AutopilotCfg
+from agents.layout import Q_PSI, Q_Z, QPOS, QVEL
+from bridge.mavlink.connection import mavlink2, open_mavlink2
+from bridge.mavlink.frames import (
+    enu_to_ned,
+    ned_to_enu,
+    state_to_ned,
+    yaw_ned_to_enu,
+    yaw_rate_ned_to_enu,
+)
+from bridge.mavlink.modes import arducopter_mode_number, mode_name
+from bridge.mavlink.signing import Verifier, install_signing
+from bridge.mavlink.targets import MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_OFFSET_NED, mask_use
 from sim.flightcontrol import ControlGains, FlightController, Setpoint
-from sim.quadrotor import Deck, Home, JSBSimQuad, QuadParams, wrap_pi
+from sim.quadrotor import Deck, Home, JSBSimQuad, QuadParams
 
 log = logging.getLogger(__name__)
 mav = mavlink2  # constants and MAVError of the MAVLink 2 dialect every vehicle speaks
 
-# ArduCopter flight mode numbers (custom_mode).
-STABILIZE, GUIDED, LOITER, RTL, LAND, BRAKE = 0, 4, 5, 6, 9, 17
-MODE_NAMES = {STABILIZE: "STABILIZE", GUIDED: "GUIDED", LOITER: "LOITER", RTL: "RTL",
-              LAND: "LAND", BRAKE: "BRAKE"}
+# the ArduCopter modes this autopilot flies, by their custom_mode numbers
+STABILIZE, GUIDED, LOITER, RTL, LAND, BRAKE = (arducopter_mode_number(m) for m in (
+    "STABILIZE", "GUIDED", "LOITER", "RTL", "LAND", "BRAKE"))
+SUPPORTED_MODES = (STABILIZE, GUIDED, LOITER, RTL, LAND, BRAKE)
 ARMABLE_MODES = (STABILIZE, GUIDED, LOITER, BRAKE)
-
-# SET_POSITION_TARGET_* type_mask ignore bits (REFERENCE §5).
-IGN_POS, IGN_VEL, IGN_ACC = 0x0007, 0x0038, 0x01C0
-IGN_FORCE, IGN_YAW, IGN_YAW_RATE = 0x0200, 0x0400, 0x0800
 
 _SENSORS = (mav.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav.MAV_SYS_STATUS_SENSOR_3D_ACCEL
             | mav.MAV_SYS_STATUS_SENSOR_3D_MAG | mav.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
@@ -68,62 +72,6 @@ STREAMS = {
     "HOME_POSITION": mav.MAVLINK_MSG_ID_HOME_POSITION,
 }
 _STREAM_BY_ID = {v: k for k, v in STREAMS.items()}
-
-
-def _check_range(name: str, value: float, lo: float, hi: float) -> None:
-    if not (isinstance(value, int | float) and math.isfinite(value) and lo <= value <= hi):
-        raise ValueError(f"AutopilotSettings.{name}={value!r} must be in [{lo}, {hi}]")
-
-
-@dataclass(frozen=True)
-class AutopilotSettings:
-    """Everything configurable about one emulated vehicle; validated on construction."""
-
-    rate_hz: float = 400.0  # JSBSim step rate
-    control_decimation: int = 2  # controller runs every n-th physics step
-    telemetry_hz: float = 20.0  # SYS_STATUS, ATTITUDE, positions, EXTENDED_SYS_STATE
-    heartbeat_hz: float = 1.0
-    setpoint_timeout_s: float = 1.0  # GUIDED stream loss -> BRAKE (0 disables)
-    brake_hold_s: float = 2.0  # then LAND
-    gcs_timeout_s: float = 5.0  # GCS heartbeat loss -> LAND (0 disables)
-    fence_radius_m: float = 500.0  # horizontal, about home (0 disables)
-    fence_alt_max_m: float = 120.0  # above home (0 disables)
-    land_speed_mps: float = 0.5  # ArduCopter LAND_SPEED default
-    rtl_alt_m: float = 15.0
-    auto_disarm_s: float = 10.0  # armed on the ground without taking off (0 disables)
-    max_target_distance_m: float = 5000.0  # SET_POSITION_TARGET validity range
-    max_target_speed_mps: float = 20.0
-    max_target_accel_mps2: float = 20.0
-    signing_key: bytes | None = None  # 32 bytes; unsigned input is then rejected
-    gains: ControlGains = field(default_factory=ControlGains)
-    # time_boot_ms of a target is the (simulated) time it is due: until then the position
-    # target is flown back along its velocity/acceleration (a lockstep simulator's bridge
-    # sends x(t+1) at t; without this the position loop would chase a point dt ahead)
-    timed_targets: bool = False
-
-    def __post_init__(self) -> None:
-        _check_range("rate_hz", self.rate_hz, 100.0, 2000.0)
-        if not (isinstance(self.control_decimation, int) and 1 <= self.control_decimation <= 8):
-            raise ValueError(f"AutopilotSettings.control_decimation={self.control_decimation!r}"
-                             " must be an int in [1, 8]")
-        if self.rate_hz / self.control_decimation < 100.0:
-            raise ValueError("AutopilotSettings: rate_hz / control_decimation must be >= 100 Hz")
-        _check_range("telemetry_hz", self.telemetry_hz, 1.0, 50.0)
-        _check_range("heartbeat_hz", self.heartbeat_hz, 0.2, 10.0)
-        _check_range("setpoint_timeout_s", self.setpoint_timeout_s, 0.0, 60.0)
-        _check_range("brake_hold_s", self.brake_hold_s, 0.0, 60.0)
-        _check_range("gcs_timeout_s", self.gcs_timeout_s, 0.0, 600.0)
-        _check_range("fence_radius_m", self.fence_radius_m, 0.0, 100000.0)
-        _check_range("fence_alt_max_m", self.fence_alt_max_m, 0.0, 10000.0)
-        _check_range("land_speed_mps", self.land_speed_mps, 0.1, 3.0)
-        _check_range("rtl_alt_m", self.rtl_alt_m, 1.0, 500.0)
-        _check_range("auto_disarm_s", self.auto_disarm_s, 0.0, 600.0)
-        _check_range("max_target_distance_m", self.max_target_distance_m, 1.0, 1e6)
-        _check_range("max_target_speed_mps", self.max_target_speed_mps, 0.1, 100.0)
-        _check_range("max_target_accel_mps2", self.max_target_accel_mps2, 0.1, 100.0)
-        if self.signing_key is not None and (
-                not isinstance(self.signing_key, bytes) or len(self.signing_key) != 32):
-            raise ValueError("AutopilotSettings.signing_key must be 32 bytes or None")
 
 
 # Parameters visible over PARAM_* (ArduCopter names) and the settings fields they map to.
@@ -168,12 +116,24 @@ class EmulatedAutopilot:
     of `state_enu`); the ArduPilot home (RTL target, fence centre) is set where it arms.
     """
 
-    def __init__(self, index: int, port: int, settings: AutopilotSettings | None = None,
+    def __init__(self, index: int, port: int, settings: AutopilotCfg | None = None,
                  origin: Home | None = None, start_enu: np.ndarray | None = None,
-                 host: str = "127.0.0.1", airborne: bool = False) -> None:
-        """`airborne`: start armed in GUIDED, hovering at `start_enu` (a scenario that begins
-        in flight, as the paper's does), instead of disarmed on the surface."""
-        self.settings = settings or AutopilotSettings()
+                 host: str = "127.0.0.1", airborne: bool = False, *,
+                 gains: ControlGains | None = None, signing_key: bytes | None = None,
+                 timed_targets: bool = False) -> None:
+        """`settings`: the `autopilot` config section (its parameters); `airborne`: start armed
+        in GUIDED, hovering at `start_enu` (a scenario that begins in flight, as the paper's
+        does), instead of disarmed on the surface; `gains`: its controller's (default:
+        ArduCopter-like); `signing_key` (32 bytes): unsigned input is then rejected;
+        `timed_targets`: a target's time_boot_ms is the (simulated) time it is due, and until
+        then the position target is flown back along its velocity and acceleration (a lockstep
+        simulator's bridge sends x(t+1) at t; without this the position loop would chase a
+        point dt ahead)."""
+        if signing_key is not None and (not isinstance(signing_key, bytes)
+                                        or len(signing_key) != 32):
+            raise ValueError("the autopilot's signing_key must be 32 bytes or None")
+        self.settings = settings or AutopilotCfg()
+        self.timed_targets = timed_targets
         s = self.settings
         self.index = index
         self.sysid = index + 1
@@ -184,34 +144,24 @@ class EmulatedAutopilot:
         if start_enu is not None:
             x0[: len(start_enu)] = np.asarray(start_enu, dtype=float)
         self.quad = JSBSimQuad(self.origin, self.dt, QuadParams(), start_enu=x0)
-        self.ctrl = FlightController(self.quad.params, s.gains, gravity=self.quad.gravity)
+        self.ctrl = FlightController(self.quad.params, gains or ControlGains(),
+                                     gravity=self.quad.gravity)
         self.counters = Counters()
-        self.conn = mavutil.mavlink_connection(f"udpin:{host}:{port}", source_system=self.sysid,
-                                               source_component=1)
-        # MAVLink 2 bound to this connection only: pymavlink's process-wide dialect switch
-        # (the MAVLINK20 environment variable) stays untouched for other code in the process.
-        self.conn.mav = mavlink2.MAVLink(self.conn, srcSystem=self.sysid, srcComponent=1)
-        self.conn.WIRE_PROTOCOL_VERSION = "2.0"
-        self.conn.first_byte = False
-        self._sign_clock = SigningClock()  # agents.wallclock at start, then monotonic
-        self.peer_clock_offsets: dict[tuple[int, int, int], float] = {}
-        self._rejected_streams: set[tuple[int, int, int]] = set()
-        if s.signing_key is not None:
-            self.conn.setup_signing(s.signing_key, sign_outgoing=True,
-                                    allow_unsigned_callback=self._allow_unsigned,
-                                    initial_timestamp=self._sign_clock.start)
-            self.conn.mav.check_signature = self._check_signature
-            self._sign_clock.install(self.conn.mav)
+        self.conn = open_mavlink2(f"udpin:{host}:{port}", self.sysid, 1)
+        self._verifier = Verifier(f"vehicle {self.sysid}")
+        if signing_key is not None:
+            install_signing(self.conn, signing_key, self._verifier.clock,
+                            self._check_signature, self._allow_unsigned)
         self._t = 0.0
         self._step = 0
         self._accum = 0.0
         self.armed = False
         self.mode = STABILIZE
-        self.home_enu = x0[0:3].copy()
+        self.home_enu = x0[QPOS].copy()
         self._sp: Setpoint | None = None
         self._sp_t: float | None = None  # last GUIDED target (None: no stream started)
-        self._hold = x0[0:3].copy()
-        self._hold_yaw = float(x0[8])
+        self._hold = x0[QPOS].copy()
+        self._hold_yaw = float(x0[Q_PSI])
         self._takeoff_alt: float | None = None
         self._land_z: float | None = None
         self._rtl_phase = 0
@@ -249,7 +199,7 @@ class EmulatedAutopilot:
 
     @property
     def mode_name(self) -> str:
-        return MODE_NAMES.get(self.mode, f"MODE_{self.mode}")
+        return mode_name("emulator", self.mode)
 
     def state_enu(self) -> np.ndarray:
         """True vehicle state (9,) [p, v, phi, theta, psi], ENU about the origin."""
@@ -352,7 +302,7 @@ class EmulatedAutopilot:
         self.armed = True
         self._armed_t = self._t
         self._landed_t = None
-        self.home_enu = q.state_enu()[0:3].copy()
+        self.home_enu = q.state_enu()[QPOS].copy()
         self.mode_log.append((self._t, self.mode_name))
 
     # ------------------------------------------------------------------ control
@@ -393,7 +343,7 @@ class EmulatedAutopilot:
             return Setpoint(pos_enu=self._hold.copy(), yaw_rad=self._hold_yaw)
         if m == LAND:
             if self._land_z is None:
-                self._land_z = float(x[2])
+                self._land_z = float(x[Q_Z])
             surface = self.quad.surface_height(x[0], x[1])[0]
             self._land_z = max(self._land_z - self.settings.land_speed_mps * dt, surface - 1.0)
             return Setpoint(pos_enu=np.array([self._hold[0], self._hold[1], self._land_z]),
@@ -403,7 +353,7 @@ class EmulatedAutopilot:
             h = self.home_enu
             alt = max(self.settings.rtl_alt_m + h[2], self._hold[2])
             if self._rtl_phase == 0:
-                if x[2] > alt - 0.5:
+                if x[Q_Z] > alt - 0.5:
                     self._rtl_phase = 1
                 return Setpoint(pos_enu=np.array([self._hold[0], self._hold[1], alt]),
                                 yaw_rad=self._hold_yaw)
@@ -425,8 +375,8 @@ class EmulatedAutopilot:
 
     def _set_mode(self, mode: int, reason: str = "") -> None:
         x = self.quad.state_enu()
-        self._hold = x[0:3].copy()
-        self._hold_yaw = float(x[8])
+        self._hold = x[QPOS].copy()
+        self._hold_yaw = float(x[Q_PSI])
         self._land_z = None
         self._rtl_phase = 0
         if mode != BRAKE:
@@ -485,7 +435,7 @@ class EmulatedAutopilot:
                 self._failsafe(LAND, "Failsafe: GCS heartbeat lost, LAND")
         d = math.hypot(x[0] - self.home_enu[0], x[1] - self.home_enu[1])
         breach = ((s.fence_radius_m > 0 and d > s.fence_radius_m)
-                  or (s.fence_alt_max_m > 0 and x[2] - self.home_enu[2] > s.fence_alt_max_m))
+                  or (s.fence_alt_max_m > 0 and x[Q_Z] - self.home_enu[2] > s.fence_alt_max_m))
         if breach and not self._fence_breached:
             self._fence_breached = True
             if self.mode != LAND:
@@ -499,7 +449,7 @@ class EmulatedAutopilot:
         self._takeoff_alt = None
         self._fs_active = False
         self._gcs_lost = False
-        self.home_enu = self.quad.state_enu()[0:3].copy()
+        self.home_enu = self.quad.state_enu()[QPOS].copy()
         self._set_mode(self.mode)
         self.statustext("Arming motors")
         self._send_heartbeat()
@@ -515,24 +465,13 @@ class EmulatedAutopilot:
 
     # ------------------------------------------------------------------ receiving
     def _check_signature(self, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
-        """pymavlink's check with the order fixed: verify the signature before storing the
-        stream timestamp, so one forged packet with a huge timestamp cannot block the stream;
-        the timestamp rules (and the skew heal) are bridge.link's ``check_stream_timestamp``."""
-        signing = self.conn.mav.signing
-        digest = hashlib.sha256(signing.secret_key + bytes(msgbuf[:-6])).digest()[:6]
-        if not hmac.compare_digest(digest, bytes(msgbuf[-6:])):
-            return False
-        tlow, thigh = self.conn.mav.mav_sign_unpacker.unpack(msgbuf[-12:-6])
-        stream = (msgbuf[-13], src_system, src_component)
-        ok, offset = check_stream_timestamp(signing, self._sign_clock, stream,
-                                            tlow + (thigh << 32))
-        if not ok:
+        """The MAVLink edge's check (signature before the stream timestamp, so one forged
+        packet with a huge timestamp cannot block the stream), counted here."""
+        why = self._verifier.check(self.conn.mav.signing, msgbuf, src_system, src_component)
+        if why == "old_timestamp":
             self.counters.signing_old_rejected += 1
-        if offset is not None and note_stream_offset(
-                self.peer_clock_offsets, self._rejected_streams, stream, offset, ok,
-                f"vehicle {self.sysid}"):
-            self.counters.peer_clock_offset_s = offset
-        return ok
+        self.counters.peer_clock_offset_s = self._verifier.first_offset
+        return why is None
 
     def _allow_unsigned(self, _mav: Any, _msg_id: int) -> bool:
         self.counters.unsigned_rejected += 1
@@ -569,7 +508,7 @@ class EmulatedAutopilot:
             self._request_mode(int(msg.custom_mode))
 
     def _request_mode(self, mode: int) -> int:
-        if mode not in MODE_NAMES:
+        if mode not in SUPPORTED_MODES:
             self.statustext(f"Mode {mode} not supported", mav.MAV_SEVERITY_WARNING)
             return mav.MAV_RESULT_FAILED
         if mode != self.mode:
@@ -634,7 +573,7 @@ class EmulatedAutopilot:
             self._sp = None
             self._sp_t = None
             self._hold = np.array([x[0], x[1], q.surface_height(x[0], x[1])[0] + alt])
-            self._hold_yaw = float(x[8])
+            self._hold_yaw = float(x[Q_PSI])
             self.statustext(f"Takeoff to {alt:.1f} m")
             return c.MAV_RESULT_ACCEPTED
         if cmd == c.MAV_CMD_NAV_LAND:
@@ -687,28 +626,23 @@ class EmulatedAutopilot:
         s = self.settings
         mask = int(msg.type_mask)
         frame = int(msg.coordinate_frame)
-        groups = [mask & IGN_POS, mask & IGN_VEL, mask & IGN_ACC]
-        full = [IGN_POS, IGN_VEL, IGN_ACC]
-        use = [g == 0 for g in groups]
-        partial = any(g not in (0, f) for g, f in zip(groups, full, strict=True))
-        if frame not in (mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_LOCAL_OFFSET_NED):
+        if frame not in (MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_OFFSET_NED):
             self._refuse(f"Target frame {frame} not supported")
             return
-        if partial or mask & IGN_FORCE or not any(use):
+        use = mask_use(mask)
+        if use is None:
             self._refuse(f"Target type_mask 0x{mask:04X} not supported")
             return
         pos = (msg.x, msg.y, msg.z)
         vel = (msg.vx, msg.vy, msg.vz)
         acc = (msg.afx, msg.afy, msg.afz)
-        ok = ((not use[0] or (_finite(*pos) and max(map(abs, pos)) <= s.max_target_distance_m))
-              and (not use[1] or (_finite(*vel) and math.hypot(*vel) <= s.max_target_speed_mps))
-              and (not use[2] or (_finite(*acc)
-                                  and math.hypot(*acc) <= s.max_target_accel_mps2)))
-        use_yaw = not mask & IGN_YAW
-        use_rate = not mask & IGN_YAW_RATE
-        if use_yaw and not (_finite(msg.yaw) and abs(msg.yaw) <= 4 * math.pi):
+        ok = ((not use.pos or (_finite(*pos) and max(map(abs, pos)) <= s.max_target_distance_m))
+              and (not use.vel or (_finite(*vel) and math.hypot(*vel) <= s.max_target_speed_mps))
+              and (not use.acc or (_finite(*acc)
+                                   and math.hypot(*acc) <= s.max_target_accel_mps2)))
+        if use.yaw and not (_finite(msg.yaw) and abs(msg.yaw) <= 4 * math.pi):
             ok = False
-        if use_rate and not (_finite(msg.yaw_rate) and abs(msg.yaw_rate) <= 10.0):
+        if use.yaw_rate and not (_finite(msg.yaw_rate) and abs(msg.yaw_rate) <= 10.0):
             ok = False
         if not ok:
             self.counters.setpoints_invalid += 1
@@ -716,27 +650,26 @@ class EmulatedAutopilot:
         if self.mode != GUIDED:
             self.counters.setpoints_ignored_mode += 1
             return
-        x = self.quad.state_enu()
-        offset = frame == mav.MAV_FRAME_LOCAL_OFFSET_NED
         sp = Setpoint()
-        if use[0]:
-            p = np.array([msg.y, msg.x, -msg.z], dtype=float)
-            sp.pos_enu = p + x[0:3] if offset else p
-        if use[1]:
-            sp.vel_enu = np.array([msg.vy, msg.vx, -msg.vz], dtype=float)
-        if use[2]:
-            sp.acc_enu = np.array([msg.afy, msg.afx, -msg.afz], dtype=float)
-        if use_yaw:
-            sp.yaw_rad = wrap_pi(math.pi / 2.0 - msg.yaw)
-        elif not use_rate:
+        if use.pos:
+            p = ned_to_enu(pos)
+            sp.pos_enu = p + self.quad.state_enu()[QPOS] if frame == MAV_FRAME_LOCAL_OFFSET_NED \
+                else p
+        if use.vel:
+            sp.vel_enu = ned_to_enu(vel)
+        if use.acc:
+            sp.acc_enu = ned_to_enu(acc)
+        if use.yaw:
+            sp.yaw_rad = yaw_ned_to_enu(msg.yaw)
+        elif not use.yaw_rate:
             sp.yaw_rad = self._sp.yaw_rad if self._sp is not None else self._hold_yaw
-        if use_rate:
-            sp.yaw_rate_rad_s = -float(msg.yaw_rate)
+        if use.yaw_rate:
+            sp.yaw_rate_rad_s = yaw_rate_ned_to_enu(msg.yaw_rate)
         self._sp = sp
         self._sp_t = self._t
         self._takeoff_alt = None
         self.last_target_ms = int(msg.time_boot_ms)
-        self._sp_due = self.last_target_ms / 1000.0 if s.timed_targets else None
+        self._sp_due = self.last_target_ms / 1000.0 if self.timed_targets else None
         self.counters.setpoints_accepted += 1
 
     def _refuse(self, text: str) -> None:
@@ -850,24 +783,26 @@ class EmulatedAutopilot:
                        90, 0, 0, 0, 0, 0, 0)
         elif mid == mav.MAVLINK_MSG_ID_ATTITUDE:
             w = self.quad.rates_flu()
-            self._send(m.attitude_send, ms, x[6], -x[7], wrap_pi(math.pi / 2 - x[8]),
-                       w[0], -w[1], -w[2])
+            self._send(m.attitude_send, ms, *state_to_ned(x)[2], w[0], -w[1], -w[2])
         elif mid == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            self._send(m.local_position_ned_send, ms, x[1], x[0], -x[2], x[4], x[3], -x[5])
+            p, v, _ = state_to_ned(x)
+            self._send(m.local_position_ned_send, ms, *p, *v)
         elif mid == mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
-            lat, lon, alt = self.origin.to_geodetic(x[0:3])
-            hdg = round(math.degrees(math.pi / 2 - x[8]) * 100) % 36000
+            lat, lon, alt = self.origin.to_geodetic(x[QPOS])
+            hdg = round(math.degrees(math.pi / 2 - x[Q_PSI]) * 100) % 36000
+            v_ned = enu_to_ned(x[QVEL]) * 100  # cm/s
             self._send(m.global_position_int_send, ms, round(lat * 1e7),
                        round(lon * 1e7), round(alt * 1000),
-                       round((x[2] - self.home_enu[2]) * 1000),
-                       _i16(x[4] * 100), _i16(x[3] * 100), _i16(-x[5] * 100), hdg)
+                       round((x[Q_Z] - self.home_enu[2]) * 1000),
+                       *(_i16(c) for c in v_ned), hdg)
         elif mid == mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             self._send(m.extended_sys_state_send, mav.MAV_VTOL_STATE_UNDEFINED,
                        self._landed_state())
         elif mid == mav.MAVLINK_MSG_ID_GPS_RAW_INT:
-            lat, lon, alt = self.origin.to_geodetic(x[0:3])
-            vg = math.hypot(x[3], x[4])
-            cog = round(math.degrees(math.atan2(x[3], x[4])) * 100) % 36000
+            lat, lon, alt = self.origin.to_geodetic(x[QPOS])
+            v_east, v_north = x[QVEL][:2]
+            vg = math.hypot(v_east, v_north)
+            cog = round(math.degrees(math.atan2(v_east, v_north)) * 100) % 36000
             self._send(m.gps_raw_int_send, int(self._t * 1e6), 3, round(lat * 1e7),
                        round(lon * 1e7), round(alt * 1000), 80, 120,
                        int(min(vg * 100, 65534)), cog, 14)
@@ -884,7 +819,7 @@ class EmulatedAutopilot:
         h = self.home_enu
         lat, lon, alt = self.origin.to_geodetic(h)
         self._send(self.conn.mav.home_position_send, round(lat * 1e7),
-                   round(lon * 1e7), round(alt * 1000), h[1], h[0], -h[2],
+                   round(lon * 1e7), round(alt * 1000), *enu_to_ned(h),
                    [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(self._t * 1e6))
 
 
@@ -897,18 +832,19 @@ class AutopilotFleet:
     all sharing one EKF origin so their LOCAL_POSITION_NED are in one frame."""
 
     def __init__(self, n: int, base_port: int,
-                 settings: AutopilotSettings | Sequence[AutopilotSettings] | None = None,
+                 settings: AutopilotCfg | Sequence[AutopilotCfg] | None = None,
                  origin: Home | None = None,
                  start_enu: Sequence[np.ndarray] | np.ndarray | None = None,
-                 spacing_m: float = 3.0, airborne: bool = False) -> None:
+                 spacing_m: float = 3.0, airborne: bool = False, **vehicle: Any) -> None:
         """`settings` is shared or one per vehicle; `start_enu` gives each vehicle's start
-        position (3,) or state (9,), else they stand `spacing_m` apart along east."""
+        position (3,) or state (9,), else they stand `spacing_m` apart along east; `vehicle`:
+        the rest of `EmulatedAutopilot`'s keywords (gains, signing_key, timed_targets)."""
         if not (1 <= n <= 32):
             raise ValueError(f"n={n} vehicles must be in [1, 32]")
         if not (base_port >= 1024 and base_port + 10 * (n - 1) <= 65535):
             raise ValueError(f"base_port={base_port} leaves no room for {n} vehicles")
-        if isinstance(settings, AutopilotSettings) or settings is None:
-            per_vehicle = [settings or AutopilotSettings()] * n
+        if isinstance(settings, AutopilotCfg) or settings is None:
+            per_vehicle = [settings or AutopilotCfg()] * n
         else:
             per_vehicle = list(settings)
         if len(per_vehicle) != n:
@@ -923,7 +859,8 @@ class AutopilotFleet:
                 x0 = (np.asarray(start_enu[i], dtype=float) if start_enu is not None
                       else np.array([spacing_m * i, 0.0, 0.0]))
                 self.vehicles.append(EmulatedAutopilot(i, base_port + 10 * i, per_vehicle[i],
-                                                       self.origin, x0, airborne=airborne))
+                                                       self.origin, x0, airborne=airborne,
+                                                       **vehicle))
         except BaseException:
             self.close()  # no half-built fleet holding sockets
             raise
@@ -970,4 +907,4 @@ class AutopilotFleet:
 
 
 __all__ = ["BRAKE", "GUIDED", "LAND", "LOITER", "RTL", "STABILIZE", "AutopilotFleet",
-           "AutopilotSettings", "Counters", "EmulatedAutopilot"]
+           "Counters", "EmulatedAutopilot"]

@@ -17,7 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.autopilot import AutopilotFleet, AutopilotSettings
+from agents.config import AutopilotCfg
+from sim.autopilot import AutopilotFleet
 from sim.quadrotor import Home
 
 log = logging.getLogger("sim.autopilot_main")
@@ -29,8 +30,9 @@ class MainConfig:
 
     vehicles: int
     base_port: int
-    settings: AutopilotSettings
+    settings: AutopilotCfg
     origin: Home
+    signing_key: bytes | None = None
     start_enu: tuple[tuple[float, float, float], ...] | None = None
     deck: tuple[float, float, float, float, float, float] | None = None  # h, vx, vy, cx, cy, r
     max_step_s: float = 0.05
@@ -52,17 +54,19 @@ def parse_args(argv: Sequence[str] | None = None) -> MainConfig:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--vehicles", type=int, default=1)
     ap.add_argument("--base-port", type=int, default=14550)
-    ap.add_argument("--rate-hz", type=float, default=400.0, help="JSBSim step rate")
-    ap.add_argument("--telemetry-hz", type=float, default=20.0)
+    # the autopilot section's knobs (agents/config.py: defaults and allowed ranges)
+    ap.add_argument("--rate-hz", type=float, default=None, help="autopilot.rate_hz")
+    ap.add_argument("--telemetry-hz", type=float, default=None, help="autopilot.telemetry_hz")
     ap.add_argument("--origin", default="43.0,10.0,0.0", help="EKF origin lat,lon,alt_m")
     ap.add_argument("--home-enu", action="append", default=None, metavar="X,Y,Z",
                     help="start position of a vehicle in ENU m (repeat once per vehicle)")
     ap.add_argument("--deck", default=None, metavar="H,VX,VY,CX,CY,R",
                     help="a moving deck: height, velocity, initial centre, radius (m, m/s)")
-    ap.add_argument("--setpoint-timeout", type=float, default=1.0)
-    ap.add_argument("--gcs-timeout", type=float, default=5.0)
-    ap.add_argument("--fence-radius", type=float, default=500.0)
-    ap.add_argument("--fence-alt", type=float, default=120.0)
+    ap.add_argument("--setpoint-timeout", type=float, default=None,
+                    help="autopilot.setpoint_timeout_s")
+    ap.add_argument("--gcs-timeout", type=float, default=None, help="autopilot.gcs_timeout_s")
+    ap.add_argument("--fence-radius", type=float, default=None, help="autopilot.fence_radius_m")
+    ap.add_argument("--fence-alt", type=float, default=None, help="autopilot.fence_alt_max_m")
     ap.add_argument("--signing-key", default=None, help="64 hex digits (32-byte key)")
     ap.add_argument("--log-level", default="INFO")
     a = ap.parse_args(argv)
@@ -73,10 +77,12 @@ def parse_args(argv: Sequence[str] | None = None) -> MainConfig:
         if not (a.base_port >= 1024 and a.base_port + 10 * (a.vehicles - 1) <= 65535):
             raise ValueError(f"--base-port {a.base_port} leaves no room for the vehicles")
         key = bytes.fromhex(a.signing_key) if a.signing_key else None
-        settings = AutopilotSettings(rate_hz=a.rate_hz, telemetry_hz=a.telemetry_hz,
-                                     setpoint_timeout_s=a.setpoint_timeout,
-                                     gcs_timeout_s=a.gcs_timeout, fence_radius_m=a.fence_radius,
-                                     fence_alt_max_m=a.fence_alt, signing_key=key)
+        if key is not None and len(key) != 32:
+            raise ValueError("--signing-key must be 64 hex digits (32 bytes)")
+        given = {"rate_hz": a.rate_hz, "telemetry_hz": a.telemetry_hz,
+                 "setpoint_timeout_s": a.setpoint_timeout, "gcs_timeout_s": a.gcs_timeout,
+                 "fence_radius_m": a.fence_radius, "fence_alt_max_m": a.fence_alt}
+        settings = AutopilotCfg(**{k: v for k, v in given.items() if v is not None})
         lat, lon, alt = _floats(a.origin, 3, "--origin")
         origin = Home(lat, lon, alt)
         start = None
@@ -88,13 +94,15 @@ def parse_args(argv: Sequence[str] | None = None) -> MainConfig:
         deck = _floats(a.deck, 6, "--deck") if a.deck else None
     except ValueError as e:
         ap.error(str(e))
-    return MainConfig(a.vehicles, a.base_port, settings, origin, start, deck)  # type: ignore[arg-type]
+    return MainConfig(a.vehicles, a.base_port, settings, origin, key, start,  # type: ignore[arg-type]
+                      deck)
 
 
 def run(cfg: MainConfig, should_stop: Callable[[], bool]) -> int:
     """Drive the fleet at real time until `should_stop()`; returns an exit status."""
     start = [np.array(p) for p in cfg.start_enu] if cfg.start_enu else None
-    with AutopilotFleet(cfg.vehicles, cfg.base_port, cfg.settings, cfg.origin, start) as fleet:
+    with AutopilotFleet(cfg.vehicles, cfg.base_port, cfg.settings, cfg.origin, start,
+                        signing_key=cfg.signing_key) as fleet:
         log.info("serving %d vehicle(s) on udp ports %s", cfg.vehicles, fleet.ports)
         t0 = time.monotonic()
         sim_t = 0.0

@@ -30,8 +30,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from agents import wire
 from agents.bus import BusConfig, ZenohBus, free_port
-from bridge.daemon import BridgeSettings, run_bridge
-from sim.autopilot import AutopilotFleet, AutopilotSettings
+from agents.config import AutopilotCfg, BridgeCfg
+from bridge.daemon import run_bridge
+from sim.autopilot import AutopilotFleet
 from sim.launch import free_udp_base
 
 log = logging.getLogger(__name__)
@@ -110,8 +111,8 @@ def _stream(n: int, seconds: float, rate_hz: float, pub_hz: float = 5.0) -> dict
     with ZenohBus(BusConfig(mode="router", listen=(ep,))), \
             ZenohBus(BusConfig(mode="client", connect=(ep,))) as bbus, \
             ZenohBus(BusConfig(mode="client", connect=(ep,))) as pbus:
-        settings = BridgeSettings(base_port=base, rate_hz=rate_hz, stale_s=0.5,
-                                  takeoff=False, lockstep=True)
+        settings = BridgeCfg(base_port=base, rate_hz=rate_hz, stale_s=0.5, takeoff=False,
+                             lockstep=True)
         box: dict = {}
         th = threading.Thread(target=lambda: box.update(
             stats=run_bridge(settings, bbus, run, agents, stop)), daemon=True)
@@ -175,7 +176,7 @@ def _put(bus: ZenohBus, key: str, agent: str, seq: int, step: int) -> None:
 def _physics(n: int = 6, seconds: float = 5.0, decimation: int = 2) -> dict:
     base = free_udp_base(n)
     starts = [np.array([3.0 * i, 0.0, 10.0]) for i in range(n)]
-    s = AutopilotSettings(rate_hz=400.0, control_decimation=decimation)
+    s = AutopilotCfg(rate_hz=400.0, control_decimation=decimation)
     with AutopilotFleet(n, base, s, start_enu=starts, airborne=True) as fleet:
         fleet.advance(0.5)  # settle
         load = os.getloadavg()[0]  # a shared 2-core machine: the figure depends on it

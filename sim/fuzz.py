@@ -128,7 +128,8 @@ class Fuzzer:
     def one(self, key: str) -> tuple[str, bytes] | None:
         with self.lock:
             got = list(self.seen[key])
-            others = [k for k in self.seen if k != key and wire.section_of(k) == wire.section_of(key)
+            others = [k for k in self.seen if k != key
+                      and wire.section_of(k) == wire.section_of(key)
                       and wire.agent_of_key(k) != wire.agent_of_key(key)]
             other = self.seen[str(self.rng.choice(others))][-1] if others else None
         if len(got) < 2:

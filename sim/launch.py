@@ -90,21 +90,21 @@ def free_udp_base(n: int, spacing: int = 10, tries: int = 50) -> int:
     raise LaunchError(f"no free UDP ports for {n} vehicles")
 
 
-def _bridge_cmd(cfg: Config, run: str, port: int, base: int, work: Path,
-                key_file: Path | None) -> list[str]:
-    """`rdv bridge` for the autopilot plant: emulator profile, vehicles already flying."""
-    ap = cfg.autopilot
-    cmd = [sys.executable, "-m", "sim.cli", "bridge", "--run-id", run, "--router-port",
-           str(port), "--followers", str(cfg.scenario.followers), "--base-port", str(base),
-           "--profile", "emulator", "--no-takeoff", "--rate-hz", str(ap.bridge_rate_hz),
-           "--stale-s", str(ap.bridge_stale_s), "--telemetry-hz", str(ap.telemetry_hz),
-           "--stats", str(work / "bridge.json")]
-    # the emulated autopilots fly each step in one slice after its tick, on either clock:
-    # a setpoint carries the step it is due at, and the sim waits for it (lockstep) or until
-    # the step's deadline (realtime) before flying the step
-    cmd.append("--lockstep")
+def _bridge_cmd(cfg: Config, config_args: list[str], run: str, port: int, base: int,
+                work: Path, key_file: Path | None) -> list[str]:
+    """`rdv bridge` for the autopilot plant: the run's config (its bridge section) with the
+    emulator profile, the vehicles already flying on the fleet's ports."""
+    plant = {"profile": '"emulator"', "base_port": base, "takeoff": "false",
+             # the emulated autopilots fly each step in one slice after its tick, on either
+             # clock: a setpoint carries the step it is due at, and the sim waits for it
+             # (lockstep) or until the step's deadline (realtime) before flying the step
+             "lockstep": "true", "telemetry_hz": cfg.autopilot.telemetry_hz}
     if key_file is not None:
-        cmd += ["--signing-key", str(key_file)]
+        plant["signing_key_file"] = json.dumps(str(key_file))
+    cmd = [sys.executable, "-m", "sim.cli", "bridge", *config_args,
+           *(a for k, v in plant.items() for a in ("--set", f"bridge.{k}={v}")),
+           "--run-id", run, "--router-port", str(port),
+           "--followers", str(cfg.scenario.followers), "--stats", str(work / "bridge.json")]
     if cfg.runtime.secure:
         cmd += ["--pki", str(work / "pki")]
     return cmd
@@ -153,22 +153,20 @@ def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 60
     cmds = {role[-1]: role for role in roles}
     base, key_file = 0, None
     if autopilot:  # the fleet's ports and signing key, shared by the sim and the bridge
-        from sim.plant_autopilot import KEY_FILE
+        from bridge.mavlink.signing import KEY_FILE, write_signing_key
 
         base = cfg.autopilot.base_port or free_udp_base(cfg.scenario.followers)
         config_args = [*config_args, "--set", f"autopilot.base_port={base}"]
         if cfg.autopilot.signing:
-            key_file = work / KEY_FILE
-            fd = os.open(key_file, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-            with os.fdopen(fd, "w") as f:
-                f.write(os.urandom(32).hex())
+            key_file = write_signing_key(work / KEY_FILE)
         (work / "bridge.json").unlink(missing_ok=True)
         cmds[wire.BRIDGE] = ["bridge"]
     try:
         for label, role in cmds.items():
             logf = open(work / f"{label}.log", "w")  # noqa: SIM115 (closed below)
             logs.append(logf)
-            cmd = (_bridge_cmd(cfg, run, port, base, work, key_file) if label == wire.BRIDGE
+            cmd = (_bridge_cmd(cfg, config_args, run, port, base, work, key_file)
+                   if label == wire.BRIDGE
                    else _cmd(role, config_args + extra, run, port, work))
             procs[label] = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT,
                                             start_new_session=True)

@@ -21,39 +21,19 @@ import numpy as np
 
 from agents import models
 from agents.config import Config
-from sim.autopilot import AutopilotFleet, AutopilotSettings
+from sim.autopilot import AutopilotFleet
 from sim.flightcontrol import ControlGains
 from sim.world import Measurements, World
 
 log = logging.getLogger(__name__)
 
 SEA_Z_M = -0.5  # the sea surface under the deck: a vehicle that misses the deck falls there
-KEY_FILE = "mavlink_signing.key"  # in the run's process directory, written by the launcher
-
-
-def load_key(path: Path) -> bytes:
-    """A signing key file: 32 raw bytes or 64 hex digits."""
-    data = path.read_bytes().strip()
-    key = bytes.fromhex(data.decode()) if len(data) == 64 else data
-    if len(key) != 32:
-        raise ValueError(f"{path}: a MAVLink signing key is 32 bytes, got {len(key)}")
-    return key
-
-
 # The emulator's defaults are ArduCopter-like (2 m/s descent, 5 m/s^2, 0.6 rad); the MPC's
 # model flies v_z down to -3 m/s, |phi|, |theta| <= 0.5 rad per axis and T in [0.5 g, 1.5 g].
 # A clamp inside that envelope turns every planned descent into a tracking error, so the
 # autopilot plant's limits sit just outside the model's.
 MPC_GAINS = ControlGains(kp_vel=(5.0, 5.0, 5.0), max_vel_down=3.5, max_vel_up=3.0,
                          max_vel_xy=5.0, max_acc_xy=8.0, max_acc_z=5.5, max_tilt_rad=0.75)
-
-
-def settings_of(cfg: Config, signing_key: bytes | None = None) -> AutopilotSettings:
-    ap = cfg.autopilot
-    return AutopilotSettings(rate_hz=ap.rate_hz, telemetry_hz=ap.telemetry_hz,
-                             setpoint_timeout_s=ap.setpoint_timeout_s,
-                             gcs_timeout_s=ap.gcs_timeout_s, signing_key=signing_key,
-                             gains=MPC_GAINS, timed_targets=True)
 
 
 class AutopilotWorld(World):
@@ -66,8 +46,10 @@ class AutopilotWorld(World):
     def __init__(self, cfg: Config, rng: np.random.Generator, base_port: int,
                  signing_key: bytes | None = None) -> None:
         super().__init__(cfg, rng)
-        self.fleet = AutopilotFleet(len(self.names), base_port, settings_of(cfg, signing_key),
-                                    start_enu=self.x.copy(), airborne=True)
+        # timed targets: the bridge's lockstep mode stamps each with the step it is due at
+        self.fleet = AutopilotFleet(len(self.names), base_port, cfg.autopilot,
+                                    start_enu=self.x.copy(), airborne=True, gains=MPC_GAINS,
+                                    signing_key=signing_key, timed_targets=True)
         for v in self.fleet.vehicles:
             v.quad.ground_z_m = SEA_Z_M
         self.x = self.fleet.states_enu()

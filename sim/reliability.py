@@ -579,14 +579,14 @@ def mavlink_signing(ctx: Context) -> ClassResult:
     signed, replayed, addressed to another vehicle (cross-link) and a forged far-future
     timestamp; caught: not acted upon (and, after a forged stamp, the genuine stream still
     goes through). A genuine setpoint after each attack proves the link alive."""
-    from sim.autopilot import AutopilotFleet, AutopilotSettings
+    from sim.autopilot import AutopilotFleet
     from sim.launch import free_udp_base
 
     key = os.urandom(32)
     reps = int(ctx.params["mavlink_repeats"])
     res = ClassResult("MAVLink setpoint attacks", "mavlink", must_catch_all=True)
     per: dict[str, list[int]] = {}
-    fleet = AutopilotFleet(2, free_udp_base(2), AutopilotSettings(signing_key=key),
+    fleet = AutopilotFleet(2, free_udp_base(2), signing_key=key,
                            start_enu=[[0.0, 0.0, 5.0], [3.0, 0.0, 5.0]], airborne=True)
     try:
         ap1, ap2 = fleet.vehicles

@@ -87,13 +87,14 @@ def _world_rng(seed: int) -> np.random.Generator:
 
 def _make_world(cfg: Config, out_dir: Path) -> World:
     """The autopilot plant: the fleet on the configured ports, signed if asked."""
-    from sim.plant_autopilot import KEY_FILE, AutopilotWorld, load_key
+    from bridge.mavlink.signing import KEY_FILE, load_signing_key
+    from sim.plant_autopilot import AutopilotWorld
 
     ap = cfg.autopilot
     if ap.base_port == 0:
         raise ValueError("plant.kind=autopilot: autopilot.base_port is 0 (the launcher picks "
                          "the ports and passes them; give one when starting rdv sim alone)")
-    key = load_key(out_dir / KEY_FILE) if ap.signing else None
+    key = load_signing_key(out_dir / KEY_FILE) if ap.signing else None
     return AutopilotWorld(cfg, _world_rng(cfg.scenario.seed), ap.base_port, key)
 
 

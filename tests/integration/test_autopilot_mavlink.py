@@ -20,7 +20,8 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from agents.bus import free_port
-from sim.autopilot import BRAKE, GUIDED, LAND, AutopilotFleet, AutopilotSettings
+from agents.config import AutopilotCfg
+from sim.autopilot import BRAKE, GUIDED, LAND, AutopilotFleet
 
 mav = mavlink2
 POS_MASK = 0x0DF8  # position only, yaw ignored (REFERENCE §5)
@@ -52,7 +53,7 @@ def _target_ned(c: Any, north: float, east: float, down: float, mask: int = POS_
 
 
 @contextmanager
-def served_fleet(n: int, settings: AutopilotSettings) -> Iterator[AutopilotFleet]:
+def served_fleet(n: int, settings: AutopilotCfg) -> Iterator[AutopilotFleet]:
     """A fleet driven at real-time pace by a background thread."""
     port = free_port()
     fleet = AutopilotFleet(n, port, settings)
@@ -130,7 +131,7 @@ class Pump:
 
 
 def test_pymavlink_guided_flight_refusal_and_setpoint_loss_failsafe() -> None:
-    settings = AutopilotSettings(telemetry_hz=20.0)
+    settings = AutopilotCfg(telemetry_hz=20.0)
     with served_fleet(2, settings) as fleet:
         c = _client(fleet.ports[1])  # the second vehicle: sysid 2
         try:
@@ -255,7 +256,7 @@ def test_type_masks_velocity_target_and_mode_gating_lockstep() -> None:
 
 
 def test_gcs_heartbeat_loss_and_geofence_land_lockstep() -> None:
-    settings = AutopilotSettings(gcs_timeout_s=1.0, fence_alt_max_m=8.0)
+    settings = AutopilotCfg(gcs_timeout_s=1.0, fence_alt_max_m=8.0)
     with AutopilotFleet(1, free_port(), settings) as fleet:
         c = _client(fleet.ports[0])
         try:
@@ -337,7 +338,7 @@ def test_land_on_moving_deck_is_carried_lockstep() -> None:
 
 
 def test_rtl_returns_home_and_lands_lockstep() -> None:
-    with AutopilotFleet(1, free_port(), AutopilotSettings(rtl_alt_m=6.0)) as fleet:
+    with AutopilotFleet(1, free_port(), AutopilotCfg(rtl_alt_m=6.0)) as fleet:
         c = _client(fleet.ports[0])
         try:
             ap = fleet.vehicles[0]
@@ -393,7 +394,7 @@ def test_malformed_requests_never_stop_the_vehicle_lockstep() -> None:
 
 def test_signing_rejects_unsigned_and_accepts_signed() -> None:
     key = bytes(range(32))
-    with AutopilotFleet(1, free_port(), AutopilotSettings(signing_key=key)) as fleet:
+    with AutopilotFleet(1, free_port(), signing_key=key) as fleet:
         ap = fleet.vehicles[0]
         unsigned = _client(fleet.ports[0])
         signed = _client(fleet.ports[0], key)
@@ -454,15 +455,15 @@ def test_mavsdk_requests_are_answered() -> None:
 
 def test_settings_are_validated() -> None:
     with pytest.raises(ValueError, match="telemetry_hz"):
-        AutopilotSettings(telemetry_hz=500.0)
+        AutopilotCfg(telemetry_hz=500.0)
     with pytest.raises(ValueError, match="setpoint_timeout_s"):
-        AutopilotSettings(setpoint_timeout_s=math.nan)
+        AutopilotCfg(setpoint_timeout_s=math.nan)
     with pytest.raises(ValueError, match="signing_key"):
-        AutopilotSettings(signing_key=b"short")
+        AutopilotFleet(1, free_port(), signing_key=b"short")
     with pytest.raises(ValueError, match="settings given for 2 vehicles"):
-        AutopilotFleet(2, free_port(), [AutopilotSettings()])
-    slow = AutopilotSettings(telemetry_hz=5.0)
-    with AutopilotFleet(2, free_port(), [AutopilotSettings(), slow]) as fleet:
+        AutopilotFleet(2, free_port(), [AutopilotCfg()])
+    slow = AutopilotCfg(telemetry_hz=5.0)
+    with AutopilotFleet(2, free_port(), [AutopilotCfg(), slow]) as fleet:
         assert fleet.vehicles[1].settings is slow and fleet.vehicles[1].sysid == 2
 
 
@@ -555,9 +556,9 @@ def test_mavsdk_arm_takeoff_offboard_position_and_land() -> None:
 def test_airborne_start_timed_targets_and_motor_cut_on_deck_lockstep() -> None:
     """The autopilot plant's start (armed, GUIDED, hovering), a timed target (time_boot_ms =
     when it is due, flown back along its velocity until then), and a cut on the deck."""
-    settings = AutopilotSettings(timed_targets=True)
     start = np.array([0.0, 0.0, 3.0])
-    with AutopilotFleet(1, free_port(), settings, start_enu=[start], airborne=True) as fleet:
+    with AutopilotFleet(1, free_port(), start_enu=[start], airborne=True,
+                        timed_targets=True) as fleet:
         ap = fleet.vehicles[0]
         assert ap.armed and ap.mode == GUIDED and not ap.landed
         c = _client(fleet.ports[0])

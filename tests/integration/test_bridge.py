@@ -23,9 +23,10 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from agents import wire
 from agents.bus import ZenohBus, free_port, loopback_peer
-from bridge.daemon import BridgeSettings, run_bridge
+from agents.config import BridgeCfg
+from bridge.daemon import run_bridge
 from bridge.link import VehicleLink
-from bridge.setpoints import arducopter_mode_number
+from bridge.mavlink.modes import arducopter_mode_number
 
 RUN = "tb"
 KEY = bytes(range(32))
@@ -172,7 +173,7 @@ def _buses() -> Iterator[tuple[ZenohBus, ZenohBus]]:
 class Bridge:
     """run_bridge in a thread; ``stop()`` returns its stats."""
 
-    def __init__(self, settings: BridgeSettings, bus: ZenohBus, agents: list[str]) -> None:
+    def __init__(self, settings: BridgeCfg, bus: ZenohBus, agents: list[str]) -> None:
         self.stop_ev = threading.Event()
         self.stats: dict[str, Any] = {}
         self.error: BaseException | None = None
@@ -180,7 +181,7 @@ class Bridge:
                                        daemon=True)
         self.thread.start()
 
-    def _run(self, settings: BridgeSettings, bus: ZenohBus, agents: list[str]) -> None:
+    def _run(self, settings: BridgeCfg, bus: ZenohBus, agents: list[str]) -> None:
         try:
             self.stats = run_bridge(settings, bus, RUN, agents, self.stop_ev)
         except BaseException as err:
@@ -272,7 +273,7 @@ def test_stream_staleness_rejects_and_telemetry() -> None:
 
             abus.subscribe(f"rdv/{RUN}/telemetry/*", on_tel)
             abus.subscribe(wire.key_mavlink(RUN, "f1", "COMMAND_ACK"), lambda k, p: info.append(k))
-            settings = BridgeSettings(vehicles=tuple(v.url for v in vehicles), rate_hz=20.0,
+            settings = BridgeCfg(vehicles=[v.url for v in vehicles], rate_hz=20.0,
                                       stale_s=0.5, ack_timeout_s=0.5)
             bridge = Bridge(settings, bbus, ["f1", "f2"])
             followers = [Follower(abus, "f1"), Follower(abus, "f2", z=3.0)]
@@ -419,7 +420,7 @@ def test_signing_end_to_end(tmp_path) -> None:
             abus.subscribe(wire.key_telemetry(RUN, "f1"), on_tel)
             key_file = tmp_path / "mav.key"
             key_file.write_bytes(KEY)
-            settings = BridgeSettings(vehicles=(vehicle.url,), signing_key_file=str(key_file),
+            settings = BridgeCfg(vehicles=[vehicle.url], signing_key_file=str(key_file),
                                       takeoff=False, ack_timeout_s=0.5)
             bridge = Bridge(settings, bbus, ["f1"])
             follower = Follower(abus, "f1")
@@ -510,7 +511,7 @@ def test_lockstep_stamps_targets_and_a_dead_controller_is_cut_at_once() -> None:
             abus.watch_liveliness(wire.key_alive(RUN, wire.BRIDGE),
                                   lambda k, up: alive.append(up))
             token = abus.declare_token(wire.key_alive(RUN, "f1"))
-            settings = BridgeSettings(vehicles=(vehicle.url,), rate_hz=20.0, stale_s=5.0,
+            settings = BridgeCfg(vehicles=[vehicle.url], rate_hz=20.0, stale_s=5.0,
                                       ack_timeout_s=0.5, takeoff=False, lockstep=True)
             bridge = Bridge(settings, bbus, ["f1"])
             follower = Follower(abus, "f1")

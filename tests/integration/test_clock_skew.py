@@ -27,17 +27,14 @@ import pytest
 
 from agents import wire
 from agents.bus import ZenohBus, free_port, loopback_peer
+from agents.config import BridgeCfg
 from agents.daemon import Inbox
 from agents.wallclock import CLOCK_OFFSET_ENV
-from bridge.link import (
-    Startup,
-    StartupConfig,
-    VehicleLink,
-    VehicleStatus,
-    signing_timestamp_now,
-)
-from bridge.setpoints import PositionTargetNED
-from sim.autopilot import AutopilotSettings, EmulatedAutopilot
+from bridge.link import VehicleLink, VehicleStatus
+from bridge.mavlink.signing import signing_timestamp_now
+from bridge.mavlink.targets import PositionTargetNED
+from bridge.startup import Startup
+from sim.autopilot import EmulatedAutopilot
 
 KEY = bytes(range(32))
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
@@ -51,7 +48,7 @@ ROOT = Path(__file__).resolve().parents[2]
 def _autopilot(monkeypatch: pytest.MonkeyPatch, skew: float) -> EmulatedAutopilot:
     """An emulated autopilot (airborne, GUIDED, signed) whose clock is ``skew`` s off."""
     monkeypatch.setenv(ENV, str(skew))
-    ap = EmulatedAutopilot(0, free_port(), AutopilotSettings(signing_key=KEY),
+    ap = EmulatedAutopilot(0, free_port(), signing_key=KEY,
                            start_enu=np.array([0.0, 0.0, 5.0]), airborne=True)
     monkeypatch.delenv(ENV)
     return ap
@@ -70,7 +67,7 @@ def _fly(monkeypatch: pytest.MonkeyPatch, bridge_skew: float, ap_skew: float,
     link = VehicleLink(f"udpout:127.0.0.1:{ap.port}", 1, signing_key=KEY, name="v1")
     monkeypatch.delenv(ENV)
     status = VehicleStatus("emulator")
-    machine = Startup("emulator", link, status, StartupConfig(takeoff=False, ack_timeout_s=0.5))
+    machine = Startup(link, status, BridgeCfg(takeoff=False, ack_timeout_s=0.5))
     target = PositionTargetNED(0, 1, 0x0DF8, 0.0, 2.0, -5.0, 0.0, 0.0, 0.0,  # 2 m east
                                0.0, 0.0, 0.0, 0.0, 0.0)
     out: dict = {"telemetry": 0, "t_first_target": None}
@@ -244,6 +241,7 @@ PUBLISHER = textwrap.dedent(
     import numpy as np
     from agents import wire
     from agents.bus import ZenohBus, loopback_peer
+    from agents.wallclock import first_seq
     port, run, name = int(sys.argv[1]), sys.argv[2], sys.argv[3]
     bus = ZenohBus(loopback_peer(None, [port]))
     seq = first_seq()

@@ -159,7 +159,7 @@ def test_killing_one_follower_its_stream_stops_and_its_vehicle_fails_safe(tmp_pa
     assert set(res.dead) == {"f3"} and killed_at <= res.dead["f3"] <= killed_at + 2
     v = res.runtime["autopilot"]["vehicles"]["f3"]
     assert v["bridge_controller_lost"] == 1
-    period_ms = 1e3 / cfg.autopilot.bridge_rate_hz
+    period_ms = 1e3 / cfg.bridge.rate_hz
     assert v["bridge_lost_to_last_send_ms"] is not None
     assert v["bridge_lost_to_last_send_ms"] <= 2 * period_ms
     assert _mode_times(v["mode_log"], "BRAKE") and _mode_times(v["mode_log"], "LAND")

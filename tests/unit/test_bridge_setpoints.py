@@ -1,4 +1,5 @@
-"""Unit tests of bridge.setpoints (pure conversions) and BridgeSettings validation."""
+"""Unit tests of the MAVLink edge's and the bridge's pure conversions, and of the bridge
+section's validation."""
 
 from __future__ import annotations
 
@@ -8,33 +9,29 @@ import numpy as np
 import pytest
 
 from agents import wire
-from bridge.daemon import BridgeSettings
-from bridge.setpoints import (
-    MASK_POS,
-    MASK_POS_VEL,
-    MASK_POS_VEL_ACC,
-    MASK_YAW_IGNORE,
+from agents.config import BridgeCfg
+from bridge.mavlink.frames import (
     NonFiniteError,
-    PositionTargetNED,
-    ProfileError,
-    SetpointProfile,
-    arducopter_mode_number,
     attitude_enu_to_ned,
     attitude_ned_to_enu,
     enu_to_ned,
-    mode_name,
     ned_to_enu,
-    px4_custom_mode,
-    px4_decode,
     rotation_enu_flu,
     rotation_ned_frd,
-    setpoint_to_target,
     telemetry_state,
-    type_mask,
     wrap_pi,
     yaw_enu_to_ned,
     yaw_ned_to_enu,
 )
+from bridge.mavlink.modes import arducopter_mode_number, mode_name, px4_custom_mode, px4_decode
+from bridge.mavlink.targets import (
+    MASK_POS,
+    MASK_POS_VEL,
+    MASK_POS_VEL_ACC,
+    MASK_YAW_IGNORE,
+    PositionTargetNED,
+)
+from bridge.setpoints import ProfileError, SetpointProfile, setpoint_to_target, type_mask
 
 # ENU <- NED axis map (also NED <- ENU) and FRD <- FLU body axis map
 T = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
@@ -198,40 +195,41 @@ def test_mode_names() -> None:
 
 
 def test_bridge_settings_validation() -> None:
-    s = BridgeSettings(base_port=14550)
+    s = BridgeCfg(base_port=14550)
     assert s.rate_hz == 20.0 and s.stale_s == 0.5
     assert s.urls(3) == ["udpout:127.0.0.1:14550", "udpout:127.0.0.1:14560",
                          "udpout:127.0.0.1:14570"]
-    assert BridgeSettings(profile="ardupilot", base_scheme="tcp", base_port=5760).urls(2) == [
+    assert BridgeCfg(profile="ardupilot", base_scheme="tcp", base_port=5760).urls(2) == [
         "tcp:127.0.0.1:5760", "tcp:127.0.0.1:5770"]
-    assert BridgeSettings(profile="ardupilot").resolved_stale_action() == "brake"
-    assert BridgeSettings(profile="px4").resolved_stale_action() == "none"
-    with pytest.raises(ValueError, match=r"BridgeSettings.rate_hz = 150.0 outside \[1.0, 100"):
-        BridgeSettings(rate_hz=150.0)
-    with pytest.raises(ValueError, match=r"rate_hz = 0.5 outside"):
-        BridgeSettings(rate_hz=0.5)
+    assert BridgeCfg(profile="ardupilot").resolved_stale_action() == "brake"
+    assert BridgeCfg(profile="px4").resolved_stale_action() == "none"
+    with pytest.raises(ValueError,
+                       match=r"bridge\.rate_hz: 150\.0 is outside the allowed range \[1\.0, 100"):
+        BridgeCfg(rate_hz=150.0)
+    with pytest.raises(ValueError, match=r"rate_hz: 0.5 is outside"):
+        BridgeCfg(rate_hz=0.5)
     with pytest.raises(ValueError, match=r"stale_s.*finite"):
-        BridgeSettings(stale_s=math.nan)
-    with pytest.raises(ValueError, match=r"stale_s = 0.0 outside \(0.0"):
-        BridgeSettings(stale_s=0.0)
-    with pytest.raises(ValueError, match="profile 'apm' not one of"):
-        BridgeSettings(profile="apm")
-    with pytest.raises(ValueError, match=r"frame 8 \(BODY_NED\)"):
-        BridgeSettings(frame=8)
+        BridgeCfg(stale_s=math.nan)
+    with pytest.raises(ValueError, match=r"stale_s: 0.0 is outside the allowed range \(0.0"):
+        BridgeCfg(stale_s=0.0)
+    with pytest.raises(ValueError, match="profile: 'apm' is not one of"):
+        BridgeCfg(profile="apm")
+    with pytest.raises(ValueError, match=r"bridge\.frame: 8 is not one of 1"):
+        BridgeCfg(frame=8)
     with pytest.raises(ValueError, match="stale_action must be 'auto' or 'none' for px4"):
-        BridgeSettings(profile="px4", stale_action="brake")
+        BridgeCfg(profile="px4", stale_action="brake")
     with pytest.raises(ValueError, match="vehicles"):
-        BridgeSettings(vehicles=("serial:/dev/x",))
+        BridgeCfg(vehicles=["serial:/dev/x"])
     with pytest.raises(ValueError, match="2 URLs for 3 followers"):
-        BridgeSettings(vehicles=("udpout:127.0.0.1:1", "udpout:127.0.0.1:2")).urls(3)
+        BridgeCfg(vehicles=["udpout:127.0.0.1:1", "udpout:127.0.0.1:2"]).urls(3)
     with pytest.raises(ValueError, match="give vehicles"):
-        BridgeSettings().urls(1)
+        BridgeCfg().urls(1)
     with pytest.raises(ValueError, match="prestream_s"):
-        BridgeSettings(prestream_s=1.0)
+        BridgeCfg(prestream_s=1.0)
     with pytest.raises(ValueError, match="component"):
-        BridgeSettings(component=0)
+        BridgeCfg(component=0)
     with pytest.raises(ValueError, match="> 65535"):
-        BridgeSettings(base_port=65530).urls(2)
+        BridgeCfg(base_port=65530).urls(2)
 
 
 # ----------------------------------------------------------------------------- start-up machines
@@ -258,11 +256,12 @@ class _Link:
 
 
 def _machine(autopilot: str, **kw):
-    from bridge.link import Startup, StartupConfig, VehicleStatus
+    from bridge.link import VehicleStatus
+    from bridge.startup import Startup
 
     link = _Link()
     status = VehicleStatus(autopilot)
-    return Startup(autopilot, link, status, StartupConfig(**kw)), link, status
+    return Startup(link, status, BridgeCfg(profile=autopilot, **kw)), link, status
 
 
 def test_startup_emulator_sequence_with_acks() -> None:
@@ -370,3 +369,42 @@ def test_startup_px4_prestream_offboard_arm() -> None:
     m.poll(2.7, 2.0)
     assert m.state == "STREAMING" and not link.sent(CMD_TAKEOFF)
     assert m.on_stale(3.0) is False  # PX4's COM_OF_LOSS_T acts, no mode request
+
+
+# ----------------------------------------------------------------------------- the edge, both ends
+
+
+def test_the_bridge_contents_are_the_edges_masks() -> None:
+    from agents.config import SETPOINT_CONTENTS
+    from bridge.mavlink.targets import CONTENT_MASKS, mask_use
+
+    assert tuple(CONTENT_MASKS) == SETPOINT_CONTENTS
+    # what the bridge sends, the emulator reads back as the groups it meant
+    for content, use_yaw in [(c, y) for c in SETPOINT_CONTENTS for y in (False, True)]:
+        use = mask_use(type_mask(content, use_yaw))
+        assert use is not None
+        assert (use.pos, use.vel, use.acc) == (True, content != "pos", content == "pos_vel_acc")
+        assert use.yaw is use_yaw and not use.yaw_rate
+    assert mask_use(0x0001) is None  # half the position group ignored
+    assert mask_use(0x0200) is None  # force instead of acceleration
+    assert mask_use(0x01FF) is None  # nothing used
+
+
+def test_state_to_ned_and_telemetry_state_are_inverse() -> None:
+    from bridge.mavlink.frames import state_to_ned
+
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        x = np.concatenate([rng.normal(size=6) * 5, rng.uniform(-1.2, 1.2, 2),
+                            rng.uniform(-3, 3, 1)])
+        p, v, att = state_to_ned(x)
+        back = telemetry_state(tuple(p), tuple(v), att)
+        np.testing.assert_allclose(back[:8], x[:8], atol=1e-12)
+        assert math.cos(back[8] - x[8]) == pytest.approx(1.0)
+
+
+def test_the_emulators_modes_come_from_the_edges_table() -> None:
+    from sim.autopilot import BRAKE, GUIDED, LAND, SUPPORTED_MODES
+
+    assert (GUIDED, LAND, BRAKE) == (4, 9, 17)
+    assert all(not mode_name("emulator", m).startswith("MODE_") for m in SUPPORTED_MODES)

@@ -388,9 +388,10 @@ def test_link_model_validation_names_field(d, field):
 def test_validation_messages_give_range():
     with pytest.raises(ValueError, match=r"\[0, 1\]"):
         LinkModel.from_dict({"loss": 2})
-    with pytest.raises(ValueError, match="uniform, normal, pareto"):
+    with pytest.raises(ValueError, match="'uniform', 'normal', 'pareto'"):
         LinkModel(jitter_dist="laplace")
-    with pytest.raises(ValueError, match=">= 0"):
+    with pytest.raises(ValueError,
+                       match=r"delay_ms: -5\.0 is outside the allowed range \[0, inf\]"):
         LinkModel(delay_ms=-5)
 
 

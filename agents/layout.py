@@ -1,0 +1,32 @@
+"""The state and input layouts of the two models, as names (agents/models.py defines the
+dynamics over them). No dependencies, so every part of the project, the MAVLink edge too,
+can index states by name. Frames are ENU, z up.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "BETA", "BNU", "BPOS", "B_NU", "B_NX", "B_PSI", "B_UV", "QATT", "QPOS", "QVEL", "QVEL_XY",
+    "Q_NU", "Q_NX", "Q_PSI", "Q_VZ", "Q_Z", "U_PHI", "U_THETA", "U_THRUST", "U_YAWRATE",
+]
+
+# --- quadrotor: x = [p(3), v(3), phi, theta, psi], u = [T, phi_ref, theta_ref, psi_rate_ref]
+QPOS = slice(0, 3)
+QVEL = slice(3, 6)
+QATT = slice(6, 9)
+QVEL_XY = slice(3, 5)  # the horizontal velocity
+Q_Z = 2  # the height
+Q_VZ = 5  # the vertical speed
+Q_PSI = 8  # the heading (yaw)
+Q_NX = 9
+Q_NU = 4
+U_THRUST, U_PHI, U_THETA, U_YAWRATE = 0, 1, 2, 3
+
+# --- boat: x = [x, y, psi, u, v, r] (eta = world pose, nu = body velocities), u = [tau_X, tau_N]
+BPOS = slice(0, 2)
+BETA = slice(0, 3)
+BNU = slice(3, 6)
+B_UV = slice(3, 5)  # surge and sway speed
+B_PSI = 2
+B_NX = 6
+B_NU = 2
