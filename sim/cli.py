@@ -195,7 +195,7 @@ def cmd_role(args) -> int:
                 from sim.shaperd import run_shaper
 
                 return run_shaper(cfg, bus, args.run_id, work, args.step_timeout)
-            from agents.daemon import run_agent
+            from agents.runtime.daemon import run_agent
 
             return run_agent(cfg, args.name, bus, args.run_id, work, args.step_timeout)
         except KeyboardInterrupt:

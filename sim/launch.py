@@ -22,7 +22,6 @@ import numpy as np
 from agents import codegen, wire
 from agents.bus import free_port
 from agents.config import Config
-from agents.daemon import SHAPER
 from agents.follower import LEADER
 from agents.rendezvous import follower_names, landing_spots, theorem2
 from agents.steplog import read_steps
@@ -188,7 +187,7 @@ def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 60
         # the sim resumes from its checkpoint (direct plant: the autopilots' JSBSim state is
         # not checkpointed)
         restarts = dict.fromkeys([*follower_names(cfg.scenario.followers),
-                                  *([SHAPER] if cfg.runtime.shaper else []),
+                                  *([wire.SHAPER] if cfg.runtime.shaper else []),
                                   *([] if autopilot else ["sim"])], 0)
         sim_done: float | None = None
         while any(p.poll() is None for k, p in procs.items() if k != wire.BRIDGE):

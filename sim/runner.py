@@ -19,6 +19,7 @@ from agents.config import Config, ConfigError
 from agents.follower import LEADER, MODE_LANDED, FollowerAgent, StepOutput
 from agents.leader import LeaderAgent
 from agents.links import CommModel, arrival_step
+from agents.policy import FollowerPolicy
 from agents.rendezvous import follower_names, landing_spots, sequential_order, theorem2
 from sim.world import Measurements, World
 
@@ -38,13 +39,10 @@ def _streams(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
     return np.random.default_rng(world), np.random.default_rng(comm)
 
 
-def _feed(followers: dict[str, FollowerAgent], meas: Measurements) -> None:
-    """Every observer's samples, target by target (the filters are independent), as the
-    agent daemons fuse a measurement message."""
+def _feed(policies: dict[str, FollowerPolicy], meas: Measurements) -> None:
+    """Every observer's samples, fused as the agent daemons fuse a measurement message."""
     for obs, groups in meas.by_observer(LEADER).items():
-        agent = followers[obs]
-        for target, zs, stamps in groups:
-            agent.observe_many(target, stamps, zs)
+        policies[obs].fuse(groups)
 
 
 def run_inproc(cfg: Config, progress: Callable[[int, int], None] | None = None,
@@ -69,8 +67,10 @@ def run_inproc(cfg: Config, progress: Callable[[int, int], None] | None = None,
     leader = make_leader(cfg)
     followers = {n: make_follower(cfg, n, spots[i], [m for m in names if m != n])
                  for i, n in enumerate(names)}
-    _feed(followers, world.warmup_measurements(names))
-    _feed(followers, world.measure(names))
+    policies = {n: FollowerPolicy(a, cfg, attitude_from_plan=False)
+                for n, a in followers.items()}
+    _feed(policies, world.warmup_measurements(names))
+    _feed(policies, world.measure(names))
 
     sub = cfg.plant.substeps
     rec = {
@@ -129,7 +129,8 @@ def run_inproc(cfg: Config, progress: Callable[[int, int], None] | None = None,
         sequential = t == 0 and cfg.comm.sequential_first
         for name in (sequential_order(names) if sequential else names):
             i = names.index(name)
-            out = followers[name].step(t, world.x[i].copy())
+            policy = policies[name]
+            out = policy.step(t, policy.state(world.x[i].copy())).out
             outs[name] = out
             send(ReceivedPlan(name, t, "follower", out.plan), handshake=sequential)
             if sequential:  # the later ones solve on this plan at once
@@ -158,7 +159,7 @@ def run_inproc(cfg: Config, progress: Callable[[int, int], None] | None = None,
         rec["fine_pl"][t * sub + 1:(t + 1) * sub + 1] = fine_pl
         rec["x"][t + 1], rec["xl"][t + 1] = world.x, world.xl
         rec["landed"][t + 1] = rec["landed"][t]
-        _feed(followers, meas)
+        _feed(policies, meas)
         if progress is not None:
             progress(t + 1, S)
         if rec["landed"][t].all() and cfg.runtime.stop_when_landed:

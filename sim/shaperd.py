@@ -21,10 +21,10 @@ import numpy as np
 from agents import wire
 from agents.bus import Bus
 from agents.config import Config
-from agents.daemon import SHAPER, STARTUP_S, AgentTimeoutError, Inbox, wait_for, watch_alive
 from agents.follower import LEADER
 from agents.links import CommModel, arrival_step
 from agents.rendezvous import follower_names
+from agents.runtime.inbox import STARTUP_S, AgentTimeoutError, Inbox, wait_for, watch_alive
 from agents.shaper import DeliveryQueue
 from agents.wallclock import first_seq
 
@@ -109,7 +109,7 @@ def run_shaper(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float 
             bus.subscribe(wire.key_manifest(run, wire.WORLD), inbox),
             bus.subscribe(wire.key_shaper_config(run), control.on_put),
             bus.declare_queryable(wire.key_shaper_config(run), control)]
-    token = bus.declare_token(wire.key_alive(run, SHAPER))
+    token = bus.declare_token(wire.key_alive(run, wire.SHAPER))
     seq = {"n": first_seq()}
     sent = np.zeros(len(names))  # plan copies sent to each follower so far
 
@@ -118,8 +118,8 @@ def run_shaper(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float 
         sent[names.index(dst)] += 1
 
     def marker(step: int, handshake: int) -> None:
-        bus.put(wire.key_manifest(run, SHAPER), wire.encode(wire.Manifest(
-            wire.Header(SHAPER, seq["n"], step, step * sc.dt), handshake, sent.copy())))
+        bus.put(wire.key_manifest(run, wire.SHAPER), wire.encode(wire.Manifest(
+            wire.Header(wire.SHAPER, seq["n"], step, step * sc.dt), handshake, sent.copy())))
         seq["n"] += 1
 
     inflight: dict[int, list[tuple[str, str, bytes]]] = {}
@@ -138,7 +138,7 @@ def run_shaper(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float 
         del got[t]
     applied = -1
     bus.prepare([wire.key_link(run, d, s) for s in agents for d in names if d != s]
-                + [wire.key_manifest(run, SHAPER)])
+                + [wire.key_manifest(run, wire.SHAPER)])
     alive, watch = watch_alive(bus, run, inbox)
     subs.append(watch)
     # the world ticks only once the shaper is up: a tick heard now means this is a restart

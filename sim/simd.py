@@ -20,10 +20,10 @@ import numpy as np
 from agents import wire
 from agents.bus import Bus
 from agents.config import Config
-from agents.daemon import SHAPER, STARTUP_S, AgentTimeoutError, Inbox, wait_for, watch_alive
 from agents.fallback import brake_input
 from agents.follower import LEADER
 from agents.rendezvous import follower_names
+from agents.runtime.inbox import STARTUP_S, AgentTimeoutError, Inbox, wait_for, watch_alive
 from agents.wallclock import first_seq
 from sim.world import Measurements, World
 
@@ -155,7 +155,7 @@ def run_sim(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 6
     late = dict.fromkeys(agents, 0)  # inputs that came after their deadline
     events: list[str] = []  # "<agent>:gone:<step>" / "<agent>:back:<step>"
     steps = 0
-    need = set(agents) | ({SHAPER} if rt.shaper else set()) | ({wire.BRIDGE} if autopilot
+    need = set(agents) | ({wire.SHAPER} if rt.shaper else set()) | ({wire.BRIDGE} if autopilot
                                                                else set())
 
     def stand_in(name: str, t: int) -> np.ndarray:

@@ -28,7 +28,7 @@ import pytest
 from agents import wire
 from agents.bus import ZenohBus, free_port, loopback_peer
 from agents.config import BridgeCfg
-from agents.daemon import Inbox
+from agents.runtime.inbox import Inbox
 from agents.wallclock import CLOCK_OFFSET_ENV
 from bridge.link import VehicleLink, VehicleStatus
 from bridge.mavlink.signing import signing_timestamp_now

@@ -13,9 +13,10 @@ import pytest
 from agents import wire
 from agents.bus import MemoryBus, MemoryHub
 from agents.config import load_config
-from agents.daemon import COPIES_STALL_S, SHAPER, run_agent
 from agents.follower import LEADER
 from agents.rendezvous import follower_names, start_positions
+from agents.runtime.daemon import run_agent
+from agents.runtime.gate import COPIES_STALL_S
 from agents.wallclock import first_seq
 
 RUN = "copies"
@@ -33,7 +34,7 @@ class _World:
         self.bus.subscribe(wire.key_input(RUN, "f1"),
                            lambda k, p: self.inputs.append(wire.decode(p).header.step))
         self.tokens = {who: self.bus.declare_token(wire.key_alive(RUN, who))
-                       for who in [wire.WORLD, SHAPER, LEADER, *self.names[1:]]}
+                       for who in [wire.WORLD, wire.SHAPER, LEADER, *self.names[1:]]}
         self.x = np.zeros((len(self.names), 9))
         self.x[:, :3] = start_positions(cfg)
 
@@ -73,7 +74,7 @@ class _World:
         self.copies_sent += counted
         totals = np.zeros(len(self.names))
         totals[0] = self.copies_sent
-        self._put(wire.key_manifest(RUN, SHAPER), wire.Manifest(self._h(SHAPER, t), -1,
+        self._put(wire.key_manifest(RUN, wire.SHAPER), wire.Manifest(self._h(wire.SHAPER, t), -1,
                                                                 totals))
 
     def wait_input(self, t: int, timeout_s: float) -> bool:
@@ -93,6 +94,10 @@ def world(tmp_path):
     th = threading.Thread(target=lambda: box.setdefault(
         "rc", run_agent(cfg, "f1", agent_bus, RUN, tmp_path, timeout_s=30.0)), daemon=True)
     th.start()
+    # as the real sim does, tick only once the agent is up (its liveliness token)
+    end = time.monotonic() + 60.0
+    while wire.key_alive(RUN, "f1") not in hub.alive_keys() and time.monotonic() < end:
+        time.sleep(0.01)
     yield w
     w._put(wire.key_ack(RUN, wire.WORLD), wire.StepAck(w._h(wire.WORLD, 99), 99))
     th.join(30.0)
@@ -109,9 +114,9 @@ def test_counted_copies_that_never_come_hold_the_step_until_a_restart_is_seen(wo
     assert not world.wait_input(1, COPIES_STALL_S + 1.5)
     # the shaper's token goes and comes back (as when the router inside the sim restarts)
     # after its manifest was handed over: that manifest stays the count to reach
-    world.tokens[SHAPER].undeclare()
+    world.tokens[wire.SHAPER].undeclare()
     time.sleep(0.05)
-    world.tokens[SHAPER] = world.bus.declare_token(wire.key_alive(RUN, SHAPER))
+    world.tokens[wire.SHAPER] = world.bus.declare_token(wire.key_alive(RUN, wire.SHAPER))
     t0 = time.monotonic()
     assert world.wait_input(1, COPIES_STALL_S + 5.0), "the step never went on"
     assert time.monotonic() - t0 >= COPIES_STALL_S - 0.1  # not before the silence

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from agents import wire
-from agents.daemon import Inbox
+from agents.runtime.inbox import Inbox
 
 
 def _meas(seq: int, step: int, stamp: float, target: str = "f2", span: float = 0.0) -> bytes:

@@ -6,6 +6,7 @@ derived from the same allotment)."""
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Iterable
 
 import pytest
@@ -13,7 +14,7 @@ import pytest
 from agents import wire
 from agents.bus import MemoryBus, MemoryHub, key_matches
 from agents.config import load_config
-from agents.daemon import run_agent
+from agents.runtime.daemon import run_agent
 from agents.security import access_control, may_put
 from sim.shaperd import run_shaper
 from sim.simd import run_sim
@@ -89,8 +90,13 @@ def used(tmp_path_factory) -> dict[str, dict[str, set[str]]]:
     rcs: dict[str, object] = {}
     threads = [threading.Thread(target=lambda w=w: rcs.setdefault(w, runs[w](buses[w])),
                                 daemon=True, name=f"acl-{w}") for w in runs]
-    for th in threads:
+    # the agents one after the other (each up before the next starts): their OCPs are
+    # built in one process here, and CasADi's construction is not made for threads
+    for who, th in reversed(list(zip(runs, threads, strict=True))):
         th.start()
+        end = time.monotonic() + 60.0
+        while wire.key_alive(RUN, who) not in hub.alive_keys() and time.monotonic() < end:
+            time.sleep(0.01)
     for th in threads:
         th.join(120.0)
     assert not any(th.is_alive() for th in threads), "a daemon did not stop"
