@@ -21,7 +21,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from agents.bus import free_port
 from agents.config import AutopilotCfg
-from sim.autopilot import BRAKE, GUIDED, LAND, AutopilotFleet
+from sim.world.autopilot import BRAKE, GUIDED, LAND, AutopilotFleet
 
 mav = mavlink2
 POS_MASK = 0x0DF8  # position only, yaw ignored (REFERENCE §5)
@@ -470,7 +470,7 @@ def test_settings_are_validated() -> None:
 @contextmanager
 def autopilot_process(n: int = 1) -> Iterator[tuple[int, subprocess.Popen[str]]]:
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "sim.autopilot_main", "--vehicles", str(n),
+    proc = subprocess.Popen([sys.executable, "-m", "sim.runtime.autopilotd", "--vehicles", str(n),
                              "--base-port", str(port)], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     try:

@@ -34,7 +34,7 @@ from bridge.link import VehicleLink, VehicleStatus
 from bridge.mavlink.signing import signing_timestamp_now
 from bridge.mavlink.targets import PositionTargetNED
 from bridge.startup import Startup
-from sim.autopilot import EmulatedAutopilot
+from sim.world.autopilot import EmulatedAutopilot
 
 KEY = bytes(range(32))
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
@@ -196,10 +196,10 @@ def _run_paper(tmp_path: Path, name: str, skews: dict[str, float]) -> dict[str, 
     """A multi-process lockstep paper run of 12 steps; ``skews``: RDV_CLOCK_OFFSET_S by role
     (sim, shaper, leader, f1...), put in front of each role's command line (launch inherits
     the environment, so this is the one per-process hook without changing sim/launch.py)."""
-    import sim.launch
-    from sim.cli import main
+    import sim.runtime.launch as launch_mod
+    from sim.cli.main import main
 
-    orig = sim.launch._cmd
+    orig = launch_mod._cmd
     skewed: set[str] = set()
 
     def cmd(role, *args, **kw):
@@ -210,14 +210,14 @@ def _run_paper(tmp_path: Path, name: str, skews: dict[str, float]) -> dict[str, 
         skewed.add(role[-1])
         return ["env", f"{ENV}={skew}", *c]
 
-    sim.launch._cmd = cmd
+    launch_mod._cmd = cmd
     try:
         out = tmp_path / name
         # 3: ran to the end, not all landed yet (12 steps are too few to land)
         assert main(["run", str(PAPER), "--seed", "3", "--set", "scenario.max_steps=12",
                      "--out", str(out), "-q", "--no-plots"]) in (0, 3)
     finally:
-        sim.launch._cmd = orig
+        launch_mod._cmd = orig
     assert skewed == set(skews), skewed  # every skewed role was started with its offset
     rec = dict(np.load(out / "record.npz"))
     for f in (out / "procs").glob("agent_*.npz"):

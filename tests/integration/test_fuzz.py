@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from agents.config import load_config
-from sim.fuzz import CLASSES, campaign, run_overrides
+from sim.campaigns.fuzz import CLASSES, campaign, run_overrides
 
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from sim.reliability import failures, run
+from sim.campaigns.reliability import failures, run
 
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
 

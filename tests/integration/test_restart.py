@@ -15,8 +15,8 @@ import numpy as np
 from agents import wire
 from agents.bus import free_port, open_client
 from agents.config import load_config
-from sim.launch import launch_in_thread
-from sim.metrics import compute_metrics
+from sim.analysis.metrics import compute_metrics
+from sim.runtime.launch import launch_in_thread
 
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
 # real-time pace, so that the killed follower's restart (a second or two of start-up) comes

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from agents.config import load_config
-from sim.cli import main
-from sim.runner import run_inproc
+from sim.cli.main import main
+from sim.runtime.runner import run_inproc
 
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
 
@@ -54,7 +54,7 @@ def test_bad_messages_on_every_key_are_dropped_and_counted(tmp_path):
 
     from agents import wire
     from agents.bus import free_port, open_client
-    from sim.launch import launch
+    from sim.runtime.launch import launch
 
     cfg = load_config(PAPER, ["scenario.max_steps=8"], seed=1)
     args = [str(PAPER), "--seed", "1", "--set", "scenario.max_steps=8"]
@@ -119,8 +119,8 @@ def test_a_killed_follower_is_treated_as_silent_and_the_run_goes_on(tmp_path):
 
     from agents import wire
     from agents.bus import free_port, open_client
-    from sim.launch import launch
-    from sim.metrics import compute_metrics
+    from sim.analysis.metrics import compute_metrics
+    from sim.runtime.launch import launch
 
     # slow motion (every step at least 0.2 s): killed in the pause after its input of step
     # 13, f3 never plans step 14, however fast the solves are (at full speed the kill fell
@@ -202,7 +202,7 @@ def test_rdv_router_serves_two_clients_and_stops_on_sigterm():
 
 
 def _launch_in_thread(cfg, args, out, run, port):
-    from sim.launch import launch_in_thread
+    from sim.runtime.launch import launch_in_thread
 
     return launch_in_thread(cfg, args, out, run, port, timeout_s=240)
 
@@ -217,7 +217,7 @@ def test_a_frozen_follower_rejoins_on_the_realtime_clock_without_stale_steps(tmp
 
     from agents import wire
     from agents.bus import free_port, open_client
-    from sim.metrics import compute_metrics
+    from sim.analysis.metrics import compute_metrics
 
     ov = ["runtime.clock='realtime'", "scenario.max_steps=70"]
     cfg = load_config(PAPER, ov, seed=2)

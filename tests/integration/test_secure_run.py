@@ -15,8 +15,8 @@ from agents import wire
 from agents.bus import BusConfig, ZenohBus, free_port
 from agents.config import load_config
 from agents.security import make_pki, tls_extra
-from sim.launch import launch_in_thread
-from sim.runner import run_inproc
+from sim.runtime.launch import launch_in_thread
+from sim.runtime.runner import run_inproc
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="no openssl")
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
@@ -79,7 +79,7 @@ def test_the_autopilot_plant_under_mutual_tls(tmp_path):
     sets = ["scenario.max_steps=12", "runtime.secure=true"]
     cfg = load_config(config, sets, seed=0)
     args = [str(config), "--seed", "0"] + [a for s in sets for a in ("--set", s)]
-    from sim.launch import launch
+    from sim.runtime.launch import launch
 
     res = launch(cfg, args, tmp_path / "run", timeout_s=300, step_timeout_s=120)
     assert (tmp_path / "run" / "procs" / "pki" / "bridge.pem").exists()

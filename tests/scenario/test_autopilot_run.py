@@ -20,9 +20,9 @@ import pytest
 from agents import wire
 from agents.bus import free_port, open_client
 from agents.config import load_config
-from sim.cli import main
-from sim.launch import launch
-from sim.metrics import compute_metrics
+from sim.analysis.metrics import compute_metrics
+from sim.cli.main import main
+from sim.runtime.launch import launch
 
 CONFIG = Path(__file__).resolve().parents[2] / "config" / "autopilot.toml"
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from sim.campaign import Case, parse_seeds, run_case
-from sim.cli import main
+from sim.campaigns.campaign import Case, parse_seeds, run_case
+from sim.cli.main import main
 
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
 

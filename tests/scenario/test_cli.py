@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 
-from sim.cli import main
+from sim.cli.main import main
 
 REQUIRED = {"scenario", "seed", "followers", "dt", "horizon", "steps", "all_landed", "agents",
             "min_pair_distance_m", "min_hc", "lambda_max_P", "theorem2_bound", "theorem2_holds",

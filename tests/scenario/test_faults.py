@@ -13,9 +13,9 @@ from pathlib import Path
 import pytest
 
 from agents.config import load_config
-from sim.faults import KNOWN, ROWS, violations
-from sim.metrics import compute_metrics
-from sim.runner import run_inproc
+from sim.analysis.metrics import compute_metrics
+from sim.campaigns.faults import KNOWN, ROWS, violations
+from sim.runtime.runner import run_inproc
 
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
 

@@ -17,9 +17,9 @@ import pytest
 from agents import wire
 from agents.bus import free_port, open_client
 from agents.config import load_config
-from sim.faults import KNOWN, LIVE, LIVE_CHANGES, ROWS, run_row_processes, violations
-from sim.launch import launch
-from sim.runner import run_inproc
+from sim.campaigns.faults import KNOWN, LIVE, LIVE_CHANGES, ROWS, run_row_processes, violations
+from sim.runtime.launch import launch
+from sim.runtime.runner import run_inproc
 
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
 

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from agents.config import load_config
-from sim.metrics import compute_metrics
-from sim.runner import run_inproc
+from sim.analysis.metrics import compute_metrics
+from sim.runtime.runner import run_inproc
 
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
 VARIANTS = {

@@ -14,10 +14,10 @@ import pytest
 
 from agents.config import load_config
 from agents.follower import FollowerAgent
-from sim.campaign import Case, run_cases
-from sim.faults import violations
-from sim.metrics import compute_metrics
-from sim.runner import run_inproc
+from sim.analysis.metrics import compute_metrics
+from sim.campaigns.campaign import Case, run_cases
+from sim.campaigns.faults import violations
+from sim.runtime.runner import run_inproc
 
 CONFIG = Path(__file__).resolve().parents[2] / "config"
 SEEDS = tuple(range(5))

@@ -9,8 +9,8 @@ import numpy as np
 
 from agents.config import load_config
 from agents.ocp import FollowerOCP
-from sim.metrics import compute_metrics
-from sim.runner import run_inproc
+from sim.analysis.metrics import compute_metrics
+from sim.runtime.runner import run_inproc
 
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
 

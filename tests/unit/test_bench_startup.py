@@ -1,6 +1,6 @@
 """The start-up benchmark's table, from hand-made figures."""
 
-from sim.bench_startup import TARGETS, markdown
+from sim.bench.startup import TARGETS, markdown
 
 
 def test_the_table_carries_each_fleets_figures():

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from sim.bench_scale import TARGETS, verdicts, verdicts_markdown
+from sim.bench.scale import TARGETS, verdicts, verdicts_markdown
 
 
 def _row(median: float, p99: float, ratio: float) -> dict:

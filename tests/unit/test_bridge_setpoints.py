@@ -404,7 +404,7 @@ def test_state_to_ned_and_telemetry_state_are_inverse() -> None:
 
 
 def test_the_emulators_modes_come_from_the_edges_table() -> None:
-    from sim.autopilot import BRAKE, GUIDED, LAND, SUPPORTED_MODES
+    from sim.world.autopilot import BRAKE, GUIDED, LAND, SUPPORTED_MODES
 
     assert (GUIDED, LAND, BRAKE) == (4, 9, 17)
     assert all(not mode_name("emulator", m).startswith("MODE_") for m in SUPPORTED_MODES)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from agents import codegen
-from sim.launch import _CompileNotice
+from sim.runtime.launch import _CompileNotice
 
 
 def test_a_build_in_any_log_is_told_once_even_when_split_between_reads(tmp_path, capsys):

@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 from agents.config import iter_fields
-from sim.docgen import DOCS, cli_reference, config_reference
+from sim.cli.docgen import DOCS, cli_reference, config_reference
 
 
 def test_the_config_reference_lists_every_key_and_is_current():
     text = config_reference()
     for key, *_ in iter_fields():
         assert f"| `{key}` |" in text
-    assert (DOCS / "CONFIG.md").read_text() == text, "run: python -m sim.docgen"
+    assert (DOCS / "CONFIG.md").read_text() == text, "run: python -m sim.cli.docgen"
 
 
 def test_the_cli_reference_covers_every_command_and_is_current():
@@ -18,4 +18,4 @@ def test_the_cli_reference_covers_every_command_and_is_current():
     for cmd in ("run", "sim", "shaper", "agent", "router", "bridge", "campaign", "report",
                 "replay", "export-mcap", "shaper-config", "bench", "bench-runtime"):
         assert f"## rdv {cmd}\n" in text
-    assert (DOCS / "CLI.md").read_text() == text, "run: python -m sim.docgen"
+    assert (DOCS / "CLI.md").read_text() == text, "run: python -m sim.cli.docgen"

@@ -8,8 +8,8 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from sim.flightcontrol import ControlGains, FlightController, Mixer, Setpoint
-from sim.quadrotor import Home, JSBSimQuad, QuadParams, euler_enu_to_rot
+from sim.world.flightcontrol import ControlGains, FlightController, Mixer, Setpoint
+from sim.world.quadrotor import Home, JSBSimQuad, QuadParams, euler_enu_to_rot
 
 DT = 1.0 / 400.0
 DECIMATION = 2  # control at 200 Hz, as the autopilot runs it

@@ -1,5 +1,5 @@
-"""sim.mcap_export on a real (short) run: the file reads back with the mcap library and holds
-the Foxglove channels and schemas, one message per step or substep, at simulated times."""
+"""sim.analysis.mcap_export on a real (short) run: the file reads back with the mcap library
+and holds the Foxglove channels and schemas, one message per step or substep, at simulated times."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from sim.mcap_export import TOPIC_METRICS, TOPIC_SCENE, TOPIC_TF, export_mcap, main
+from sim.analysis.mcap_export import TOPIC_METRICS, TOPIC_SCENE, TOPIC_TF, export_mcap, main
 
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from agents import wire
-from sim.simd import meas_chunks
+from sim.runtime.simd import meas_chunks
 
 
 def _groups(sizes: dict[str, int]) -> list:

@@ -1,4 +1,4 @@
-"""Unit tests for sim.plots (synthetic record, no solver)."""
+"""Unit tests for sim.analysis.plots (synthetic record, no solver)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim.plots import hc_values, pair_distances, plot_all
+from sim.analysis.plots import hc_values, pair_distances, plot_all
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 EXPECTED_FILES = (

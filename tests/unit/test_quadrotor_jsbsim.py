@@ -9,7 +9,7 @@ import pytest
 
 from agents.models import QuadParams as ModelParams
 from agents.models import quad_rhs_np
-from sim.quadrotor import FT, Deck, Home, JSBSimQuad
+from sim.world.quadrotor import FT, Deck, Home, JSBSimQuad
 
 DT = 1.0 / 400.0
 

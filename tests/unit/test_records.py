@@ -1,5 +1,6 @@
-"""sim.records on a real (short) run: load_run gives back what the run wrote, the tables are
-long (one row per step and follower), and a directory that is not a run is named as such."""
+"""sim.analysis.records on a real (short) run: load_run gives back what the run wrote, the
+tables are long (one row per step and follower), and a directory that is not a run is named as
+such."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim.records import RUN_FILES, RunDirError, agents_table, load_run, steps_table
+from sim.analysis.records import RUN_FILES, RunDirError, agents_table, load_run, steps_table
 
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
 

@@ -3,7 +3,7 @@ must carry the numbers of the results, and a crash or collision must stand out."
 
 from __future__ import annotations
 
-from sim.reliability import ClassResult, failures, render
+from sim.campaigns.reliability import ClassResult, failures, render
 
 
 def _results(classes: list[ClassResult], **kw) -> dict:

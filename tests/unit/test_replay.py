@@ -1,5 +1,5 @@
-"""sim.replay on a real (short) run: every figure plot_all draws is redrawn, and the GIF holds
-one frame per shown sample (read back with PIL)."""
+"""sim.analysis.replay on a real (short) run: every figure plot_all draws is redrawn, and the
+GIF holds one frame per shown sample (read back with PIL)."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-import sim.replay as replay_mod
-from sim.replay import ReplayWarning, animation_frames, main, replay
+import sim.analysis.replay as replay_mod
+from sim.analysis.replay import ReplayWarning, animation_frames, main, replay
 
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
 PLOTS = ("snapshots_3d.png", "top_view.png", "pair_distances.png", "hc_margins.png",

@@ -1,4 +1,4 @@
-"""sim.report on a real (short) run: its numbers are metrics.json's, the sections of a
+"""sim.analysis.report on a real (short) run: its numbers are metrics.json's, the sections of a
 multi-process run appear when present and are left out when absent."""
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from sim.records import RunDirError
-from sim.report import main, report
+from sim.analysis.records import RunDirError
+from sim.analysis.report import main, report
 
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
 

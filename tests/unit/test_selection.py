@@ -25,7 +25,7 @@ from agents.follower import (
 )
 from agents.ocp import FAR, FollowerOCP
 from agents.rendezvous import follower_reference
-from sim.runner import run_inproc
+from sim.runtime.runner import run_inproc
 
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
 BIND_TOL = 0.02  # m: a constraint within this of its radius counts as binding

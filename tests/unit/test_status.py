@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from agents import wire
-from sim.status import StatusBoard
+from sim.analysis.status import StatusBoard
 
 
 def _h(sender: str, seq: int, step: int) -> wire.Header:

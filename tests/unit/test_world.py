@@ -11,7 +11,8 @@ import pytest
 from agents import models
 from agents.config import ConfigError, load_config
 from agents.rendezvous import start_positions
-from sim.world import Measurements, OUProcess, World
+from sim.world.plant import OUProcess, World
+from sim.world.sensors import Measurements
 
 QP = models.QuadParams()
 HOVER = models.hover_input(QP)

@@ -25,7 +25,8 @@ from agents.follower import LEADER
 from agents.rendezvous import follower_names
 from agents.runtime.inbox import STARTUP_S, AgentTimeoutError, Inbox, wait_for, watch_alive
 from agents.wallclock import first_seq
-from sim.world import Measurements, World
+from sim.world.plant import World
+from sim.world.sensors import Measurements
 
 log = logging.getLogger(__name__)
 
@@ -88,7 +89,7 @@ def _world_rng(seed: int) -> np.random.Generator:
 def _make_world(cfg: Config, out_dir: Path) -> World:
     """The autopilot plant: the fleet on the configured ports, signed if asked."""
     from bridge.mavlink.signing import KEY_FILE, load_signing_key
-    from sim.plant_autopilot import AutopilotWorld
+    from sim.world.autopilot_plant import AutopilotWorld
 
     ap = cfg.autopilot
     if ap.base_port == 0:

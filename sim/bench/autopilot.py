@@ -32,8 +32,8 @@ from agents import wire
 from agents.bus import BusConfig, ZenohBus, free_port
 from agents.config import AutopilotCfg, BridgeCfg
 from bridge.daemon import run_bridge
-from sim.autopilot import AutopilotFleet
-from sim.launch import free_udp_base
+from sim.runtime.launch import free_udp_base
+from sim.world.autopilot import AutopilotFleet
 
 log = logging.getLogger(__name__)
 

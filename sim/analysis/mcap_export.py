@@ -36,8 +36,8 @@ from foxglove.messages import (
 )
 
 from agents.constraints import h_c, scaled_distance
-from sim.metrics import solve_cpu_ms
-from sim.records import Run, RunDirError, load_run
+from sim.analysis.metrics import solve_cpu_ms
+from sim.analysis.records import Run, RunDirError, load_run
 
 __all__ = ["METRICS_SCHEMA", "TOPIC_METRICS", "TOPIC_SCENE", "TOPIC_TF", "export_mcap", "main"]
 

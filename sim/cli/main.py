@@ -16,7 +16,7 @@ from agents.config import ConfigError, load_config
 
 #: how long a daemon's client session keeps trying to reach its router before it gives up
 CONNECT_TIMEOUT_S = 30.0
-DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "config" / "paper.toml"
+DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
 
 log = logging.getLogger("rdv")
 
@@ -36,7 +36,7 @@ def _load(args) -> object:
 
 def write_results(result, out: Path, wall_s: float, plots: bool = True) -> dict:
     """Write metrics.json, config.json, record.npz and the plots of a run into `out`."""
-    from sim.metrics import compute_metrics
+    from sim.analysis.metrics import compute_metrics
 
     out.mkdir(parents=True, exist_ok=True)
     cfg = result.config
@@ -53,7 +53,7 @@ def write_results(result, out: Path, wall_s: float, plots: bool = True) -> dict:
         {"digest": cfg.digest(), "config": cfg.to_dict()}, indent=2))
     np.savez_compressed(out / "record.npz", **result.record)
     if plots:
-        from sim.plots import plot_all
+        from sim.analysis.plots import plot_all
 
         plot_all(result.record, out)
     return metrics
@@ -111,11 +111,11 @@ def cmd_run(args) -> int:
             print(f"\r  step {k}/{total}", end="", file=sys.stderr, flush=True)
 
     if args.inproc:
-        from sim.runner import run_inproc
+        from sim.runtime.runner import run_inproc
 
         result = run_inproc(cfg, progress)
     else:
-        from sim.launch import LaunchError, launch
+        from sim.runtime.launch import LaunchError, launch
 
         try:
             result = launch(cfg, _config_argv(args), out, announce=not args.quiet)
@@ -188,11 +188,11 @@ def cmd_role(args) -> int:
     with bus:
         try:
             if args.cmd == "sim":
-                from sim.simd import run_sim
+                from sim.runtime.simd import run_sim
 
                 return run_sim(cfg, bus, args.run_id, work, args.step_timeout)
             if args.cmd == "shaper":
-                from sim.shaperd import run_shaper
+                from sim.runtime.shaperd import run_shaper
 
                 return run_shaper(cfg, bus, args.run_id, work, args.step_timeout)
             from agents.runtime.daemon import run_agent
@@ -272,79 +272,79 @@ def cmd_shaper_config(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from sim.report import main as report_main
+    from sim.analysis.report import main as report_main
 
     return report_main(args)
 
 
 def cmd_replay(args) -> int:
-    from sim.replay import main as replay_main
+    from sim.analysis.replay import main as replay_main
 
     return replay_main(args)
 
 
 def cmd_export_mcap(args) -> int:
-    from sim.mcap_export import main as mcap_main
+    from sim.analysis.mcap_export import main as mcap_main
 
     return mcap_main(args)
 
 
 def cmd_status(args) -> int:
-    from sim.status import main as status_main
+    from sim.analysis.status import main as status_main
 
     return status_main(args)
 
 
 def cmd_fuzz(args) -> int:
-    from sim.fuzz import main as fuzz_main
+    from sim.campaigns.fuzz import main as fuzz_main
 
     return fuzz_main(args)
 
 
 def cmd_campaign(args) -> int:
-    from sim.campaign import main as campaign_main
+    from sim.campaigns.campaign import main as campaign_main
 
     return campaign_main(args)
 
 
 def cmd_reliability(args) -> int:
-    from sim.reliability import main as reliability_main
+    from sim.campaigns.reliability import main as reliability_main
 
     return reliability_main(args)
 
 
 def cmd_bench_scale(args) -> int:
-    from sim.bench_scale import main as bench_main
+    from sim.bench.scale import main as bench_main
 
     return bench_main(args)
 
 
 def cmd_bench_suite(args) -> int:
-    from sim.bench_scale import suite
+    from sim.bench.scale import suite
 
     return suite(args)
 
 
 def cmd_bench_startup(args) -> int:
-    from sim.bench_startup import main as bench_main
+    from sim.bench.startup import main as bench_main
 
     return bench_main(args)
 
 
 def cmd_bench_autopilot(args) -> int:
-    from sim.bench_autopilot import main as bench_main
+    from sim.bench.autopilot import main as bench_main
 
     return bench_main(args)
 
 
 def cmd_bench_runtime(args) -> int:
-    from sim.bench_runtime import main as bench_main
+    from sim.bench.runtime import main as bench_main
 
     return bench_main(args)
 
 
 def cmd_bench(args) -> int:
-    from sim.bench import main as bench_main
+    from sim.bench.solve import main as bench_main
 
     return bench_main(args)
 

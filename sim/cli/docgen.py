@@ -1,5 +1,5 @@
 """The config and CLI references, generated from the config schema and the `rdv` parser so
-they never drift: `python -m sim.docgen` rewrites docs/CONFIG.md and docs/CLI.md, and a test
+they never drift: `python -m sim.cli.docgen` rewrites docs/CONFIG.md and docs/CLI.md, and a test
 checks that the committed files are what this module writes."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from pathlib import Path
 
 from agents.config import iter_fields
 
-DOCS = Path(__file__).resolve().parent.parent / "docs"
+DOCS = Path(__file__).resolve().parents[2] / "docs"
 
 
 def _value(v) -> str:
@@ -24,8 +24,8 @@ def _value(v) -> str:
 
 def config_reference() -> str:
     lines = ["# Configuration reference", "",
-             "Generated from the schema in `agents/config.py` by `python -m sim.docgen`; do not",
-             "edit by hand. A scenario file (TOML) sets any of these keys by section, e.g.",
+             "Generated from the schema in `agents/config.py` by `python -m sim.cli.docgen`; do",
+             "not edit by hand. A scenario file (TOML) sets any of these keys by section, e.g.",
              "`[safety]` then `R = 1.2`; on the command line, `--set safety.R=1.2`. A value",
              "outside its range is refused with the key and the allowed range. [choice] marks",
              "values that are ours, not the paper's.", ""]
@@ -47,11 +47,12 @@ def _help(parser: argparse.ArgumentParser) -> str:
 
 
 def cli_reference() -> str:
-    from sim.cli import build_parser
+    from sim.cli.main import build_parser
 
     parser, subs = build_parser()
     out = ["# Command-line reference", "",
-           "Generated from the `rdv` parser by `python -m sim.docgen`; do not edit by hand.", "",
+           "Generated from the `rdv` parser by `python -m sim.cli.docgen`; do not edit by",
+           "hand.", "",
            "```", _help(parser).rstrip(), "```"]
     for name, sp in subs.items():
         out += ["", f"## rdv {name}", "", "```", _help(sp).rstrip(), "```"]

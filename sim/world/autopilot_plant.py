@@ -21,9 +21,10 @@ import numpy as np
 
 from agents import models
 from agents.config import Config
-from sim.autopilot import AutopilotFleet
-from sim.flightcontrol import ControlGains
-from sim.world import Measurements, World
+from sim.world.autopilot import AutopilotFleet
+from sim.world.flightcontrol import ControlGains
+from sim.world.plant import World
+from sim.world.sensors import Measurements
 
 log = logging.getLogger(__name__)
 

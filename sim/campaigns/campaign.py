@@ -1,6 +1,6 @@
 """Campaigns: one scenario over seeds, fault rows and parameter sweeps, in parallel processes.
 
-Each case is a one-process run (`sim.runner.run_inproc`, lockstep-equivalent to the
+Each case is a one-process run (`sim.runtime.runner.run_inproc`, lockstep-equivalent to the
 multi-process run) summarised by the numbers a reader compares: outcome, landing steps,
 minimum distance and funnel margin, fallbacks, and the fault rows' verdict.
 """
@@ -16,7 +16,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from sim.faults import violations
+from sim.campaigns.faults import violations
 
 
 @dataclass(frozen=True)
@@ -31,8 +31,8 @@ class Case:
 def run_case(case: Case) -> dict:
     """One run, summarised (in a worker process)."""
     from agents.config import load_config
-    from sim.metrics import compute_metrics
-    from sim.runner import run_inproc
+    from sim.analysis.metrics import compute_metrics
+    from sim.runtime.runner import run_inproc
 
     t0 = time.perf_counter()
     cfg = load_config(Path(case.config), case.overrides, seed=case.seed)
@@ -85,7 +85,7 @@ def table(results: list[dict]) -> str:
 
 
 def fault_cases(config: str, seeds: list[int], extra: tuple[str, ...] = ()) -> list[Case]:
-    from sim.faults import ROWS
+    from sim.campaigns.faults import ROWS
 
     return [Case(row, config, (*ROWS[row], *extra), s) for row in ROWS for s in seeds]
 
@@ -163,7 +163,7 @@ def plot_sweep(rows: list[dict], key: str, R: float, path: Path) -> None:
 
 def main(args) -> int:
     """`rdv campaign`: the fault rows, or a parameter sweep, over seeds, in parallel."""
-    from sim.cli import DEFAULT_CONFIG
+    from sim.cli.main import DEFAULT_CONFIG
 
     config = str(args.config or DEFAULT_CONFIG)
     seeds = parse_seeds(args.seeds)

@@ -20,8 +20,8 @@ from matplotlib.animation import FFMpegWriter, PillowWriter
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Polygon
 
-from sim.plots import plot_all
-from sim.records import RunDirError, load_run
+from sim.analysis.plots import plot_all
+from sim.analysis.records import RunDirError, load_run
 
 __all__ = ["ANIMATION_STEM", "ReplayWarning", "animate", "animation_frames", "main", "replay"]
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.quadrotor import ROTOR_XY_SIGN, ROTOR_YAW_SIGN, QuadParams, wrap_pi
+from sim.world.quadrotor import ROTOR_XY_SIGN, ROTOR_YAW_SIGN, QuadParams, wrap_pi
 
 
 @dataclass(frozen=True)

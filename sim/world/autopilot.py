@@ -5,7 +5,7 @@ ArduCopter SITL: heartbeat and telemetry streams, ArduCopter mode numbers, armin
 GUIDED position/velocity/acceleration targets, LAND/RTL/BRAKE, failsafes and optional
 MAVLink 2 signing. Time is simulated: `advance(dt)` runs the controller and JSBSim for dt and
 emits whatever is due, `poll()` handles received messages without blocking. A lockstep
-simulator calls both; `sim.autopilot_main` calls them at wall-clock pace.
+simulator calls both; `sim.runtime.autopilotd` calls them at wall-clock pace.
 
 NED on the wire, ENU inside: x_ned = y_enu, y_ned = x_enu, z_ned = -z_enu,
 yaw_ned = pi/2 - yaw_enu.
@@ -34,8 +34,8 @@ from bridge.mavlink.frames import (
 from bridge.mavlink.modes import arducopter_mode_number, mode_name
 from bridge.mavlink.signing import Verifier, install_signing
 from bridge.mavlink.targets import MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_OFFSET_NED, mask_use
-from sim.flightcontrol import ControlGains, FlightController, Setpoint
-from sim.quadrotor import Deck, Home, JSBSimQuad, QuadParams
+from sim.world.flightcontrol import ControlGains, FlightController, Setpoint
+from sim.world.quadrotor import Deck, Home, JSBSimQuad, QuadParams
 
 log = logging.getLogger(__name__)
 mav = mavlink2  # constants and MAVError of the MAVLink 2 dialect every vehicle speaks

@@ -130,7 +130,7 @@ def latency(config: str, work: Path, n: int = 1000, rate_hz: float = 200.0) -> d
 def realtime(cfg_args: list[str], cfg, work: Path, label: str, extra: list[str]) -> dict:
     """A 60 s realtime run (300 steps at 5 Hz): deadlines missed, input latency, busy time."""
     from agents.config import load_config
-    from sim.launch import launch
+    from sim.runtime.launch import launch
 
     over = ["runtime.clock='realtime'", "runtime.stop_when_landed=false",
             "scenario.max_steps=300", *extra]
@@ -158,8 +158,8 @@ def multi_vs_inproc(cfg, config_argv: list[str]) -> tuple[dict, object]:
     """The scenario in one process and then as processes in lockstep on loopback, in the same
     run: wall times, their ratio, real-time factors (total, and the lockstep pace after
     start-up), whether the trajectories are equal; and the multi-process result."""
-    from sim.launch import launch
-    from sim.runner import run_inproc
+    from sim.runtime.launch import launch
+    from sim.runtime.runner import run_inproc
 
     t0 = time.perf_counter()
     inproc = run_inproc(cfg)
@@ -181,7 +181,7 @@ def multi_vs_inproc(cfg, config_argv: list[str]) -> tuple[dict, object]:
 
 
 def main(args) -> int:
-    from sim.cli import _config_argv, _load
+    from sim.cli.main import _config_argv, _load
 
     cfg = _load(args)
     res: dict = {"codec_21x9": codec_us()}

@@ -94,8 +94,8 @@ def run_row_processes(config: Path, row: str, seed: int, out: Path,
 
     from agents.bus import free_port
     from agents.config import load_config
-    from sim.launch import launch
-    from sim.metrics import compute_metrics
+    from sim.analysis.metrics import compute_metrics
+    from sim.runtime.launch import launch
 
     live = row == LIVE
     over = (*overrides, *(() if live else ROWS[row]))

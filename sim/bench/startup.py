@@ -19,10 +19,10 @@ from pathlib import Path
 import numpy as np
 
 from agents import wire
-from sim.bench_runtime import stop_process
-from sim.fuzz import _rss_kb
+from sim.bench.runtime import stop_process
+from sim.campaigns.fuzz import _rss_kb
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 FLEETS = {"paper (6 followers)": "config/paper.toml",
           "scale12 (12 followers)": "config/scale12.toml",
           "scale24 (24 followers)": "config/scale24.toml"}
@@ -74,7 +74,7 @@ def measure(config: str, agent: str, repeats: int, hold_s: float = 2.0) -> dict:
 def bench(repeats: int = 3) -> dict:
     """Every fleet's last follower (the most neighbours), started `repeats` times; the first
     start of each fleet also builds (or loads) its compiled solver."""
-    from sim.bench import machine
+    from sim.bench.solve import machine
 
     rows = {}
     for label, config in FLEETS.items():
@@ -103,7 +103,7 @@ def markdown(res: dict) -> str:
 
 def main(args) -> int:
     """`rdv bench-startup`: figures printed and written to args.out (.json and .md)."""
-    from sim.bench import write_figures
+    from sim.bench.solve import write_figures
 
     res = bench(args.repeats)
     write_figures(res, markdown(res), Path(args.out))

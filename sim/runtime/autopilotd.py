@@ -1,6 +1,6 @@
 """Run a fleet of emulated autopilots at wall-clock pace for external MAVLink clients.
 
-    python -m sim.autopilot_main --vehicles 3 --base-port 14550
+    python -m sim.runtime.autopilotd --vehicles 3 --base-port 14550
 
 Vehicle i listens on udpin:127.0.0.1:<base_port + 10 i> with system id i + 1. Stops cleanly
 (sockets closed) on SIGINT or SIGTERM.
@@ -18,10 +18,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from agents.config import AutopilotCfg
-from sim.autopilot import AutopilotFleet
-from sim.quadrotor import Home
+from sim.world.autopilot import AutopilotFleet
+from sim.world.quadrotor import Home
 
-log = logging.getLogger("sim.autopilot_main")
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -50,7 +50,7 @@ def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
 
 def parse_args(argv: Sequence[str] | None = None) -> MainConfig:
     """Command line -> MainConfig (argparse errors exit with status 2)."""
-    ap = argparse.ArgumentParser(prog="python -m sim.autopilot_main", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m sim.runtime.autopilotd", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--vehicles", type=int, default=1)
     ap.add_argument("--base-port", type=int, default=14550)

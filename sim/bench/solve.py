@@ -44,7 +44,7 @@ def _stats(v: np.ndarray) -> dict[str, float]:
 
 
 def bench_solvers(cfg: Config, seeds: list[int]) -> dict:
-    from sim import runner
+    from sim.runtime import runner
 
     twin_cfg = dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver, name="ipopt"))
     log: list = []
@@ -98,7 +98,7 @@ def markdown(res: dict) -> str:
 
 
 def main(args) -> int:
-    from sim.cli import _load
+    from sim.cli.main import _load
 
     cfg = _load(args)
     res = bench_solvers(cfg, list(range(args.seeds)))

@@ -30,7 +30,7 @@ from agents.wallclock import first_seq
 
 
 def _comm_rng(seed: int) -> np.random.Generator:
-    """The network's stream, spawned from the run's seed as in sim.runner."""
+    """The network's stream, spawned from the run's seed as in sim.runtime.runner."""
     _, comm = np.random.SeedSequence(seed).spawn(2)
     return np.random.default_rng(comm)
 

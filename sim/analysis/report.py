@@ -10,7 +10,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from sim.records import RunDirError, load_run
+from sim.analysis.records import RunDirError, load_run
 
 __all__ = ["format_table", "main", "report"]
 

@@ -166,8 +166,8 @@ def campaign(cfg, config_args: list[str], out: Path, n_messages: int, seed: int 
     """Run the scenario through processes under fire; return the account (also written to
     out/fuzz.json). The run is slowed down where needed so that `n_messages` fit in it."""
     from agents.bus import free_port, open_client
-    from sim.launch import launch
-    from sim.runner import run_inproc
+    from sim.runtime.launch import launch
+    from sim.runtime.runner import run_inproc
 
     port, run = free_port(), f"fuzz{os.getpid()}"
     box: dict = {}
@@ -246,7 +246,7 @@ def run_overrides(n_messages: int) -> list[str]:
 def main(args) -> int:
     """`rdv fuzz`: the campaign; prints the account and exits non-zero on any failure."""
     from agents.config import load_config
-    from sim.cli import DEFAULT_CONFIG, _config_argv
+    from sim.cli.main import DEFAULT_CONFIG, _config_argv
 
     over = [*args.overrides, *run_overrides(args.messages)]
     cfg = load_config(Path(args.config or DEFAULT_CONFIG), over, args.seed)

@@ -31,11 +31,11 @@ from pathlib import Path
 from typing import Any
 
 from agents import wire
-from sim.faults import LIVE, MIN_DISTANCE_R, MIN_HC_M, ROWS, run_row_processes, violations
+from sim.campaigns.faults import LIVE, MIN_DISTANCE_R, MIN_HC_M, ROWS, run_row_processes, violations
 
 # workers start fresh: this process may hold Zenoh sessions and their threads
 _SPAWN = get_context("spawn")
-DOC = Path(__file__).resolve().parent.parent / "docs" / "RELIABILITY.md"  # --profile full
+DOC = Path(__file__).resolve().parents[2] / "docs" / "RELIABILITY.md"  # --profile full
 OUTCOMES = ("landed", "safe_hold", "collision", "crash")
 GROUPS = ("input", "network", "solver", "process", "security", "mavlink")
 
@@ -114,9 +114,9 @@ def fuzz_class(ctx: Context) -> ClassResult:
     """Hostile messages on every key during a multi-process run (sim/fuzz.py); caught: the
     messages refused, all of them by design (the trajectories then equal the clean run's)."""
     from agents.config import load_config
-    from sim.fuzz import campaign, run_overrides
-    from sim.metrics import compute_metrics
-    from sim.runner import run_inproc
+    from sim.analysis.metrics import compute_metrics
+    from sim.campaigns.fuzz import campaign, run_overrides
+    from sim.runtime.runner import run_inproc
 
     n, seed = int(ctx.params["fuzz_messages"]), int(ctx.params["fuzz_seed"])
     over = [*ctx.overrides, *run_overrides(n)]
@@ -185,7 +185,7 @@ def _row_results(name: str, group: str, runs: list[dict], note: str) -> ClassRes
 def fault_rows_inproc(ctx: Context) -> list[ClassResult]:
     """The 10 network fault rows (sim/faults.py), one process per run, in parallel; caught:
     the runs that pass the rows' acceptance (outcome, separation, funnel)."""
-    from sim.campaign import fault_cases, run_case
+    from sim.campaigns.campaign import fault_cases, run_case
 
     rows = [r for r in ctx.params["rows"] if r in ROWS]
     seeds = list(ctx.params["inproc_seeds"])
@@ -259,8 +259,8 @@ def _solver_run(config: str, overrides: tuple[str, ...], seed: int) -> dict:
     per follower, from the followers themselves."""
     from agents.config import load_config
     from agents.follower import FALLBACK_MODES, FollowerAgent
-    from sim.metrics import compute_metrics
-    from sim.runner import run_inproc
+    from sim.analysis.metrics import compute_metrics
+    from sim.runtime.runner import run_inproc
 
     made: list[FollowerAgent] = []
 
@@ -393,8 +393,8 @@ def _kill_run(ctx: Context, fault: ProcessFault, step: int, out: Path) -> tuple[
     step the signal was sent at."""
     from agents.bus import free_port
     from agents.config import load_config
-    from sim.launch import launch
-    from sim.metrics import compute_metrics
+    from sim.analysis.metrics import compute_metrics
+    from sim.runtime.launch import launch
 
     seed = int(ctx.params["kill_seed"])
     over = (*ctx.overrides, "scenario.max_steps=45", *fault.overrides)
@@ -579,8 +579,8 @@ def mavlink_signing(ctx: Context) -> ClassResult:
     signed, replayed, addressed to another vehicle (cross-link) and a forged far-future
     timestamp; caught: not acted upon (and, after a forged stamp, the genuine stream still
     goes through). A genuine setpoint after each attack proves the link alive."""
-    from sim.autopilot import AutopilotFleet
-    from sim.launch import free_udp_base
+    from sim.runtime.launch import free_udp_base
+    from sim.world.autopilot import AutopilotFleet
 
     key = os.urandom(32)
     reps = int(ctx.params["mavlink_repeats"])
@@ -813,7 +813,7 @@ def render(results: dict) -> str:
 def main(args) -> int:
     """`rdv reliability`: run the campaign, write the JSON and the document, exit non-zero
     on any collision, crash or uncaught fault."""
-    from sim.cli import DEFAULT_CONFIG
+    from sim.cli.main import DEFAULT_CONFIG
 
     only = [s.strip() for s in args.only.split(",") if s.strip()] if args.only else None
     params = {"fuzz_seed": args.seed} if args.seed is not None else {}

@@ -19,9 +19,9 @@ import numpy as np
 
 from agents.config import Config, SolverCfg, load_config
 from agents.ocp import FollowerOCP, LeaderOCP
-from sim.bench import machine
+from sim.bench.solve import machine
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 FLEETS = {5: "config/paper.toml", 11: "config/scale12.toml", 23: "config/scale24.toml"}
 TARGETS = {"median_ms_5": 3.0, "p99_ms_5": 10.0, "speedup_5": 4.0, "median_ratio_23_5": 2.0}
 PACE_24 = 1.0  # 24 followers as processes in lockstep: at least real time
@@ -85,7 +85,7 @@ class _Recorder:
 def record(cfg: Config, followers: int, leader: list | None = None) -> list[list]:
     """Closed loop with all neighbours constrained; the solve arguments of f1..f`followers`
     (and of the leader's solves into `leader`, when given)."""
-    from sim import runner
+    from sim.runtime import runner
 
     logs: dict[str, list] = {}
 
@@ -126,8 +126,8 @@ def replay(cfg: Config, n: int | None, seqs: list[list]) -> dict:
 def closed_loops(seed: int) -> dict:
     """Each fleet flown closed loop as it is configured, in one process and as processes in
     lockstep on loopback (`bench_runtime.multi_vs_inproc`), with its landings."""
-    from sim.bench_runtime import multi_vs_inproc
-    from sim.metrics import compute_metrics
+    from sim.analysis.metrics import compute_metrics
+    from sim.bench.runtime import multi_vs_inproc
 
     rows = {}
     for n, path in FLEETS.items():
@@ -241,7 +241,7 @@ def main(args) -> int:
     if not getattr(args, "no_loops", False):
         res["closed_loop"] = closed_loops(args.seed)
         res["targets"] = {**res["targets"], "realtime_factor_24_pace": PACE_24}
-    from sim.bench import write_figures
+    from sim.bench.solve import write_figures
 
     res["verdicts"] = verdicts(res)
     write_figures(res, markdown(res) + "\n\n" + verdicts_markdown(res["verdicts"]),
@@ -252,8 +252,8 @@ def main(args) -> int:
 def suite(args) -> int:
     """`rdv bench-suite`: this benchmark (every row, the fleets' closed loops) and agent
     start-up and memory (`bench_startup`), in one run: JSON and markdown at args.out."""
-    from sim import bench_startup
-    from sim.bench import write_figures
+    from sim.bench import startup as bench_startup
+    from sim.bench.solve import write_figures
 
     scale = bench([0, *sorted(FLEETS)], args.seed, args.followers, args.max_steps,
                   overrides=tuple(args.overrides))

@@ -21,7 +21,8 @@ from agents.leader import LeaderAgent
 from agents.links import CommModel, arrival_step
 from agents.policy import FollowerPolicy
 from agents.rendezvous import follower_names, landing_spots, sequential_order, theorem2
-from sim.world import Measurements, World
+from sim.world.plant import World
+from sim.world.sensors import Measurements
 
 log = logging.getLogger(__name__)
 

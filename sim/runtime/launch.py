@@ -25,8 +25,8 @@ from agents.config import Config
 from agents.follower import LEADER
 from agents.rendezvous import follower_names, landing_spots, theorem2
 from agents.steplog import read_steps
-from sim.shaperd import merge_accounts
-from sim.simd import CHECKPOINT
+from sim.runtime.shaperd import merge_accounts
+from sim.runtime.simd import CHECKPOINT
 
 log = logging.getLogger(__name__)
 
@@ -119,7 +119,7 @@ def _precompile() -> None:
     written (PYTHONDONTWRITEBYTECODE, read-only installs): 0.3 s of a paper run's 2.8 s on two
     cores. Up-to-date files are only stat'ed; a tree that cannot be written is left as is.
     """
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     for pkg in _PACKAGES:  # failures (an unwritable tree) are reported by the return value
         compileall.compile_dir(root / pkg, quiet=2)
 
