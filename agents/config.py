@@ -17,13 +17,17 @@ from typing import Any
 
 from agents.fields import Checked, ConfigError, build, rule_text, section_type, setting
 
-__all__ = ["BRIDGE_PROFILES", "MAVLINK_SCHEMES", "SETPOINT_CONTENTS", "STALE_ACTIONS",
+__all__ = ["BRIDGE_PROFILES", "DEFAULT_SCENARIO", "MAVLINK_SCHEMES", "SETPOINT_CONTENTS",
+           "STALE_ACTIONS",
            "AutopilotCfg", "BridgeCfg", "CommCfg", "Config", "ConfigError", "DisturbanceCfg",
            "FollowerCfg", "LeaderCfg", "PlantCfg", "PlatformCfg", "PredictorCfg", "RuntimeCfg",
            "SafetyCfg", "ScenarioCfg", "SolverCfg", "iter_fields", "load_config",
            "parse_override", "validate"]
 
 _f = setting  # every section's field helper: default, rule and meaning together
+
+#: the scenario file a command loads when it is given none (the paper's)
+DEFAULT_SCENARIO = Path(__file__).resolve().parents[1] / "config" / "paper.toml"
 
 
 

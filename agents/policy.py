@@ -17,12 +17,12 @@ from agents.config import Config
 from agents.follower import FALLBACK_MODES, MODE_LANDED, FollowerAgent, StepOutput
 from agents.layout import Q_PSI, QATT, QPOS, QVEL
 from agents.models import QuadParams, quad_rhs_np
+from agents.wire.messages import Group
 
 log = logging.getLogger(__name__)
 
 __all__ = ["Decision", "FollowerPolicy", "MeasurementFeed", "setpoint_of"]
 
-Group = tuple[str, np.ndarray, np.ndarray]  # (target, z (k, 3), stamps_s (k,))
 # a setpoint's fields: position m, velocity m/s, acceleration m/s^2 (ENU), yaw rad
 SetpointFields = tuple[np.ndarray, np.ndarray, np.ndarray, float]
 

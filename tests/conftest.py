@@ -22,7 +22,7 @@ def default_cfg() -> Config:
 def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The paper scenario run once per session (it lands in about 27 steps), without plots.
     The directory is shared by the records, report, replay and MCAP tests."""
-    from sim.cli.main import write_results
+    from sim.analysis.records import write_results
     from sim.runtime.runner import run_inproc
 
     out = tmp_path_factory.getbasetemp() / "rdv_paper_run"

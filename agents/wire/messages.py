@@ -24,6 +24,7 @@ __all__ = [
     "MAX_INT",
     "SCHEMA_VERSION",
     "Clock",
+    "Group",
     "Header",
     "Input",
     "Limits",
@@ -48,6 +49,9 @@ SCHEMA_VERSION = 3
 AGENT_KINDS: tuple[str, ...] = tuple(PLAN_DIMS)  # ("follower", "leader")
 INPUT_DIMS = {"follower": 4, "leader": 2}
 MAX_INT = 2**53  # seq, step and counts: whole numbers a float64 holds exactly
+
+
+Group = tuple[str, np.ndarray, np.ndarray]  # a target's samples: (target, z (k, 3), stamps_s (k,))
 
 
 @dataclass(frozen=True)
@@ -227,7 +231,7 @@ class Measurement:
                    np.concatenate([z for _, z, _ in gs]) if gs else np.zeros((0, 3)),
                    np.concatenate([st for _, _, st in gs]) if gs else np.zeros(0))
 
-    def groups(self) -> Iterator[tuple[str, np.ndarray, np.ndarray]]:
+    def groups(self) -> Iterator[Group]:
         """``(target, z_i (k_i, 3), stamps_i (k_i,))`` per target, in message order (read-only
         views; assumes a validated message)."""
         end = np.cumsum(self.counts.astype(np.int64))

@@ -1,5 +1,7 @@
-"""Load a run directory back (metrics, resolved config, record arrays) and flatten it into
-long tables, so a run can be analysed without knowing how it was written.
+"""A run's record: the one type both paths give (the one-process runner and the launcher,
+which merges the processes' records), written into a run directory, loaded back (metrics,
+resolved config, record arrays) and flattened into long tables, so a run can be analysed
+without knowing how it was written.
 
 The tables are dicts of equal-length lists: ``pandas.DataFrame(steps_table(run))`` works, and
 nothing here needs pandas. The layout of every file is described in docs/RECORDS.md.
@@ -14,13 +16,107 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["RUN_FILES", "Run", "RunDirError", "agents_table", "load_run", "steps_table"]
+from agents.config import Config
+from agents.layout import B_NU, B_NX, Q_NU, Q_NX
+from agents.rendezvous import follower_names, landing_spots, theorem2
+
+__all__ = ["RUN_FILES", "Run", "RunDirError", "RunResult", "agents_table", "empty_record",
+           "finish_record", "load_run", "steps_table", "write_results"]
 
 #: The files every run directory holds, in the order they are checked.
 RUN_FILES: tuple[str, ...] = ("metrics.json", "config.json", "record.npz")
 
 #: Column 0 of ``record["sources"]`` is the leader, then the followers in ``record["names"]``.
 LEADER_NAME = "leader"
+
+
+@dataclass
+class RunResult:
+    """A finished run, as either path gives it: the record (shapes in docs/RECORDS.md), its
+    configuration, the network's counts (``messages``: sent, delivered, dropped; ``links``: per
+    directed link) and, through processes, the messages each process refused by reason, the
+    processes seen gone (name -> step) and the clock's account."""
+
+    record: dict[str, np.ndarray]
+    config: Config
+    messages: dict[str, int]
+    links: dict[str, dict]
+    rejects: dict[str, dict[str, int]] = field(default_factory=dict)
+    dead: dict[str, int] = field(default_factory=dict)
+    runtime: dict[str, Any] = field(default_factory=lambda: {"clock": "inproc"})
+
+
+def empty_record(cfg: Config, steps: int) -> dict[str, np.ndarray]:
+    """The per-step arrays of a run of ``steps`` steps, before anything is filled in: NaN for
+    the numbers, 0 for iterations and slack, "" for the modes and sources, not landed."""
+    M, N, sub = cfg.scenario.followers, cfg.scenario.horizon, cfg.plant.substeps
+    S = steps
+    return {
+        "x": np.full((S + 1, M, Q_NX), np.nan), "xl": np.full((S + 1, B_NX), np.nan),
+        "fine_p": np.full((S * sub + 1, M, 3), np.nan),
+        "fine_pl": np.full((S * sub + 1, 3), np.nan),
+        "plans": np.full((S, M, N + 1, Q_NX), np.nan),
+        "leader_plans": np.full((S, N + 1, B_NX), np.nan),
+        "u": np.full((S, M, Q_NU), np.nan), "ul": np.full((S, B_NU), np.nan),
+        "landed": np.zeros((S + 1, M), bool), "solve_ms": np.full((S, M), np.nan),
+        "solve_cpu_ms": np.full((S, M), np.nan),
+        "iterations": np.zeros((S, M), int), "max_slack": np.zeros((S, M)),
+        "lam_P": np.full((S, M), np.nan), "lam_P0": np.full((S, M), np.nan),
+        "landing_error_est": np.full((S, M), np.nan),
+        "leader_solve_ms": np.full(S, np.nan),
+        "modes": np.full((S, M), "", dtype="<U20"),
+        "sources": np.full((S, M, M + 1), "", dtype="<U6"),  # column 0: leader, then f1..fM
+    }
+
+
+def finish_record(rec: dict[str, np.ndarray], cfg: Config, steps: int) -> dict[str, np.ndarray]:
+    """The record of a run that ran ``steps`` steps: its arrays cut to them, and what every
+    record carries beside (dt, the safety and platform figures, the follower names and their
+    spots, the times)."""
+    sc, sf, pc, sub = cfg.scenario, cfg.safety, cfg.platform, cfg.plant.substeps
+    out = {}
+    for k, v in rec.items():
+        if k in ("x", "xl", "landed"):
+            out[k] = v[: steps + 1]
+        elif k.startswith("fine_"):
+            out[k] = v[: steps * sub + 1]
+        else:
+            out[k] = v[:steps]
+    _, bound, _ = theorem2(cfg, 0.0)
+    out.update({
+        "dt": np.array(sc.dt), "substeps": np.array(sub), "horizon": np.array(sc.horizon),
+        "R": np.array(sf.R), "c_z": np.array(sf.c_z), "r_platform": np.array(pc.radius),
+        "r_safe": np.array(pc.r_safe), "h_s": np.array(pc.h_s), "beta": np.array(pc.beta),
+        "theorem2_bound": np.array(bound), "eps": np.array(cfg.follower.eps),
+        "names": np.array(follower_names(sc.followers)), "spots": landing_spots(cfg),
+        "t": sc.dt * np.arange(steps + 1), "fine_t": sc.dt / sub * np.arange(steps * sub + 1),
+    })
+    return out
+
+
+def write_results(result: RunResult, out: Path, wall_s: float, plots: bool = True) -> dict:
+    """Write metrics.json, config.json, record.npz and the plots of a run into `out`;
+    returns the metrics."""
+    from sim.analysis.metrics import compute_metrics
+
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = result.config
+    metrics = compute_metrics(result.record, cfg.to_dict(), result.messages, result.links)
+    metrics["config_digest"] = cfg.digest()
+    metrics["dead_processes"] = result.dead
+    metrics["rejected_messages"] = result.rejects
+    metrics["runtime"] = result.runtime
+    metrics["wall_s"] = wall_s
+    metrics["realtime_factor"] = metrics["steps"] * metrics["dt"] / max(wall_s, 1e-9)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    (out / "config.json").write_text(json.dumps(
+        {"digest": cfg.digest(), "config": cfg.to_dict()}, indent=2))
+    np.savez_compressed(out / "record.npz", **result.record)
+    if plots:
+        from sim.analysis.plots import plot_all
+
+        plot_all(result.record, out)
+    return metrics
 
 
 class RunDirError(FileNotFoundError):

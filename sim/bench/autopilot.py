@@ -1,4 +1,4 @@
-"""The autopilot-plant benchmark (`rdv bench-autopilot`): writes bench/autopilot.json.
+"""The autopilot-plant benchmark (`rdv bench autopilot`): writes bench/autopilot.json.
 
 1. Setpoint -> MAVLink bytes latency through the bridge: followers `put` a `wire.Setpoint` on
    Zenoh; `run_bridge` (lockstep mode, so the setpoint's stamp travels in time_boot_ms and

@@ -7,8 +7,6 @@ never land so that all six solve at every step). Prints and writes the figures."
 from __future__ import annotations
 
 import json
-import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -18,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from agents import wire
+from sim.bench.common import stop_process
 
 
 def codec_us(n: int = 5000) -> dict[str, float]:
@@ -44,17 +43,6 @@ def _start(argv: list[str], log: Path) -> subprocess.Popen:
     f = open(log, "w")  # noqa: SIM115 (the child keeps it; closed with the process)
     return subprocess.Popen([sys.executable, "-m", "sim.cli", *argv], stdout=f,
                             stderr=subprocess.STDOUT, start_new_session=True)
-
-
-def stop_process(p: subprocess.Popen) -> None:
-    """SIGTERM a process group started by us, SIGKILL after 10 s; reaped either way."""
-    if p.poll() is None:
-        os.killpg(p.pid, signal.SIGTERM)
-        try:
-            p.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
 
 
 def latency(config: str, work: Path, n: int = 1000, rate_hz: float = 200.0) -> dict:
@@ -180,17 +168,14 @@ def multi_vs_inproc(cfg, config_argv: list[str]) -> tuple[dict, object]:
     return res, multi
 
 
-def main(args) -> int:
-    from sim.cli.main import _config_argv, _load
-
-    cfg = _load(args)
+def main(args, cfg, argv: list[str]) -> int:
+    """`rdv bench runtime`: the scenario `cfg` (loaded by another process from `argv`)."""
     res: dict = {"codec_21x9": codec_us()}
-    walls, _ = multi_vs_inproc(cfg, _config_argv(args))
+    walls, _ = multi_vs_inproc(cfg, argv)
     res.update(walls)
     steps = res["steps"]
     res["targets"] = {"multi_over_inproc": 2.0, "multiprocess_realtime_factor": 5.0,
                       "realtime_missed_deadlines": 0}
-    argv = _config_argv(args)
     with tempfile.TemporaryDirectory() as tmp:
         res["latency_21x9"] = latency(argv[0], Path(tmp))
         if not args.no_realtime:

@@ -19,7 +19,7 @@ import numpy as np
 
 from agents.config import Config, SolverCfg, load_config
 from agents.ocp import FollowerOCP, LeaderOCP
-from sim.bench.solve import machine
+from sim.bench.common import machine, write_figures
 
 ROOT = Path(__file__).resolve().parents[2]
 FLEETS = {5: "config/paper.toml", 11: "config/scale12.toml", 23: "config/scale24.toml"}
@@ -133,7 +133,7 @@ def closed_loops(seed: int) -> dict:
     for n, path in FLEETS.items():
         cfg = load_config(ROOT / path, seed=seed)
         row, multi = multi_vs_inproc(cfg, [str(ROOT / path), "--seed", str(seed)])
-        m = compute_metrics(multi.record, cfg.to_dict(), multi.comm.totals())
+        m = compute_metrics(multi.record, cfg.to_dict(), multi.messages)
         rows[str(n + 1)] = {"config": path, **row, "all_landed": bool(m["all_landed"]),
                             "min_pair_distance_m": float(m["min_pair_distance_m"])}
     return rows
@@ -234,15 +234,13 @@ def markdown(res: dict) -> str:
 
 
 def main(args) -> int:
-    """`rdv bench-scale`: args.neighbours (5/11/23), seed, followers, max_steps, overrides,
+    """`rdv bench scale`: args.neighbours (5/11/23), seed, followers, max_steps, overrides,
     out."""
     res = bench(list(args.neighbours), args.seed, args.followers, args.max_steps,
                 overrides=tuple(getattr(args, "overrides", ()) or ()))
     if not getattr(args, "no_loops", False):
         res["closed_loop"] = closed_loops(args.seed)
         res["targets"] = {**res["targets"], "realtime_factor_24_pace": PACE_24}
-    from sim.bench.solve import write_figures
-
     res["verdicts"] = verdicts(res)
     write_figures(res, markdown(res) + "\n\n" + verdicts_markdown(res["verdicts"]),
                   Path(args.out))
@@ -250,11 +248,9 @@ def main(args) -> int:
 
 
 def suite(args) -> int:
-    """`rdv bench-suite`: this benchmark (every row, the fleets' closed loops) and agent
+    """`rdv bench suite`: this benchmark (every row, the fleets' closed loops) and agent
     start-up and memory (`bench_startup`), in one run: JSON and markdown at args.out."""
     from sim.bench import startup as bench_startup
-    from sim.bench.solve import write_figures
-
     scale = bench([0, *sorted(FLEETS)], args.seed, args.followers, args.max_steps,
                   overrides=tuple(args.overrides))
     scale["closed_loop"] = closed_loops(args.seed)

@@ -8,15 +8,13 @@ previous solution). Prints the figures and writes them to a JSON file and a mark
 from __future__ import annotations
 
 import dataclasses
-import json
-import platform
-import time
 from pathlib import Path
 
 import numpy as np
 
 from agents.config import Config
 from agents.ocp import FollowerOCP
+from sim.bench.common import machine, write_figures
 
 
 class _Shadowed:
@@ -97,27 +95,8 @@ def markdown(res: dict) -> str:
     return "\n".join(rows)
 
 
-def main(args) -> int:
-    from sim.cli.main import _load
-
-    cfg = _load(args)
+def main(args, cfg: Config) -> int:
+    """`rdv bench solve`: the scenario `cfg` over args.seeds seeds, figures at args.out."""
     res = bench_solvers(cfg, list(range(args.seeds)))
     write_figures(res, markdown(res), Path(args.out))
     return 0
-
-
-def machine() -> dict:
-    """What a benchmark's figures were measured on (written beside them)."""
-    import os
-
-    return {"python": platform.python_version(), "processor": platform.processor(),
-            "cores": os.cpu_count(), "date": time.strftime("%Y-%m-%d")}
-
-
-def write_figures(res: dict, md: str, out: Path) -> None:
-    """A benchmark's figures: JSON at `out`, the markdown table beside it, both printed."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(res, indent=2))
-    out.with_suffix(".md").write_text(md + "\n")
-    print(md)
-    print(f"written {out} and {out.with_suffix('.md')}")

@@ -1,4 +1,4 @@
-"""Agent process start-up and memory (`rdv bench-startup`): how long a follower process takes
+"""Agent process start-up and memory (`rdv bench startup`): how long a follower process takes
 from its launch to its liveliness token (imports, config, its OCP built; the token is
 declared once it can plan), and its resident memory then and while it waits; for the paper
 fleet and the 12- and 24-follower fleets. Real processes on a loopback router.
@@ -19,8 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from agents import wire
-from sim.bench.runtime import stop_process
-from sim.campaigns.fuzz import _rss_kb
+from sim.bench.common import machine, rss_kb, stop_process, write_figures
 
 ROOT = Path(__file__).resolve().parents[2]
 FLEETS = {"paper (6 followers)": "config/paper.toml",
@@ -30,7 +29,7 @@ TARGETS = {"startup_s": 3.0, "rss_mb": 250.0}
 
 
 def _rss_mb(pid: int) -> float | None:
-    kb = _rss_kb(pid)
+    kb = rss_kb(pid)
     return None if kb is None else kb / 1024.0
 
 
@@ -74,7 +73,6 @@ def measure(config: str, agent: str, repeats: int, hold_s: float = 2.0) -> dict:
 def bench(repeats: int = 3) -> dict:
     """Every fleet's last follower (the most neighbours), started `repeats` times; the first
     start of each fleet also builds (or loads) its compiled solver."""
-    from sim.bench.solve import machine
 
     rows = {}
     for label, config in FLEETS.items():
@@ -102,8 +100,7 @@ def markdown(res: dict) -> str:
 
 
 def main(args) -> int:
-    """`rdv bench-startup`: figures printed and written to args.out (.json and .md)."""
-    from sim.bench.solve import write_figures
+    """`rdv bench startup`: figures printed and written to args.out (.json and .md)."""
 
     res = bench(args.repeats)
     write_figures(res, markdown(res), Path(args.out))

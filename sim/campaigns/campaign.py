@@ -37,7 +37,7 @@ def run_case(case: Case) -> dict:
     t0 = time.perf_counter()
     cfg = load_config(Path(case.config), case.overrides, seed=case.seed)
     res = run_inproc(cfg)
-    m = compute_metrics(res.record, cfg.to_dict(), res.comm.totals(), res.comm.link_report())
+    m = compute_metrics(res.record, cfg.to_dict(), res.messages, res.links)
     return {"label": case.label, "seed": case.seed, "tags": case.tags,
             "outcome": m["outcome"], "all_landed": m["all_landed"],
             "last_landing_step": m["last_landing_step"],
@@ -163,7 +163,7 @@ def plot_sweep(rows: list[dict], key: str, R: float, path: Path) -> None:
 
 def main(args) -> int:
     """`rdv campaign`: the fault rows, or a parameter sweep, over seeds, in parallel."""
-    from sim.cli.main import DEFAULT_CONFIG
+    from agents.config import DEFAULT_SCENARIO as DEFAULT_CONFIG
 
     config = str(args.config or DEFAULT_CONFIG)
     seeds = parse_seeds(args.seeds)

@@ -113,5 +113,5 @@ def run_row_processes(config: Path, row: str, seed: int, out: Path,
         stop.set()
         if sender.is_alive():
             sender.join(timeout=10)
-    m = compute_metrics(res.record, cfg.to_dict(), res.comm.totals(), res.comm.link_report())
+    m = compute_metrics(res.record, cfg.to_dict(), res.messages, res.links)
     return m, res, replies

@@ -29,6 +29,7 @@ import msgpack
 import numpy as np
 
 from agents import wire
+from sim.bench.common import rss_kb
 
 CLASSES = ("truncated", "trailing", "oversized", "random", "wrong_type", "wrong_shape",
            "nonfinite", "huge_header", "version", "kind", "spoofed", "replay", "stamp")
@@ -139,23 +140,13 @@ class Fuzzer:
         return None if out is None else (cls, out)
 
 
-def _rss_kb(pid: int) -> int | None:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1])
-    except OSError:
-        return None
-    return None
-
-
 def _sample(fz: Fuzzer, pids: dict[str, int], rss: dict[str, list[int]], last: float) -> float:
     """Every daemon's resident memory, twice a second from the third step on (start-up:
     imports and compiled solvers, is not growth); returns the time of the last sample."""
     if fz.step < 3 or time.monotonic() - last <= 0.5:
         return last
     for name, pid in pids.items():
-        kb = _rss_kb(pid)
+        kb = rss_kb(pid)
         if kb is not None:
             rss[name].append(kb)
     return time.monotonic()
@@ -243,15 +234,14 @@ def run_overrides(n_messages: int) -> list[str]:
             "runtime.min_step_s=0.2"]
 
 
-def main(args) -> int:
-    """`rdv fuzz`: the campaign; prints the account and exits non-zero on any failure."""
-    from agents.config import load_config
-    from sim.cli.main import DEFAULT_CONFIG, _config_argv
+def main(args, config_argv: list[str]) -> int:
+    """`rdv fuzz`: the campaign; prints the account and exits non-zero on any failure.
+    `config_argv`: the arguments that load the scenario in another process."""
+    from agents.config import DEFAULT_SCENARIO, load_config
 
     over = [*args.overrides, *run_overrides(args.messages)]
-    cfg = load_config(Path(args.config or DEFAULT_CONFIG), over, args.seed)
-    argv = [*_config_argv(args)] + [a for o in run_overrides(args.messages)
-                                    for a in ("--set", o)]
+    cfg = load_config(Path(args.config or DEFAULT_SCENARIO), over, args.seed)
+    argv = [*config_argv] + [a for o in run_overrides(args.messages) for a in ("--set", o)]
     rep = campaign(cfg, argv, Path(args.out), args.messages, seed=args.seed or 0)
     print(json.dumps(rep, indent=1))
     ok = rep["trajectories_equal_clean_run"] and not rep["dead_processes"]

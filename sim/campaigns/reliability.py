@@ -144,7 +144,7 @@ def fuzz_class(ctx: Context) -> ClassResult:
         res.runs = ["crash"]
     else:
         ref = run_inproc(cfg)  # the run under fire is this one, bit for bit (checked above)
-        m = compute_metrics(ref.record, cfg.to_dict(), ref.comm.totals())
+        m = compute_metrics(ref.record, cfg.to_dict(), ref.messages)
         res.runs = [classify(m)]
         _fold(res, m)
     growth = rep.get("rss_growth_second_half_kb") or {}
@@ -271,7 +271,7 @@ def _solver_run(config: str, overrides: tuple[str, ...], seed: int) -> dict:
 
     cfg = load_config(Path(config), overrides, seed=seed)
     res = run_inproc(cfg, make_follower=make)
-    m = compute_metrics(res.record, cfg.to_dict(), res.comm.totals())
+    m = compute_metrics(res.record, cfg.to_dict(), res.messages)
     names = [str(n) for n in res.record["names"]]
     modes = res.record["modes"]
     injected, caught = 0, 0
@@ -432,7 +432,7 @@ def _kill_run(ctx: Context, fault: ProcessFault, step: int, out: Path) -> tuple[
     if "res" not in box:
         raise RuntimeError("the run did not finish within 300 s")
     res = box["res"]
-    m = compute_metrics(res.record, cfg.to_dict(), res.comm.totals())
+    m = compute_metrics(res.record, cfg.to_dict(), res.messages)
     return res, m, killed_at
 
 
@@ -813,7 +813,7 @@ def render(results: dict) -> str:
 def main(args) -> int:
     """`rdv reliability`: run the campaign, write the JSON and the document, exit non-zero
     on any collision, crash or uncaught fault."""
-    from sim.cli.main import DEFAULT_CONFIG
+    from agents.config import DEFAULT_SCENARIO as DEFAULT_CONFIG
 
     only = [s.strip() for s in args.only.split(",") if s.strip()] if args.only else None
     params = {"fuzz_seed": args.seed} if args.seed is not None else {}

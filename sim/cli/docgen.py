@@ -56,8 +56,18 @@ def cli_reference() -> str:
            "```", _help(parser).rstrip(), "```"]
     for name, sp in subs.items():
         out += ["", f"## rdv {name}", "", "```", _help(sp).rstrip(), "```"]
+        for what, wp in _nested(sp).items():  # rdv bench <what>
+            out += ["", f"### rdv {name} {what}", "", "```", _help(wp).rstrip(), "```"]
     out += ["", "## rdv bridge", "", "```", _bridge_help().rstrip(), "```"]
     return "\n".join(out) + "\n"
+
+
+def _nested(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+    """A command's own subcommands (none for most)."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            return dict(action.choices)
+    return {}
 
 
 def _bridge_help() -> str:

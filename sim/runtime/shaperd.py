@@ -1,9 +1,10 @@
 """The shaper process (`rdv shaper`): the network as the agents experience it.
 
 It takes every published trajectory and delivers one copy per receiver on that directed
-link's own key, as the scenario's link model decides (agents/links.py over agents/shaper.py,
-seeded exactly as in the one-process runner). In lockstep, once it has every agent's plan of
-step t it sends what is due at t+1, then the marker "step t+1 delivered" (same FIFO stream).
+link's own key, as the scenario's link model decides, seeded exactly as in the one-process
+runner (the relay: sim/runtime/relay.py). In lockstep, once it has every agent's plan of step
+t it sends what is due at t+1, then the marker "step t+1 delivered" (same FIFO stream). Its
+control key changes the link model while the run goes on (:class:`Control`).
 """
 
 from __future__ import annotations
@@ -15,25 +16,17 @@ import queue
 import threading
 import time
 from pathlib import Path
-
-import numpy as np
+from typing import Any
 
 from agents import wire
 from agents.bus import Bus
 from agents.config import Config
 from agents.follower import LEADER
-from agents.links import CommModel, arrival_step
+from agents.links import CommModel
 from agents.rendezvous import follower_names
 from agents.runtime.inbox import STARTUP_S, AgentTimeoutError, Inbox, wait_for, watch_alive
-from agents.shaper import DeliveryQueue
-from agents.wallclock import first_seq
-
-
-def _comm_rng(seed: int) -> np.random.Generator:
-    """The network's stream, spawned from the run's seed as in sim.runtime.runner."""
-    _, comm = np.random.SeedSequence(seed).spawn(2)
-    return np.random.default_rng(comm)
-
+from sim.runtime.relay import Deliveries, LockstepRelay, ModelSteps, RealtimeRelay
+from sim.runtime.seeds import comm_stream
 
 log = logging.getLogger(__name__)
 # the running account a killed life leaves: written on a tick at most this often, since
@@ -97,202 +90,119 @@ class Control:
         return json.dumps(kw).encode()
 
 
-def run_shaper(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 60.0) -> int:
-    sc = cfg.scenario
-    names = follower_names(sc.followers)
-    agents = [LEADER, *names]
-    comm = CommModel(cfg.comm, _comm_rng(sc.seed), sc.dt)
-    control = Control(comm)
-    inbox = Inbox(targets=set(agents))
-    subs = [bus.subscribe(wire.any_traj(run), inbox),
-            bus.subscribe(wire.key_ack(run, wire.WORLD), inbox),
-            bus.subscribe(wire.key_manifest(run, wire.WORLD), inbox),
-            bus.subscribe(wire.key_shaper_config(run), control.on_put),
-            bus.declare_queryable(wire.key_shaper_config(run), control)]
-    token = bus.declare_token(wire.key_alive(run, wire.SHAPER))
-    seq = {"n": first_seq()}
-    sent = np.zeros(len(names))  # plan copies sent to each follower so far
+class ShaperDaemon:
+    """The network process of a run: its link model, its relay and its loop."""
 
-    def forward(dst: str, src: str, data: bytes) -> None:
-        bus.put(wire.key_link(run, dst, src), data)
-        sent[names.index(dst)] += 1
+    def __init__(self, cfg: Config, bus: Bus, run: str, out_dir: Path,
+                 timeout_s: float = 60.0) -> None:
+        sc = cfg.scenario
+        self.cfg, self.run_id, self.out_dir, self.timeout_s = cfg, run, out_dir, timeout_s
+        self.names = follower_names(sc.followers)
+        self.agents = [LEADER, *self.names]
+        self.comm = CommModel(cfg.comm, comm_stream(sc.seed), sc.dt)
+        self.control = Control(self.comm)
+        self.inbox = Inbox(targets=set(self.agents))
+        self.subs: list[Any] = [
+            bus.subscribe(wire.any_traj(run), self.inbox),
+            bus.subscribe(wire.key_ack(run, wire.WORLD), self.inbox),
+            bus.subscribe(wire.key_manifest(run, wire.WORLD), self.inbox),
+            bus.subscribe(wire.key_shaper_config(run), self.control.on_put),
+            bus.declare_queryable(wire.key_shaper_config(run), self.control)]
+        self.token = bus.declare_token(wire.key_alive(run, wire.SHAPER))
+        self.out = Deliveries(bus, run, self.names, sc.dt)
+        self.steps = ModelSteps(self.comm, self.control)
+        self.alive, watch = watch_alive(bus, run, self.inbox)
+        self.subs.append(watch)
+        # the world ticks only once the shaper is up: a tick heard now means this is a restart
+        # into a run under way, where some agents may be gone for good
+        self.under_way = threading.Event()
+        self.subs.append(bus.subscribe(wire.key_manifest(run, wire.WORLD), self._on_tick))
 
-    def marker(step: int, handshake: int) -> None:
-        bus.put(wire.key_manifest(run, wire.SHAPER), wire.encode(wire.Manifest(
-            wire.Header(wire.SHAPER, seq["n"], step, step * sc.dt), handshake, sent.copy())))
-        seq["n"] += 1
-
-    inflight: dict[int, list[tuple[str, str, bytes]]] = {}
-    got: dict[int, set[str]] = {}
-    gone: set[str] = set()
-
-    def complete(t: int) -> None:
-        """Once every live agent's plan of step t is in, deliver what is due at t+1."""
-        if t not in got or not got[t] | gone >= set(agents):
-            return
-        for at in sorted(k for k in inflight if k <= t + 1):
-            for dst, s, d in inflight.pop(at):
-                if dst in alive:  # a restarted follower is delivered to again at once
-                    forward(dst, s, d)
-        marker(t + 1, -1)
-        del got[t]
-    applied = -1
-    bus.prepare([wire.key_link(run, d, s) for s in agents for d in names if d != s]
-                + [wire.key_manifest(run, wire.SHAPER)])
-    alive, watch = watch_alive(bus, run, inbox)
-    subs.append(watch)
-    # the world ticks only once the shaper is up: a tick heard now means this is a restart
-    # into a run under way, where some agents may be gone for good
-    under_way = threading.Event()
-
-    def on_tick(key: str, payload: bytes) -> None:
+    def _on_tick(self, key: str, payload: bytes) -> None:
         try:  # only a well-formed tick of the world counts (garbage is the inbox's to count)
             if isinstance(wire.decode_for_key(key, payload), wire.Manifest):
-                under_way.set()
+                self.under_way.set()
         except wire.WireError:
             pass
 
-    subs.append(bus.subscribe(wire.key_manifest(run, wire.WORLD), on_tick))
-    try:
-        wait_for(lambda: set(agents) <= alive or under_way.is_set(),
-                 max(timeout_s, STARTUP_S), "every agent to come up")
-    except AgentTimeoutError:
-        for s in subs:
-            s.undeclare()
-        token.undeclare()
-        raise
-    if cfg.runtime.clock == "realtime":
+    def run(self) -> int:
+        """Relay until the sim ends the run; write the account to out_dir/shaper.json."""
+        partial = self.out_dir / f"shaper.{os.getpid()}.partial.json"
         try:
-            _serve_realtime(cfg, comm, control, inbox, forward, names, timeout_s)
+            wait_for(lambda: set(self.agents) <= self.alive or self.under_way.is_set(),
+                     max(self.timeout_s, STARTUP_S), "every agent to come up")
+            if self.cfg.runtime.clock == "realtime":
+                self._serve_realtime()
+            else:
+                self._serve_lockstep(partial)
         finally:
-            for s in subs:
+            for s in self.subs:
                 s.undeclare()
-            token.undeclare()
-        _write(out_dir, comm, inbox, control)
+            self.token.undeclare()
+        self._write()
+        partial.unlink(missing_ok=True)
         return 0
-    marker(0, -1)  # nothing is due at step 0 but the handshake
-    # a restarted shaper joins a run under way: the world's first tick it hears is past 0.
-    # It missed some plans of the step it joined in, so a step it has not seen whole is
-    # closed when the world's next tick shows that every plan of it has been published
-    joined: dict[str, int | None] = {"first_tick": None}
-    partial = out_dir / f"shaper.{os.getpid()}.partial.json"
-    written = -float("inf")  # when the running account was last written (monotonic s)
-    try:
+
+    def _next(self, timeout_s: float, last_heard: float) -> tuple[Any, float]:
+        """The next message (None: none came in ``timeout_s``) and when the last came."""
+        try:
+            _key, msg = self.inbox.q.get(timeout=timeout_s)
+            return msg, time.monotonic()
+        except queue.Empty as exc:
+            if time.monotonic() - last_heard > self.timeout_s:
+                raise AgentTimeoutError(f"shaper: no plans for {self.timeout_s} s") from exc
+            return None, last_heard
+
+    def _serve_lockstep(self, partial: Path) -> None:
+        relay = LockstepRelay(self.comm, self.steps, self.out, self.names, self.alive,
+                              self.cfg.comm.sequential_first)
+        relay.start()
+        written = -float("inf")  # when the running account was last written (monotonic s)
         last_heard = time.monotonic()
         while True:
-            try:
-                _key, msg = inbox.q.get(timeout=0.05)
-                last_heard = time.monotonic()
-            except queue.Empty as exc:
-                if time.monotonic() - last_heard > timeout_s:
-                    raise AgentTimeoutError(f"shaper: no plans for {timeout_s} s") from exc
-                msg = None
-            gone |= {a for a in names if a not in alive}  # dead followers send no more plans
+            msg, last_heard = self._next(0.05, last_heard)
+            relay.note_gone()
             if isinstance(msg, wire.StepAck):
-                break  # the sim ended the run
+                return  # the sim ended the run
             if isinstance(msg, wire.Manifest):  # the world's tick
-                tick = msg.header.step
-                if joined["first_tick"] is None:
-                    joined["first_tick"] = tick
-                    if tick > 0:
-                        log.warning("shaper: joining a run under way at step %d (restarted)",
-                                    tick)
-                if joined["first_tick"] > 0:
-                    for t_open in [k for k in sorted(got) if k < tick]:
-                        log.warning("shaper: step %d closed with the plans of %s only "
-                                    "(joined during it)", t_open, ", ".join(sorted(got[t_open])))
-                        got[t_open] |= set(agents)
-                        complete(t_open)
+                relay.on_tick(msg.header.step)
                 if time.monotonic() - written >= ACCOUNT_EVERY_S:  # a killed life's account
-                    _write(out_dir, comm, inbox, control, partial)
+                    self._write(partial)
                     written = time.monotonic()
                 continue
-            for t_open in sorted(got):
-                complete(t_open)
-            if msg is None:
+            relay.complete_open()
+            if msg is not None:
+                relay.on_plan(msg)
+
+    def _serve_realtime(self) -> None:
+        relay = RealtimeRelay(self.comm, self.steps, self.out, self.names)
+        last_heard = time.monotonic()
+        while True:
+            wait = relay.send_due(time.monotonic())
+            msg, last_heard = self._next(wait, last_heard)
+            if msg is None or isinstance(msg, wire.Manifest):  # a tick: nothing to relay
                 continue
-            src, t = msg.header.sender, msg.header.step
-            if src in gone and src in alive:
-                gone.discard(src)  # restarted and planning again: its plans are waited for
-            control.drain()
-            while applied < t:  # network changes of every step up to t, once, in order
-                applied += 1
-                comm.at_step(applied)
-                control.step = applied + 1
-            data = wire.encode(msg)
-            handshake = t == 0 and cfg.comm.sequential_first and src != LEADER
-            for dst in names:
-                if dst == src:
-                    continue
-                if handshake:
-                    if comm.handshake(src, dst, t):
-                        forward(dst, src, data)
-                    continue
-                for delay in comm.delays(src, dst, t):
-                    at = arrival_step(t, delay, sc.dt, same_step=False)
-                    inflight.setdefault(at, []).append((dst, src, data))
-            if handshake:
-                marker(0, names.index(src))
-            got.setdefault(t, set()).add(src)
-            complete(t)
-    finally:
-        for s in subs:
-            s.undeclare()
-        token.undeclare()
-    _write(out_dir, comm, inbox, control)
-    partial.unlink(missing_ok=True)
-    return 0
+            if isinstance(msg, wire.StepAck):
+                return
+            relay.on_plan(msg)
+
+    def _write(self, path: Path | None = None) -> None:
+        """The shaper's account (shaper.json; `path`: a life's running account, replaced
+        whole so that a kill never leaves half a file)."""
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        path = path or self.out_dir / "shaper.json"
+        tmp = path.with_suffix(".tmp")
+        comm = self.comm
+        tmp.write_text(json.dumps({
+            "totals": comm.totals(), "links": comm.link_report(),
+            "rejects": self.inbox.rejects.as_dict(), "changes": comm.applied,
+            "control_refused": self.control.refused}))
+        tmp.replace(path)
 
 
-def _serve_realtime(cfg: Config, comm: CommModel, control: Control, inbox: Inbox, forward,
-                    names: list[str], timeout_s: float) -> None:
-    """Wall-clock delivery: each copy leaves after its link's drawn delay (no markers)."""
-    due = DeliveryQueue()
-    applied = -1
-    last_heard = time.monotonic()
-    while True:
-        now = time.monotonic()
-        for dst, src, data in due.pop_due(now):
-            forward(dst, src, data)
-        nxt = due.next_due()
-        wait = 0.05 if nxt is None else min(0.05, max(0.0, nxt - time.monotonic()))
-        try:
-            _key, msg = inbox.q.get(timeout=wait)
-            last_heard = time.monotonic()
-        except queue.Empty as exc:
-            if time.monotonic() - last_heard > timeout_s:
-                raise AgentTimeoutError(f"shaper: no plans for {timeout_s} s") from exc
-            continue
-        if isinstance(msg, wire.StepAck):
-            return
-        if isinstance(msg, wire.Manifest):  # the world's tick: nothing to relay
-            continue
-        src, t = msg.header.sender, msg.header.step
-        control.drain()
-        while applied < t:
-            applied += 1
-            comm.at_step(applied)
-            control.step = applied + 1
-        data = wire.encode(msg)
-        sent_at = time.monotonic()
-        for dst in names:
-            if dst != src:
-                for delay in comm.delays(src, dst, t):
-                    due.push(sent_at + delay, (dst, src, data))
-
-
-def _write(out_dir: Path, comm: CommModel, inbox: Inbox, control: Control,
-           path: Path | None = None) -> None:
-    """The shaper's account (shaper.json; `path`: a life's running account, replaced whole
-    so that a kill never leaves half a file)."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    path = path or out_dir / "shaper.json"
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps({
-        "totals": comm.totals(), "links": comm.link_report(),
-        "rejects": inbox.rejects.as_dict(), "changes": comm.applied,
-        "control_refused": control.refused}))
-    tmp.replace(path)
+def run_shaper(cfg: Config, bus: Bus, run: str, out_dir: Path, timeout_s: float = 60.0) -> int:
+    """Serve the network of a run until its end; write out_dir/shaper.json."""
+    return ShaperDaemon(cfg, bus, run, out_dir, timeout_s).run()
 
 
 def merge_accounts(accounts: list[dict]) -> dict:

@@ -77,7 +77,7 @@ def test_a_killed_follower_is_restarted_rejoins_and_lands(tmp_path):
                                                   strict=True)
              if st > back[0] + 1 and mode != "landed"]
     assert "brake" not in after
-    m = compute_metrics(res.record, cfg.to_dict(), res.comm.totals())
+    m = compute_metrics(res.record, cfg.to_dict(), res.messages)
     assert all(a["landed"] for a in m["agents"].values()), m["agents"]
     assert m["outcome"] == "landed"
     assert m["min_pair_distance_m"] >= 0.95 * m["R"]
@@ -95,7 +95,7 @@ def test_a_killed_shaper_is_restarted_and_the_run_goes_on(tmp_path):
     # the record holds both lives' accounts of the network: the killed life's running one
     # and the new life's, merged
     assert len(list(procs.glob("shaper.*.partial.json"))) == 1
-    totals = res.comm.totals()
+    totals = res.messages
     first = json.loads(next(procs.glob("shaper.*.partial.json")).read_text())["totals"]
     assert totals["sent"] > first["sent"] > 0
     m = compute_metrics(res.record, res.config.to_dict(), totals)
@@ -125,7 +125,7 @@ def test_a_killed_sim_is_restarted_and_resumes_from_its_checkpoint(tmp_path):
     dt = float(res.record["dt"])
     flown = np.diff(x[:, :, :3], axis=0) - 0.5 * dt * (x[:-1, :, 3:6] + x[1:, :, 3:6])
     assert np.abs(flown).max() < 0.1
-    m = compute_metrics(res.record, res.config.to_dict(), res.comm.totals())
+    m = compute_metrics(res.record, res.config.to_dict(), res.messages)
     assert all(a["landed"] for a in m["agents"].values()), m["agents"]
     assert m["min_pair_distance_m"] >= 0.95 * m["R"]
     assert m["min_hc"] >= -0.05

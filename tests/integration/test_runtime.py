@@ -159,7 +159,7 @@ def test_a_killed_follower_is_treated_as_silent_and_the_run_goes_on(tmp_path):
                                                       strict=True)
                  if st > res.dead["f3"] + 1 and mode != "landed"]
         assert after and set(after) <= {"brake", "deck"}, (n, set(after))
-    m = compute_metrics(res.record, cfg.to_dict(), res.comm.totals())
+    m = compute_metrics(res.record, cfg.to_dict(), res.messages)
     assert m["min_pair_distance_m"] >= 0.95 * m["R"]
     assert m["min_hc"] >= -0.05
     others = [a for n, a in m["agents"].items() if n != "f3"]
@@ -255,7 +255,7 @@ def test_a_frozen_follower_rejoins_on_the_realtime_clock_without_stale_steps(tmp
     assert 1 <= len(gap) <= 2 and k[gap[-1] + 1] >= back[0] - 1
     assert int(f3["skipped"]) == int(np.sum(k[gap + 1] - k[gap] - 1)) >= 10
     assert res.runtime["agents"]["f3"]["missed"] >= 10
-    m = compute_metrics(res.record, cfg.to_dict(), res.comm.totals())
+    m = compute_metrics(res.record, cfg.to_dict(), res.messages)
     assert m["agents"]["f3"]["landed"] and m["all_landed"]
     assert m["min_pair_distance_m"] >= 0.95 * m["R"] and m["min_hc"] >= -0.05
 

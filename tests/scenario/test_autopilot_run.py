@@ -31,7 +31,7 @@ def _run(seed: int, out: Path, sets: tuple[str, ...] = ()):
     cfg = load_config(CONFIG, list(sets), seed=seed)
     args = [str(CONFIG), "--seed", str(seed)] + [a for s in sets for a in ("--set", s)]
     res = launch(cfg, args, out, timeout_s=400, step_timeout_s=200)
-    return cfg, res, compute_metrics(res.record, cfg.to_dict(), res.comm.totals())
+    return cfg, res, compute_metrics(res.record, cfg.to_dict(), res.messages)
 
 
 def _check_landing(cfg, res, m) -> None:
@@ -163,7 +163,7 @@ def test_killing_one_follower_its_stream_stops_and_its_vehicle_fails_safe(tmp_pa
     assert v["bridge_lost_to_last_send_ms"] is not None
     assert v["bridge_lost_to_last_send_ms"] <= 2 * period_ms
     assert _mode_times(v["mode_log"], "BRAKE") and _mode_times(v["mode_log"], "LAND")
-    m = compute_metrics(res.record, cfg.to_dict(), res.comm.totals())
+    m = compute_metrics(res.record, cfg.to_dict(), res.messages)
     others = {n: a for n, a in m["agents"].items() if n != "f3"}
     assert all(a["landed"] for a in others.values()), others
     assert not m["agents"]["f3"]["landed"]

@@ -24,7 +24,7 @@ PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
 def run(row: str, seed: int) -> dict:
     cfg = load_config(PAPER, ROWS[row], seed=seed)
     res = run_inproc(cfg)
-    return compute_metrics(res.record, cfg.to_dict(), res.comm.totals(), res.comm.link_report())
+    return compute_metrics(res.record, cfg.to_dict(), res.messages, res.links)
 
 
 def _check(row: str, seed: int) -> None:

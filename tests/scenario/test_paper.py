@@ -30,7 +30,7 @@ FULL_SEEDS = tuple(range(2, 10))
 def run(variant: str, seed: int):
     cfg = load_config(PAPER, VARIANTS[variant], seed=seed)
     res = run_inproc(cfg)
-    return res, compute_metrics(res.record, cfg.to_dict(), res.comm.totals())
+    return res, compute_metrics(res.record, cfg.to_dict(), res.messages)
 
 
 def _check(variant: str, seed: int) -> None:
@@ -92,7 +92,7 @@ def test_naive_baseline_is_worse_than_the_predictor() -> None:
     _, ekf = run("paper", 0)
     cfg = load_config(PAPER, ("predictor.use_ekf=false",), seed=0)
     res = run_inproc(cfg)
-    naive = compute_metrics(res.record, cfg.to_dict(), res.comm.totals())
+    naive = compute_metrics(res.record, cfg.to_dict(), res.messages)
     worse = (not naive["all_landed"]
              or naive["min_pair_distance_m"] < ekf["min_pair_distance_m"] - 1e-3
              or naive["min_hc"] < ekf["min_hc"] - 1e-3

@@ -38,7 +38,7 @@ def test_scale12_seed0_lands_apart_with_selection() -> None:
         return agents[-1]
 
     res = run_inproc(cfg, make_follower=make)
-    m = compute_metrics(res.record, cfg.to_dict(), res.comm.totals())
+    m = compute_metrics(res.record, cfg.to_dict(), res.messages)
     _check({**m, "violations": violations(m)})
     # spread out at the start, a follower is constrained against fewer than its 11
     # neighbours; near the deck all of them are in reach and it solves the full problem

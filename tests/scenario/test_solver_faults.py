@@ -20,7 +20,7 @@ def test_five_percent_injected_failures_and_timeouts_still_land_safely():
                       seed=3)
     res = run_inproc(cfg)
     rec = res.record
-    m = compute_metrics(rec, cfg.to_dict(), res.comm.totals())
+    m = compute_metrics(rec, cfg.to_dict(), res.messages)
     modes = rec["modes"]
     flying = (modes != "landed") & (modes != "")
     fallbacks = np.isin(modes, ["fallback_shifted", "fallback_brake", "fallback_iterate"])

@@ -16,6 +16,8 @@ def test_the_config_reference_lists_every_key_and_is_current():
 def test_the_cli_reference_covers_every_command_and_is_current():
     text = cli_reference()
     for cmd in ("run", "sim", "shaper", "agent", "router", "bridge", "campaign", "report",
-                "replay", "export-mcap", "shaper-config", "bench", "bench-runtime"):
+                "replay", "export-mcap", "shaper-config", "bench"):
         assert f"## rdv {cmd}\n" in text
+    for what in ("solve", "scale", "suite", "startup", "runtime", "autopilot"):
+        assert f"### rdv bench {what}\n" in text
     assert (DOCS / "CLI.md").read_text() == text, "run: python -m sim.cli.docgen"

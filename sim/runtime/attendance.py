@@ -1,0 +1,120 @@
+"""Whom the sim waits for at a step, and what flies for those it does not wait for.
+
+A follower whose liveliness token is gone is not waited for (its vehicle holds); one that is
+back and keeps up (it sent an input of the last step: it has rejoined and planned) is waited
+for again. On the realtime clock an input of the last step proves a process runs, whatever
+its token says (a token can flap as a session reconnects), and nobody is waited for past the
+deadline. What flies for a missing agent: a gone follower's vehicle brakes to a hover (its
+autopilot's failsafe) from the step after the one it was found gone in; through that step,
+and for one that is only late, its last plan flies on. Pure bookkeeping: the liveliness set
+and the times are passed in.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from agents import wire
+from agents.config import FollowerCfg
+from agents.fallback import brake_input
+from agents.follower import LEADER
+from agents.models import QuadParams
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Attendance"]
+
+
+class Attendance:
+    """The sim's account of the agents' inputs: who is gone, what each last planned."""
+
+    def __init__(self, names: list[str], realtime: bool) -> None:
+        self.names = names
+        self.agents = [LEADER, *names]
+        self.realtime = realtime
+        self.gone_now: set[str] = set()
+        self.dead: dict[str, int] = {}  # process -> step it was first seen gone
+        self.gone_step: dict[str, int] = {}  # follower -> step it was last seen gone
+        self.events: list[str] = []  # "<agent>:gone:<step>" / "<agent>:back:<step>"
+        self.last_plan: dict[str, tuple[int, np.ndarray]] = {}  # agent -> (step, u_plan)
+        self.late = dict.fromkeys(self.agents, 0)  # inputs that came after their deadline
+
+    def _planned_at(self, name: str) -> int:
+        return self.last_plan.get(name, (-1, None))[0]
+
+    def update(self, t: int, alive: set[str], inputs: dict) -> None:
+        """Who is gone or back while step t's inputs are collected."""
+        for n in self.names:
+            running = self.realtime and self._planned_at(n) >= t - 1
+            if n not in alive and n not in self.gone_now and n not in inputs and not running:
+                self.gone_now.add(n)
+                self.dead.setdefault(n, t)
+                self.gone_step[n] = t
+                self.events.append(f"{n}:gone:{t}")
+                log.warning("sim: %s is gone at step %d; its vehicle holds", n, t)
+            elif n in self.gone_now and (
+                    (self.realtime and (n in alive or running))
+                    or (n in alive and self._planned_at(n) >= max(t - 1, 0)
+                        and self.gone_step[n] < t)):
+                self.gone_now.discard(n)
+                self.events.append(f"{n}:back:{t}")
+                log.warning("sim: %s is back at step %d", n, t)
+
+    def bridge_check(self, t: int, alive: set[str]) -> None:
+        """The bridge's token lost: the vehicles' failsafes act (noted once)."""
+        if wire.BRIDGE not in alive and wire.BRIDGE not in self.dead:
+            self.dead[wire.BRIDGE] = t
+            self.events.append(f"{wire.BRIDGE}:gone:{t}")
+            log.warning("sim: the bridge is gone at step %d; the vehicles' failsafes act", t)
+
+    def complete(self, inputs: dict) -> bool:
+        """Every agent waited for has sent its input."""
+        return set(self.agents) - self.gone_now <= set(inputs)
+
+    def missing(self, inputs: dict) -> list[str]:
+        return sorted(set(self.agents) - set(inputs) - self.gone_now)
+
+    def heard(self, msg: wire.Input, t: int) -> bool:
+        """An input came: keep its plan (the newest); True when it is step t's."""
+        who, step = msg.header.sender, msg.header.step
+        if step >= self._planned_at(who):
+            self.last_plan[who] = (step, msg.u_plan)
+        if step < t:
+            self.late[who] += 1
+        return step == t
+
+    def stand_in(self, name: str, t: int, x: np.ndarray | None, qp: QuadParams,
+                 fc: FollowerCfg) -> np.ndarray:
+        """A missing agent's input: its last plan shifted to t, else brake (a follower at
+        state ``x``) or thrusters off (the leader)."""
+        s_u = self.last_plan.get(name)
+        if s_u is not None and 0 <= t - s_u[0] < len(s_u[1]):
+            return s_u[1][t - s_u[0]]
+        if name == LEADER:
+            return np.zeros(2)
+        return brake_input(x, qp, fc)
+
+    def follower_input(self, i: int, t: int, inputs: dict, x: np.ndarray, qp: QuadParams,
+                       fc: FollowerCfg) -> np.ndarray:
+        """What follower i's vehicle flies over step t (state ``x``)."""
+        n = self.names[i]
+        if n in inputs:
+            return inputs[n].u
+        if n in self.gone_now and self.gone_step[n] < t:
+            return brake_input(x, qp, fc)
+        return self.stand_in(n, t, x, qp, fc)
+
+    # ------------------------------------------------------------------ checkpoint
+
+    def state(self) -> dict:
+        return {"dead": self.dead, "gone_step": self.gone_step, "gone_now": self.gone_now,
+                "events": self.events, "last_plan": self.last_plan, "late": self.late}
+
+    def restore(self, state: dict) -> None:
+        self.dead, self.gone_step, self.gone_now = (state["dead"], state["gone_step"],
+                                                    state["gone_now"])
+        self.events[:] = state["events"]
+        self.last_plan.update(state["last_plan"])
+        self.late.update(state["late"])
