@@ -26,6 +26,8 @@ import casadi as ca
 
 log = logging.getLogger(__name__)
 
+__all__ = ["CFLAGS", "COMPILING", "cache_dir", "compiled_library", "compiler", "fingerprint"]
+
 CFLAGS = ("-O1", "-fPIC", "-shared")
 
 

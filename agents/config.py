@@ -19,7 +19,7 @@ from agents.fields import Checked, ConfigError, build, rule_text, section_type, 
 
 __all__ = ["BRIDGE_PROFILES", "DEFAULT_SCENARIO", "MAVLINK_SCHEMES", "SETPOINT_CONTENTS",
            "STALE_ACTIONS",
-           "AutopilotCfg", "BridgeCfg", "CommCfg", "Config", "ConfigError", "DisturbanceCfg",
+           "AutopilotCfg", "BridgeCfg", "CommCfg", "Config", "DisturbanceCfg",
            "FollowerCfg", "LeaderCfg", "PlantCfg", "PlatformCfg", "PredictorCfg", "RuntimeCfg",
            "SafetyCfg", "ScenarioCfg", "SolverCfg", "iter_fields", "load_config",
            "parse_override", "validate"]

@@ -1,13 +1,35 @@
 """The state and input layouts of the two models, as names (agents/models.py defines the
-dynamics over them). No dependencies, so every part of the project, the MAVLink edge too,
-can index states by name. Frames are ENU, z up.
+dynamics over them), and the layout of a measurement group. No dependencies but numpy, so
+every part of the project, the MAVLink edge too, can index states by name. Frames are ENU,
+z up.
 """
 
 from __future__ import annotations
 
+import numpy as np
+
 __all__ = [
-    "BETA", "BNU", "BPOS", "B_NU", "B_NX", "B_PSI", "B_UV", "QATT", "QPOS", "QVEL", "QVEL_XY",
-    "Q_NU", "Q_NX", "Q_PSI", "Q_VZ", "Q_Z", "U_PHI", "U_THETA", "U_THRUST", "U_YAWRATE",
+    "BETA",
+    "BNU",
+    "BPOS",
+    "B_NU",
+    "B_NX",
+    "B_PSI",
+    "B_UV",
+    "QATT",
+    "QPOS",
+    "QVEL",
+    "QVEL_XY",
+    "Q_NU",
+    "Q_NX",
+    "Q_PSI",
+    "Q_VZ",
+    "Q_Z",
+    "U_PHI",
+    "U_THETA",
+    "U_THRUST",
+    "U_YAWRATE",
+    "Group",
 ]
 
 # --- quadrotor: x = [p(3), v(3), phi, theta, psi], u = [T, phi_ref, theta_ref, psi_rate_ref]
@@ -21,6 +43,10 @@ Q_PSI = 8  # the heading (yaw)
 Q_NX = 9
 Q_NU = 4
 U_THRUST, U_PHI, U_THETA, U_YAWRATE = 0, 1, 2, 3
+
+# --- a measurement group: one target's samples of one observer, oldest first:
+# (target, z (k, 3) = boat [x, y, psi] or quadrotor position, stamps_s (k,) run time)
+Group = tuple[str, np.ndarray, np.ndarray]
 
 # --- boat: x = [x, y, psi, u, v, r] (eta = world pose, nu = body velocities), u = [tau_X, tau_N]
 BPOS = slice(0, 2)

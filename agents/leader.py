@@ -10,6 +10,8 @@ from agents.config import Config
 from agents.fallback import shifted_plan
 from agents.ocp import LeaderOCP, leader_reference
 
+__all__ = ["LeaderAgent", "LeaderOutput"]
+
 
 @dataclass
 class LeaderOutput:

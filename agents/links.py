@@ -18,9 +18,14 @@ import numpy as np
 from agents.config import CommCfg
 from agents.shaper import Shaper, ShaperModel
 
+__all__ = ["CommModel", "Transmissions", "arrival_step", "network_model"]
+
 
 @dataclass
-class LinkStats:
+class Transmissions:
+    """One directed link's transmissions: each counts once, however many copies arrive
+    (agents/shaper.py's LinkStats counts the copies)."""
+
     sent: int = 0
     delivered: int = 0
     dropped: int = 0
@@ -57,7 +62,7 @@ class CommModel:
     cfg: CommCfg
     rng: np.random.Generator
     dt: float = 0.2
-    stats: dict[tuple[str, str], LinkStats] = field(default_factory=dict)
+    stats: dict[tuple[str, str], Transmissions] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.shaper = Shaper(network_model(self.cfg), self.rng)
@@ -97,7 +102,7 @@ class CommModel:
 
     def delays(self, src: str, dst: str, step: int) -> list[float]:
         """Decide one transmission of src's plan of `step` to dst: delivery delays, s."""
-        st = self.stats.setdefault((src, dst), LinkStats())
+        st = self.stats.setdefault((src, dst), Transmissions())
         out = self.shaper.offer(src, dst, step, step * self.dt)
         st.sent += 1
         if out:
@@ -108,7 +113,7 @@ class CommModel:
 
     def handshake(self, src: str, dst: str, step: int) -> bool:
         """A reliable exchange (retransmitted until received) on a link that is up; counted."""
-        st = self.stats.setdefault((src, dst), LinkStats())
+        st = self.stats.setdefault((src, dst), Transmissions())
         st.sent += 1
         ok = self.up(src, dst, step)
         st.delivered += ok

@@ -32,6 +32,11 @@ from agents.layout import (  # noqa: F401
     U_YAWRATE,
 )
 
+__all__ = [
+    "BoatParams", "QuadParams", "boat_casadi", "boat_rhs_np", "boat_world_velocity", "hover_input",
+    "quad_casadi", "quad_rhs_casadi", "quad_rhs_np", "rk4_np",
+]
+
 
 @dataclass(frozen=True)
 class QuadParams:

@@ -15,11 +15,11 @@ import numpy as np
 
 from agents.config import Config
 from agents.follower import FALLBACK_MODES, MODE_LANDED, FollowerAgent, StepOutput
-from agents.layout import Q_PSI, QATT, QPOS, QVEL
+from agents.layout import Q_PSI, QATT, QPOS, QVEL, Group
 from agents.models import QuadParams, quad_rhs_np
-from agents.wire.messages import Group
 
 log = logging.getLogger(__name__)
+
 
 __all__ = ["Decision", "FollowerPolicy", "MeasurementFeed", "setpoint_of"]
 

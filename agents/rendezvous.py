@@ -15,6 +15,12 @@ from agents import models
 from agents.config import Config
 from agents.constraints import chi2_scale, theorem2_bound
 
+__all__ = [
+    "follower_names", "follower_reference", "has_landed", "landing_error", "landing_spots",
+    "optimal_assignment", "priorities", "sequential_order", "spot_layout", "start_positions",
+    "theorem2",
+]
+
 
 def follower_names(m: int) -> list[str]:
     return [f"f{i}" for i in range(1, m + 1)]

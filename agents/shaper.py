@@ -27,6 +27,11 @@ import numpy as np
 
 from agents.fields import Checked, ConfigError, build, check_keys, setting
 
+__all__ = [
+    "JITTER_DISTS", "Blackout", "DeliveryQueue", "LinkModel", "LinkStats", "Shaper", "ShaperModel",
+    "ge_from_loss_and_burst", "ge_stationary_loss", "link_name", "parse_link", "stable_hash",
+]
+
 JITTER_DISTS = ("uniform", "normal", "pareto")
 
 # Uniforms drawn per offer (always all of them): Bernoulli loss, GE loss, GE transition,

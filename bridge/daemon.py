@@ -229,7 +229,7 @@ def _bus_config(args: argparse.Namespace):
     from agents.bus import BusConfig
 
     if args.pki:  # its own certificate: the router lets it put telemetry only
-        from agents.security import tls_extra
+        from agents.runtime.security import tls_extra
 
         return BusConfig(mode="client", connect=(f"tls/127.0.0.1:{args.router_port}",),
                          extra=tls_extra(Path(args.pki), wire.BRIDGE, listen=False))

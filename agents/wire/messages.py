@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from agents.collection import PLAN_DIMS, ReceivedPlan
+from agents.layout import Group
 from agents.wire.errors import WireError, check_name, check_names
 
 __all__ = [
@@ -24,7 +25,6 @@ __all__ = [
     "MAX_INT",
     "SCHEMA_VERSION",
     "Clock",
-    "Group",
     "Header",
     "Input",
     "Limits",
@@ -49,9 +49,6 @@ SCHEMA_VERSION = 3
 AGENT_KINDS: tuple[str, ...] = tuple(PLAN_DIMS)  # ("follower", "leader")
 INPUT_DIMS = {"follower": 4, "leader": 2}
 MAX_INT = 2**53  # seq, step and counts: whole numbers a float64 holds exactly
-
-
-Group = tuple[str, np.ndarray, np.ndarray]  # a target's samples: (target, z (k, 3), stamps_s (k,))
 
 
 @dataclass(frozen=True)

@@ -9,9 +9,12 @@ from __future__ import annotations
 from typing import Any
 
 from pymavlink import mavutil
-from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+from pymavlink.dialects.v20 import ardupilotmega as _ardupilotmega_v20
 
 __all__ = ["mavlink2", "open_mavlink2"]
+
+#: the dialect both ends speak (MAVLink 2, ArduPilot's message set): its constants and MAVError
+mavlink2 = _ardupilotmega_v20
 
 
 def open_mavlink2(url: str, system: int, component: int, *, robust: bool = False,

@@ -22,7 +22,7 @@ import math
 
 import numpy as np
 
-from agents.models import QATT, QPOS, QVEL
+from agents.layout import QATT, QPOS, QVEL
 
 __all__ = [
     "NonFiniteError",

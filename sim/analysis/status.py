@@ -18,6 +18,8 @@ import numpy as np
 
 from agents import wire
 
+__all__ = ["WINDOW", "StatusBoard", "main"]
+
 WINDOW = 10  # steps over which a link's recent delivery is counted
 
 

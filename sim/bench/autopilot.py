@@ -32,12 +32,14 @@ from agents import wire
 from agents.bus import BusConfig, ZenohBus, free_port
 from agents.config import AutopilotCfg, BridgeCfg
 from bridge.daemon import run_bridge
+from bridge.mavlink.targets import SET_POSITION_TARGET_LOCAL_NED
 from sim.runtime.launch import free_udp_base
 from sim.world.autopilot import AutopilotFleet
 
 log = logging.getLogger(__name__)
 
-SET_POSITION_TARGET_LOCAL_NED = 84
+__all__ = ["main"]
+
 
 
 class _Vehicles:

@@ -18,6 +18,8 @@ import numpy as np
 from agents import wire
 from sim.bench.common import stop_process
 
+__all__ = ["codec_us", "latency", "main", "multi_vs_inproc", "realtime"]
+
 
 def codec_us(n: int = 5000) -> dict[str, float]:
     msg = wire.Trajectory(wire.Header("f1", 0, 3, 0.6), "follower",

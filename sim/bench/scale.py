@@ -21,6 +21,11 @@ from agents.config import Config, SolverCfg, load_config
 from agents.ocp import FollowerOCP, LeaderOCP
 from sim.bench.common import machine, write_figures
 
+__all__ = [
+    "FLEETS", "PACE_24", "ROOT", "TARGETS", "bench", "closed_loops", "main", "markdown", "record",
+    "replay", "suite", "verdicts", "verdicts_markdown",
+]
+
 ROOT = Path(__file__).resolve().parents[2]
 FLEETS = {5: "config/paper.toml", 11: "config/scale12.toml", 23: "config/scale24.toml"}
 TARGETS = {"median_ms_5": 3.0, "p99_ms_5": 10.0, "speedup_5": 4.0, "median_ratio_23_5": 2.0}

@@ -16,6 +16,8 @@ from agents.config import Config
 from agents.ocp import FollowerOCP
 from sim.bench.common import machine, write_figures
 
+__all__ = ["bench_solvers", "main", "markdown"]
+
 
 class _Shadowed:
     """An OCP that also solves every problem with a reference twin and logs both."""

@@ -21,6 +21,8 @@ import numpy as np
 from agents import wire
 from sim.bench.common import machine, rss_kb, stop_process, write_figures
 
+__all__ = ["FLEETS", "ROOT", "TARGETS", "bench", "main", "markdown", "measure"]
+
 ROOT = Path(__file__).resolve().parents[2]
 FLEETS = {"paper (6 followers)": "config/paper.toml",
           "scale12 (12 followers)": "config/scale12.toml",

@@ -31,6 +31,8 @@ import numpy as np
 from agents import wire
 from sim.bench.common import rss_kb
 
+__all__ = ["CLASSES", "PLAN_KEYS", "Fuzzer", "campaign", "main", "mutate", "run_overrides"]
+
 CLASSES = ("truncated", "trailing", "oversized", "random", "wrong_type", "wrong_shape",
            "nonfinite", "huge_header", "version", "kind", "spoofed", "replay", "stamp")
 PLAN_KEYS = ("traj", "link")  # no valid replays here (see the module docstring)

@@ -33,6 +33,13 @@ from typing import Any
 from agents import wire
 from sim.campaigns.faults import LIVE, MIN_DISTANCE_R, MIN_HC_M, ROWS, run_row_processes, violations
 
+__all__ = [
+    "DOC", "GROUPS", "KNOWN_LIMITS", "OUTCOMES", "PROCESS_FAULTS", "PROFILES", "REGISTRY",
+    "ClassResult", "Context", "Entry", "ProcessFault", "classify", "failures", "fault_rows_inproc",
+    "fault_rows_processes", "fuzz_class", "git_commit", "main", "mavlink_signing", "render", "run",
+    "run_class", "solver_faults", "zenoh_security",
+]
+
 # workers start fresh: this process may hold Zenoh sessions and their threads
 _SPAWN = get_context("spawn")
 DOC = Path(__file__).resolve().parents[2] / "docs" / "RELIABILITY.md"  # --profile full
@@ -468,7 +475,7 @@ def _process_fault_class(name: str, fault: ProcessFault) -> Callable[[Context], 
 # ------------------------------------------------------------------ security: Zenoh
 def _client(ep: str, pki: Path | None, name: str):
     from agents.bus import BusConfig, ZenohBus
-    from agents.security import tls_extra
+    from agents.runtime.security import tls_extra
 
     extra = tls_extra(pki, name, listen=False) if pki is not None else {}
     return ZenohBus(BusConfig(mode="client", connect=(ep,), extra=extra))
@@ -479,7 +486,7 @@ def zenoh_security(ctx: Context) -> list[ClassResult]:
     refused (mTLS), and the router's access control refuses publications on another
     process's keys. Caught: every attack refused (by design, all of them)."""
     from agents.bus import BusConfig, ZenohBus, free_port
-    from agents.security import access_control, make_pki, tls_extra
+    from agents.runtime.security import access_control, make_pki, tls_extra
 
     t0 = time.perf_counter()
     work = ctx.work("pki")

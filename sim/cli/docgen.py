@@ -14,6 +14,8 @@ from pathlib import Path
 
 from agents.config import iter_fields
 
+__all__ = ["DOCS", "cli_reference", "config_reference", "write"]
+
 DOCS = Path(__file__).resolve().parents[2] / "docs"
 
 

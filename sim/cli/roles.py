@@ -33,7 +33,7 @@ def bus_config(args: argparse.Namespace, cfg: Config) -> BusConfig:
     """Loopback by default: the sim's session is the router on 127.0.0.1:PORT and every
     other process its client. `--connect` makes any role (the sim too) a client of a router
     elsewhere (`rdv router`), so the processes of a run can sit on several machines."""
-    from agents.security import access_control, tls_extra
+    from agents.runtime.security import access_control, tls_extra
 
     pki = Path(args.pki) if getattr(args, "pki", None) else None
     if args.connect:  # a router elsewhere (`rdv router`), with this process's certificate
@@ -103,7 +103,7 @@ def cmd_router(args: argparse.Namespace) -> int:
 
     extra = {}
     if args.pki:  # the secure profile: mTLS with the fleet's CA, and its access control
-        from agents.security import access_control, tls_extra
+        from agents.runtime.security import access_control, tls_extra
 
         if not all(ep.startswith("tls/") for ep in args.listen):
             raise SystemExit("rdv router: with --pki every --listen endpoint must be tls/...")
@@ -122,7 +122,7 @@ def cmd_router(args: argparse.Namespace) -> int:
 def cmd_pki(args: argparse.Namespace) -> int:
     """`rdv pki DIR`: the CA and a certificate per process of a fleet (router, sim, shaper,
     bridge, operator, leader, f1..fN), for the secure profile across machines."""
-    from agents.security import PKIError, make_pki, process_names
+    from agents.runtime.security import PKIError, make_pki, process_names
 
     try:
         out = make_pki(Path(args.dir), ["router", *process_names(args.followers)],

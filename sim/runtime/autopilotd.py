@@ -23,6 +23,8 @@ from sim.world.quadrotor import Home
 
 log = logging.getLogger(__name__)
 
+__all__ = ["MainConfig", "main", "parse_args", "run"]
+
 
 @dataclass(frozen=True)
 class MainConfig:

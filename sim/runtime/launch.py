@@ -28,6 +28,10 @@ from sim.runtime.sim_record import CHECKPOINT
 
 log = logging.getLogger(__name__)
 
+__all__ = [
+    "END_GRACE_S", "LaunchError", "Supervisor", "free_udp_base", "launch", "launch_in_thread",
+]
+
 
 END_GRACE_S = 15.0  # after the sim has ended the run, how long the others have to stop
 
@@ -255,7 +259,7 @@ def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 60
         [["agent", n] for n in follower_names(cfg.scenario.followers)]
     extra = ["--step-timeout", str(step_timeout_s)]
     if cfg.runtime.secure:  # the run's own CA and one certificate per process
-        from agents.security import make_pki, process_names
+        from agents.runtime.security import make_pki, process_names
 
         pki = make_pki(work / "pki", process_names(cfg.scenario.followers))
         extra += ["--pki", str(pki)]

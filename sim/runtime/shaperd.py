@@ -29,6 +29,8 @@ from sim.runtime.relay import Deliveries, LockstepRelay, ModelSteps, RealtimeRel
 from sim.runtime.seeds import comm_stream
 
 log = logging.getLogger(__name__)
+
+__all__ = ["ACCOUNT_EVERY_S", "Control", "ShaperDaemon", "merge_accounts", "run_shaper"]
 # the running account a killed life leaves: written on a tick at most this often, since
 # writing it on every tick held the relay of that step's plans up by a few ms
 ACCOUNT_EVERY_S = 0.25

@@ -24,10 +24,10 @@ from agents import wire
 from agents.bus import Bus
 from agents.config import Config
 from agents.follower import LEADER
+from agents.layout import Group
 from agents.rendezvous import follower_names
 from agents.runtime.inbox import STARTUP_S, AgentTimeoutError, Inbox, wait_for, watch_alive
 from agents.wallclock import first_seq
-from agents.wire import Group
 from sim.runtime.attendance import Attendance
 from sim.runtime.seeds import world_stream
 from sim.runtime.sim_record import CHECKPOINT, SimRecord, load_checkpoint, save_checkpoint
@@ -36,7 +36,7 @@ from sim.world.sensors import Measurements
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CHECKPOINT", "MEAS_BATCH", "SimDaemon", "WorldPublisher", "meas_chunks", "run_sim"]
+__all__ = ["MEAS_BATCH", "SimDaemon", "WorldPublisher", "meas_chunks", "run_sim"]
 
 MEAS_BATCH = wire.Limits().max_samples  # samples per measurement message, at most
 

@@ -34,8 +34,8 @@ from bridge.mavlink.frames import (
 from bridge.mavlink.modes import arducopter_mode_number, mode_name
 from bridge.mavlink.signing import Verifier, install_signing
 from bridge.mavlink.targets import MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_OFFSET_NED, mask_use
-from sim.world.flightcontrol import ControlGains, FlightController, Setpoint
-from sim.world.quadrotor import Deck, Home, JSBSimQuad, QuadParams
+from sim.world.flightcontrol import ControlGains, FlightController, FlightTarget
+from sim.world.quadrotor import AirframeParams, Deck, Home, JSBSimQuad
 
 log = logging.getLogger(__name__)
 mav = mavlink2  # constants and MAVError of the MAVLink 2 dialect every vehicle speaks
@@ -143,7 +143,7 @@ class EmulatedAutopilot:
         x0 = np.zeros(9)
         if start_enu is not None:
             x0[: len(start_enu)] = np.asarray(start_enu, dtype=float)
-        self.quad = JSBSimQuad(self.origin, self.dt, QuadParams(), start_enu=x0)
+        self.quad = JSBSimQuad(self.origin, self.dt, AirframeParams(), start_enu=x0)
         self.ctrl = FlightController(self.quad.params, gains or ControlGains(),
                                      gravity=self.quad.gravity)
         self.counters = Counters()
@@ -158,7 +158,7 @@ class EmulatedAutopilot:
         self.armed = False
         self.mode = STABILIZE
         self.home_enu = x0[QPOS].copy()
-        self._sp: Setpoint | None = None
+        self._sp: FlightTarget | None = None
         self._sp_t: float | None = None  # last GUIDED target (None: no stream started)
         self._hold = x0[QPOS].copy()
         self._hold_yaw = float(x0[Q_PSI])
@@ -325,7 +325,7 @@ class EmulatedAutopilot:
             return
         q.set_inputs(out.thrusts_n)
 
-    def _wants_climb(self, x: np.ndarray, sp: Setpoint) -> bool:
+    def _wants_climb(self, x: np.ndarray, sp: FlightTarget) -> bool:
         surface = self.quad.surface_height(x[0], x[1])[0]
         if sp.pos_enu is not None and sp.pos_enu[2] > surface + 0.02:
             return True
@@ -333,20 +333,20 @@ class EmulatedAutopilot:
             return True
         return sp.acc_enu is not None and sp.acc_enu[2] > 0.05
 
-    def _mode_setpoint(self, x: np.ndarray, dt: float) -> Setpoint:
+    def _mode_setpoint(self, x: np.ndarray, dt: float) -> FlightTarget:
         m = self.mode
         if m == GUIDED:
             if self._sp is not None and self._sp_due is not None:
                 return self._timed(self._sp, self._t - self._sp_due)
             if self._sp is not None:
                 return self._sp
-            return Setpoint(pos_enu=self._hold.copy(), yaw_rad=self._hold_yaw)
+            return FlightTarget(pos_enu=self._hold.copy(), yaw_rad=self._hold_yaw)
         if m == LAND:
             if self._land_z is None:
                 self._land_z = float(x[Q_Z])
             surface = self.quad.surface_height(x[0], x[1])[0]
             self._land_z = max(self._land_z - self.settings.land_speed_mps * dt, surface - 1.0)
-            return Setpoint(pos_enu=np.array([self._hold[0], self._hold[1], self._land_z]),
+            return FlightTarget(pos_enu=np.array([self._hold[0], self._hold[1], self._land_z]),
                             vel_enu=np.array([0.0, 0.0, -self.settings.land_speed_mps]),
                             yaw_rad=self._hold_yaw)
         if m == RTL:
@@ -355,21 +355,21 @@ class EmulatedAutopilot:
             if self._rtl_phase == 0:
                 if x[Q_Z] > alt - 0.5:
                     self._rtl_phase = 1
-                return Setpoint(pos_enu=np.array([self._hold[0], self._hold[1], alt]),
+                return FlightTarget(pos_enu=np.array([self._hold[0], self._hold[1], alt]),
                                 yaw_rad=self._hold_yaw)
             if math.hypot(x[0] - h[0], x[1] - h[1]) < 1.0:
                 self._set_mode(LAND, "RTL: home reached, landing")
-            return Setpoint(pos_enu=np.array([h[0], h[1], alt]), yaw_rad=self._hold_yaw)
-        return Setpoint(pos_enu=self._hold.copy(), yaw_rad=self._hold_yaw)
+            return FlightTarget(pos_enu=np.array([h[0], h[1], alt]), yaw_rad=self._hold_yaw)
+        return FlightTarget(pos_enu=self._hold.copy(), yaw_rad=self._hold_yaw)
 
     @staticmethod
-    def _timed(sp: Setpoint, lag_s: float) -> Setpoint:
+    def _timed(sp: FlightTarget, lag_s: float) -> FlightTarget:
         """The target's trajectory sample `lag_s` after its due time (-1 s <= lag < 0); from
         the due time on, the target itself (as an untimed one)."""
         if sp.pos_enu is None or sp.vel_enu is None or not -1.0 <= lag_s < 0.0:
             return sp
         a = np.zeros(3) if sp.acc_enu is None else sp.acc_enu
-        return Setpoint(pos_enu=sp.pos_enu + sp.vel_enu * lag_s + 0.5 * a * lag_s * lag_s,
+        return FlightTarget(pos_enu=sp.pos_enu + sp.vel_enu * lag_s + 0.5 * a * lag_s * lag_s,
                         vel_enu=sp.vel_enu + a * lag_s, acc_enu=sp.acc_enu,
                         yaw_rad=sp.yaw_rad, yaw_rate_rad_s=sp.yaw_rate_rad_s)
 
@@ -650,7 +650,7 @@ class EmulatedAutopilot:
         if self.mode != GUIDED:
             self.counters.setpoints_ignored_mode += 1
             return
-        sp = Setpoint()
+        sp = FlightTarget()
         if use.pos:
             p = ned_to_enu(pos)
             sp.pos_enu = p + self.quad.state_enu()[QPOS] if frame == MAV_FRAME_LOCAL_OFFSET_NED \

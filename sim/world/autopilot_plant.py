@@ -28,6 +28,8 @@ from sim.world.sensors import Measurements
 
 log = logging.getLogger(__name__)
 
+__all__ = ["MPC_GAINS", "SEA_Z_M", "AutopilotWorld"]
+
 SEA_Z_M = -0.5  # the sea surface under the deck: a vehicle that misses the deck falls there
 # The emulator's defaults are ArduCopter-like (2 m/s descent, 5 m/s^2, 0.6 rad); the MPC's
 # model flies v_z down to -3 m/s, |phi|, |theta| <= 0.5 rad per axis and T in [0.5 g, 1.5 g].

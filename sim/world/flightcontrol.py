@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.world.quadrotor import ROTOR_XY_SIGN, ROTOR_YAW_SIGN, QuadParams, wrap_pi
+from sim.world.quadrotor import ROTOR_XY_SIGN, ROTOR_YAW_SIGN, AirframeParams, wrap_pi
 
 
 @dataclass(frozen=True)
@@ -47,7 +47,7 @@ class ControlGains:
 
 
 @dataclass
-class Setpoint:
+class FlightTarget:
     """What the vehicle should do, ENU. Any of position / velocity / acceleration may be None
     (not controlled); yaw None keeps the current heading, yaw_rate adds a feed-forward."""
 
@@ -79,7 +79,7 @@ class Mixer:
     """Collective thrust and body torques -> four rotor thrusts, with saturation priority:
     roll/pitch torque first, then collective, yaw only with the headroom left."""
 
-    def __init__(self, params: QuadParams) -> None:
+    def __init__(self, params: AirframeParams) -> None:
         self.params = params
         a = params.arm_xy
         x = ROTOR_XY_SIGN[:, 0] * a
@@ -141,9 +141,9 @@ class FlightController:
     vehicles, numpy's per-call overhead on (3,) arrays costs more than the arithmetic.
     """
 
-    def __init__(self, params: QuadParams | None = None, gains: ControlGains | None = None,
+    def __init__(self, params: AirframeParams | None = None, gains: ControlGains | None = None,
                  gravity: float = 9.81) -> None:
-        self.params = params or QuadParams()
+        self.params = params or AirframeParams()
         self.gains = gains or ControlGains()
         self.gravity = float(gravity)
         self.mixer = Mixer(self.params)
@@ -160,13 +160,13 @@ class FlightController:
         """Forget integrators and the held heading (on the ground, or after a teleport)."""
         self._s = _LoopState()
 
-    def acceleration_command(self, x: np.ndarray, sp: Setpoint, dt: float,
+    def acceleration_command(self, x: np.ndarray, sp: FlightTarget, dt: float,
                              integrate: bool = True) -> np.ndarray:
         """Outer loops: desired ENU acceleration (3,) m/s^2 from the 9-state `x`."""
         xs = np.asarray(x, dtype=float).tolist()
         return np.array(self._accel(xs, sp, dt, integrate))
 
-    def _accel(self, x: list[float], sp: Setpoint, dt: float,
+    def _accel(self, x: list[float], sp: FlightTarget, dt: float,
                integrate: bool) -> tuple[float, float, float]:
         g = self.gains
         if sp.vel_enu is None:
@@ -216,7 +216,7 @@ class FlightController:
         az = min(max(az, -g.max_acc_z), g.max_acc_z)
         return ax, ay, az
 
-    def update(self, x: np.ndarray, rates_flu: np.ndarray, sp: Setpoint, dt: float,
+    def update(self, x: np.ndarray, rates_flu: np.ndarray, sp: FlightTarget, dt: float,
                integrate: bool = True) -> ControlOutput:
         """One control step. x: ENU 9-state, rates_flu (3,) rad/s, dt s."""
         xs = np.asarray(x, dtype=float).tolist()
@@ -277,4 +277,4 @@ class FlightController:
                              np.array([wc0, wc1, wc2]), sat)
 
 
-__all__ = ["ControlGains", "ControlOutput", "FlightController", "Mixer", "Setpoint"]
+__all__ = ["ControlGains", "ControlOutput", "FlightController", "FlightTarget", "Mixer"]

@@ -13,6 +13,8 @@ from agents.config import Config
 from agents.rendezvous import follower_names, start_positions
 from sim.world.sensors import Measurements, Sweep
 
+__all__ = ["OUProcess", "World"]
+
 
 class OUProcess:
     """Bounded Ornstein-Uhlenbeck process, exact discretisation, clipped to +-bound.

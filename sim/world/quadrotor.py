@@ -76,7 +76,7 @@ class Home:
 
 
 @dataclass(frozen=True)
-class QuadParams:
+class AirframeParams:
     """Physical numbers of the F450-class airframe; `mass_kg` must match the aircraft XML."""
 
     mass_kg: float = 1.4
@@ -159,12 +159,12 @@ class JSBSimQuad:
     """
 
     def __init__(self, home: Home | None = None, dt: float = 1.0 / 400.0,
-                 params: QuadParams | None = None, root: str | Path | None = None,
+                 params: AirframeParams | None = None, root: str | Path | None = None,
                  ground_z_m: float = 0.0, start_enu: np.ndarray | None = None) -> None:
         if not (1e-4 <= dt <= 0.02):
             raise ValueError(f"dt={dt} outside [1e-4, 0.02] s")
         self.home = home or Home()
-        self.params = params or QuadParams()
+        self.params = params or AirframeParams()
         self.dt = float(dt)
         self.ground_z_m = float(ground_z_m)
         self.deck: Deck | None = None
@@ -420,5 +420,15 @@ class JSBSimQuad:
         return self._gravity
 
 
-__all__ = ["ATT", "POS", "VEL", "Deck", "Home", "JSBSimQuad", "QuadParams",
-           "euler_enu_to_rot", "ned_euler_to_enu", "wrap_pi"]
+__all__ = [
+    "ATT",
+    "POS",
+    "VEL",
+    "AirframeParams",
+    "Deck",
+    "Home",
+    "JSBSimQuad",
+    "euler_enu_to_rot",
+    "ned_euler_to_enu",
+    "wrap_pi",
+]

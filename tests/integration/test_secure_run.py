@@ -14,7 +14,7 @@ import pytest
 from agents import wire
 from agents.bus import BusConfig, ZenohBus, free_port
 from agents.config import load_config
-from agents.security import make_pki, tls_extra
+from agents.runtime.security import make_pki, tls_extra
 from sim.runtime.launch import launch_in_thread
 from sim.runtime.runner import run_inproc
 

@@ -10,7 +10,7 @@ import time
 import pytest
 
 from agents.bus import BusConfig, ZenohBus, free_port
-from agents.security import access_control, make_pki, tls_extra
+from agents.runtime.security import access_control, make_pki, tls_extra
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="no openssl")
 

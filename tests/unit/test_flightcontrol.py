@@ -8,14 +8,14 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from sim.world.flightcontrol import ControlGains, FlightController, Mixer, Setpoint
-from sim.world.quadrotor import Home, JSBSimQuad, QuadParams, euler_enu_to_rot
+from sim.world.flightcontrol import ControlGains, FlightController, FlightTarget, Mixer
+from sim.world.quadrotor import AirframeParams, Home, JSBSimQuad, euler_enu_to_rot
 
 DT = 1.0 / 400.0
 DECIMATION = 2  # control at 200 Hz, as the autopilot runs it
 
 
-def fly(sp: Callable[[float], Setpoint], duration_s: float, x0: np.ndarray,
+def fly(sp: Callable[[float], FlightTarget], duration_s: float, x0: np.ndarray,
         wind: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Closed loop; returns times (n,) and ENU states (n, 9) after each physics step."""
     q = JSBSimQuad(Home(), DT, start_enu=x0)
@@ -38,7 +38,7 @@ def _x0(z: float = 10.0, vx: float = 0.0, vy: float = 0.0) -> np.ndarray:
 
 
 def test_mixer_reproduces_torques_when_unsaturated() -> None:
-    m = Mixer(QuadParams())
+    m = Mixer(AirframeParams())
     torque = np.array([0.05, -0.03, 0.01])
     t, sat = m.mix(14.0, torque)
     assert not sat
@@ -46,7 +46,7 @@ def test_mixer_reproduces_torques_when_unsaturated() -> None:
 
 
 def test_mixer_saturation_keeps_roll_pitch_and_sheds_yaw() -> None:
-    p = QuadParams()
+    p = AirframeParams()
     m = Mixer(p)
     torque = np.array([0.4, 0.0, 0.3])
     t, sat = m.mix(28.0, torque)
@@ -59,7 +59,7 @@ def test_mixer_saturation_keeps_roll_pitch_and_sheds_yaw() -> None:
 
 
 def test_mixer_scales_impossible_roll_pitch() -> None:
-    p = QuadParams()
+    p = AirframeParams()
     m = Mixer(p)
     t, sat = m.mix(10.0, np.array([5.0, 5.0, 0.0]))
     assert sat
@@ -69,14 +69,14 @@ def test_mixer_scales_impossible_roll_pitch() -> None:
 
 
 def test_hover_at_10_m_holds_within_a_few_cm() -> None:
-    ts, xs = fly(lambda t: Setpoint(pos_enu=np.array([0.0, 0.0, 10.0])), 6.0, _x0())
+    ts, xs = fly(lambda t: FlightTarget(pos_enu=np.array([0.0, 0.0, 10.0])), 6.0, _x0())
     err = np.linalg.norm(xs[:, 0:3] - [0.0, 0.0, 10.0], axis=1)
     assert err[ts > 2.0].max() < 0.02
     assert np.abs(xs[ts > 2.0, 6:8]).max() < 0.01
 
 
 def test_hover_rejects_a_wind_gust() -> None:
-    ts, xs = fly(lambda t: Setpoint(pos_enu=np.array([0.0, 0.0, 10.0])), 8.0, _x0(),
+    ts, xs = fly(lambda t: FlightTarget(pos_enu=np.array([0.0, 0.0, 10.0])), 8.0, _x0(),
                  wind=np.array([3.0, 0.0, 0.0]))
     err = np.linalg.norm(xs[:, 0:3] - [0.0, 0.0, 10.0], axis=1)
     assert err.max() < 0.1
@@ -84,7 +84,7 @@ def test_hover_rejects_a_wind_gust() -> None:
 
 
 def test_5_m_step_settles_without_overshoot() -> None:
-    ts, xs = fly(lambda t: Setpoint(pos_enu=np.array([5.0, 0.0, 10.0]), yaw_rad=0.0), 7.0,
+    ts, xs = fly(lambda t: FlightTarget(pos_enu=np.array([5.0, 0.0, 10.0]), yaw_rad=0.0), 7.0,
                  _x0())
     overshoot = (xs[:, 0].max() - 5.0) / 5.0
     assert overshoot < 0.10
@@ -94,7 +94,7 @@ def test_5_m_step_settles_without_overshoot() -> None:
 
 
 def test_climb_step_settles() -> None:
-    _, xs = fly(lambda t: Setpoint(pos_enu=np.array([0.0, 0.0, 15.0])), 7.0, _x0())
+    _, xs = fly(lambda t: FlightTarget(pos_enu=np.array([0.0, 0.0, 15.0])), 7.0, _x0())
     assert xs[:, 2].max() < 15.5
     assert abs(xs[-1, 2] - 15.0) < 0.05
 
@@ -102,8 +102,8 @@ def test_climb_step_settles() -> None:
 def test_moving_setpoint_tracked_with_velocity_feed_forward() -> None:
     v = np.array([1.6, 1.2, 0.0])  # 2 m/s
 
-    def sp(t: float) -> Setpoint:
-        return Setpoint(pos_enu=np.array([0.0, 0.0, 10.0]) + v * t, vel_enu=v)
+    def sp(t: float) -> FlightTarget:
+        return FlightTarget(pos_enu=np.array([0.0, 0.0, 10.0]) + v * t, vel_enu=v)
 
     ts, xs = fly(sp, 6.0, _x0(vx=v[0], vy=v[1]))
     ref = np.array([0.0, 0.0, 10.0]) + np.outer(ts, v)
@@ -113,7 +113,7 @@ def test_moving_setpoint_tracked_with_velocity_feed_forward() -> None:
 
 
 def test_velocity_only_and_yaw_setpoints() -> None:
-    _, xs = fly(lambda t: Setpoint(vel_enu=np.array([0.0, 1.0, 0.5]), yaw_rad=1.0), 5.0, _x0())
+    _, xs = fly(lambda t: FlightTarget(vel_enu=np.array([0.0, 1.0, 0.5]), yaw_rad=1.0), 5.0, _x0())
     np.testing.assert_allclose(xs[-1, 3:6], [0.0, 1.0, 0.5], atol=0.03)
     assert xs[-1, 8] == pytest.approx(1.0, abs=0.02)
 
@@ -145,10 +145,10 @@ def test_scalar_cascade_matches_the_matrix_form() -> None:
     """The hand-expanded SO(3) attitude loop against its matrix form."""
     rng = np.random.default_rng(1)
     for _ in range(50):
-        c = FlightController(QuadParams())
+        c = FlightController(AirframeParams())
         x = rng.normal(size=9) * [2, 2, 2, 0.5, 0.5, 0.5, 0.3, 0.3, 2]
         yaw = float(rng.uniform(-3, 3))
-        out = c.update(x, np.zeros(3), Setpoint(pos_enu=x[0:3] + rng.normal(size=3) * 0.5,
+        out = c.update(x, np.zeros(3), FlightTarget(pos_enu=x[0:3] + rng.normal(size=3) * 0.5,
                                                 yaw_rad=yaw), 0.005)
         col, w = _reference_rate_command(c, x, out.acc_cmd_enu, yaw)
         assert out.collective_n == pytest.approx(col, rel=1e-12, abs=1e-12)

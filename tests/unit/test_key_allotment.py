@@ -15,7 +15,7 @@ from agents import wire
 from agents.bus import MemoryBus, MemoryHub, key_matches
 from agents.config import load_config
 from agents.runtime.daemon import run_agent
-from agents.security import access_control, may_put
+from agents.runtime.security import access_control, may_put
 from sim.runtime.shaperd import run_shaper
 from sim.runtime.simd import run_sim
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from agents.config import CommCfg
-from agents.links import CommModel, LinkStats
+from agents.links import CommModel, Transmissions
 
 FOLLOWERS = [f"f{i}" for i in range(1, 7)]
 
@@ -21,7 +21,7 @@ def test_paper_schedule_leader_never_delivered():
         for f in FOLLOWERS:
             assert not cm.up("leader", f, step)
             assert not cm.deliver("leader", f, step)
-    assert cm.stats[("leader", "f3")] == LinkStats(sent=30, delivered=0, dropped=30)
+    assert cm.stats[("leader", "f3")] == Transmissions(sent=30, delivered=0, dropped=30)
 
 
 def test_leader_heard_when_configured():
@@ -100,9 +100,9 @@ def test_stats_and_totals():
         cm.deliver("f1", "f2", step)
         cm.deliver("f2", "f3", step)
         cm.deliver("leader", "f2", step)
-    assert cm.stats[("f1", "f2")] == LinkStats(sent=2, delivered=1, dropped=1)
-    assert cm.stats[("f2", "f3")] == LinkStats(sent=2, delivered=2, dropped=0)
-    assert cm.stats[("leader", "f2")] == LinkStats(sent=2, delivered=0, dropped=2)
+    assert cm.stats[("f1", "f2")] == Transmissions(sent=2, delivered=1, dropped=1)
+    assert cm.stats[("f2", "f3")] == Transmissions(sent=2, delivered=2, dropped=0)
+    assert cm.stats[("leader", "f2")] == Transmissions(sent=2, delivered=0, dropped=2)
     assert cm.totals() == {"sent": 6, "delivered": 3, "dropped": 3}
     # up() is a pure query: it counts nothing
     cm.up("f4", "f5", 3)

@@ -19,6 +19,8 @@ from agents import wire
 from agents.bus import key_matches
 from agents.rendezvous import follower_names
 
+__all__ = ["PKIError", "access_control", "make_pki", "may_put", "process_names", "tls_extra"]
+
 # the processes other than agents: their rule's id and the messages it allows on their keys
 _PROCESS_RULES = ((wire.WORLD, "world", ("put",)),
                   (wire.SHAPER, "shaper", ("put", "declare_queryable", "reply")),
