@@ -274,93 +274,84 @@ def _draw_funnel_3d(
     )
 
 
+def _snapshot_panel(ax: Axes, record: dict[str, np.ndarray], k: int, view: dict) -> None:
+    """One 3D snapshot at step ``k``: funnel, platform, spots, paths so far, plans, agents."""
+    fine_p, x, spots = view["fine_p"], view["x"], view["spots"]
+    plans, landed, r_safe = view["plans"], view["landed"], view["r_safe"]
+    center = view["xl"][k, :2]
+    _draw_funnel_3d(ax, center, view["r_pl"], view["h_s"], view["beta"], view["reach"])
+    _draw_platform_3d(ax, center, view["r_pl"])
+    kf = min(k * view["sub"], fine_p.shape[0] - 1)
+    for i in range(x.shape[1]):
+        col = _color(i)
+        spot = center + spots[i, :2]
+        sx, sy = _circle(spot, r_safe, 40)
+        ax.plot(sx, sy, 0.0, color=col, lw=0.8, alpha=0.8)
+        ax.scatter(*spot, 0.0, color=col, marker="x", s=18)
+        path_i = fine_p[: kf + 1, i]
+        ax.plot(path_i[:, 0], path_i[:, 1], path_i[:, 2], color=col, lw=1.3)
+        if plans is not None and k < plans.shape[0]:
+            plan = plans[k, i, :, :3]
+            plan = plan[np.all(np.isfinite(plan), axis=1)]
+            if len(plan) > 1:
+                ax.plot(plan[:, 0], plan[:, 1], plan[:, 2], color=col, ls="--", lw=1.0)
+        marker = "s" if landed[k, i] else "o"
+        ax.scatter(*x[k, i, :3], color=col, marker=marker, s=30, edgecolor="k", linewidth=0.5,
+                   depthshade=False)
+    xlim, ylim, zlim, aspect = view["limits"]
+    ax.set_xlim(*xlim)
+    ax.set_ylim(*ylim)
+    ax.set_zlim(*zlim)
+    ax.set_box_aspect(aspect)
+    ax.view_init(elev=24.0, azim=-58.0)
+    ax.set_xlabel("x [m]", labelpad=1)
+    ax.set_ylabel("y [m]", labelpad=1)
+    ax.set_zlabel("z [m]", labelpad=1)
+    ax.tick_params(pad=0)
+    t = view["t"]
+    tk = t[k] if k < len(t) else k * _scalar(record, "dt", 0.2)
+    ax.set_title(f"t = {k} steps ({tk:.1f} s)", pad=0)
+
+
+def _snapshot_legend(fig: Figure, names: list[str], r_safe: float, r_pl: float) -> None:
+    handles: list[Line2D | Patch] = [
+        Line2D([], [], color=_color(i), marker="o", lw=1.3, label=names[i])
+        for i in range(len(names))
+    ]
+    handles += [
+        Line2D([], [], color="0.3", ls="--", lw=1.0, label="predicted plan"),
+        Line2D([], [], color="0.3", marker="s", ls="none", label="landed"),
+        Line2D([], [], color="0.3", marker="x", ls="none",
+               label=f"landing spot (r_safe={r_safe:g} m)"),
+        Patch(facecolor=_PLATFORM_COLOR, alpha=0.35, edgecolor=_PLATFORM_COLOR,
+              label=f"platform (r={r_pl:g} m)"),
+        Line2D([], [], color="0.45", alpha=0.5, lw=0.8, label="funnel h_C = 0"),
+    ]
+    fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 8), frameon=False)
+
+
 def _plot_snapshots(record: dict[str, np.ndarray], path: Path) -> Path:
+    x = np.asarray(record["x"], dtype=float)
     fine_p = np.asarray(record["fine_p"], dtype=float)
     fine_pl = np.asarray(record["fine_pl"], dtype=float)
-    x = np.asarray(record["x"], dtype=float)
-    xl = np.asarray(record["xl"], dtype=float)
-    t = np.asarray(record["t"], dtype=float)
-    plans = np.asarray(record["plans"], dtype=float) if "plans" in record else None
-    spots = np.asarray(record["spots"], dtype=float)
-    landed = np.asarray(record.get("landed", np.zeros(x.shape[:2], bool)), dtype=bool)
-    m = x.shape[1]
-    s_last = x.shape[0] - 1
-    names = _names(record, m)
-    sub = max(int(_scalar(record, "substeps", 1.0)), 1)
-    r_pl = _scalar(record, "r_platform", 2.5)
-    r_safe = _scalar(record, "r_safe", 0.5)
-    h_s = _scalar(record, "h_s", 2.0)
-    beta = _scalar(record, "beta", 1.0)
+    r_pl, h_s = _scalar(record, "r_platform", 2.5), _scalar(record, "h_s", 2.0)
     reach = r_pl + 1.5  # funnel drawn out to where it has (almost) reached h_s
-    xlim, ylim, zlim, aspect = _snapshot_limits(fine_p, fine_pl, reach, h_s)
-
+    view = {
+        "x": x, "fine_p": fine_p, "xl": np.asarray(record["xl"], dtype=float),
+        "t": np.asarray(record["t"], dtype=float),
+        "plans": np.asarray(record["plans"], dtype=float) if "plans" in record else None,
+        "spots": np.asarray(record["spots"], dtype=float),
+        "landed": np.asarray(record.get("landed", np.zeros(x.shape[:2], bool)), dtype=bool),
+        "sub": max(int(_scalar(record, "substeps", 1.0)), 1), "r_pl": r_pl, "h_s": h_s,
+        "r_safe": _scalar(record, "r_safe", 0.5), "beta": _scalar(record, "beta", 1.0),
+        "reach": reach, "limits": _snapshot_limits(fine_p, fine_pl, reach, h_s),
+    }
     fig = plt.figure(figsize=(15.0, 9.6))
     try:
         for n_panel, k_req in enumerate(SNAPSHOT_STEPS):
-            k = min(k_req, s_last)
             ax = fig.add_subplot(2, 3, n_panel + 1, projection="3d")
-            center = xl[k, :2]
-            _draw_funnel_3d(ax, center, r_pl, h_s, beta, reach)
-            _draw_platform_3d(ax, center, r_pl)
-            kf = min(k * sub, fine_p.shape[0] - 1)
-            for i in range(m):
-                col = _color(i)
-                spot = center + spots[i, :2]
-                sx, sy = _circle(spot, r_safe, 40)
-                ax.plot(sx, sy, 0.0, color=col, lw=0.8, alpha=0.8)
-                ax.scatter(*spot, 0.0, color=col, marker="x", s=18)
-                path_i = fine_p[: kf + 1, i]
-                ax.plot(path_i[:, 0], path_i[:, 1], path_i[:, 2], color=col, lw=1.3)
-                if plans is not None and k < plans.shape[0]:
-                    plan = plans[k, i, :, :3]
-                    plan = plan[np.all(np.isfinite(plan), axis=1)]
-                    if len(plan) > 1:
-                        ax.plot(plan[:, 0], plan[:, 1], plan[:, 2], color=col, ls="--", lw=1.0)
-                marker = "s" if landed[k, i] else "o"
-                ax.scatter(
-                    *x[k, i, :3],
-                    color=col,
-                    marker=marker,
-                    s=30,
-                    edgecolor="k",
-                    linewidth=0.5,
-                    depthshade=False,
-                )
-            ax.set_xlim(*xlim)
-            ax.set_ylim(*ylim)
-            ax.set_zlim(*zlim)
-            ax.set_box_aspect(aspect)
-            ax.view_init(elev=24.0, azim=-58.0)
-            ax.set_xlabel("x [m]", labelpad=1)
-            ax.set_ylabel("y [m]", labelpad=1)
-            ax.set_zlabel("z [m]", labelpad=1)
-            ax.tick_params(pad=0)
-            tk = t[k] if k < len(t) else k * _scalar(record, "dt", 0.2)
-            ax.set_title(f"t = {k} steps ({tk:.1f} s)", pad=0)
-
-        handles: list[Line2D | Patch] = [
-            Line2D([], [], color=_color(i), marker="o", lw=1.3, label=names[i]) for i in range(m)
-        ]
-        handles += [
-            Line2D([], [], color="0.3", ls="--", lw=1.0, label="predicted plan"),
-            Line2D([], [], color="0.3", marker="s", ls="none", label="landed"),
-            Line2D(
-                [],
-                [],
-                color="0.3",
-                marker="x",
-                ls="none",
-                label=f"landing spot (r_safe={r_safe:g} m)",
-            ),
-            Patch(
-                facecolor=_PLATFORM_COLOR,
-                alpha=0.35,
-                edgecolor=_PLATFORM_COLOR,
-                label=f"platform (r={r_pl:g} m)",
-            ),
-            Line2D([], [], color="0.45", alpha=0.5, lw=0.8, label="funnel h_C = 0"),
-        ]
-        fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 8), frameon=False)
+            _snapshot_panel(ax, record, min(k_req, x.shape[0] - 1), view)
+        _snapshot_legend(fig, _names(record, x.shape[1]), view["r_safe"], r_pl)
         fig.suptitle("Rendezvous landing: 3D snapshots (paths so far, plans dashed)")
         fig.subplots_adjust(left=0.0, right=0.98, bottom=0.08, top=0.93, wspace=0.02, hspace=0.08)
         fig.savefig(path, dpi=DPI)

@@ -68,6 +68,116 @@ def _limits(values: list[np.ndarray], pad: float) -> tuple[float, float]:
     return float(v.min() - pad), float(v.max() + pad)
 
 
+class _Landing:
+    """The two views of a run's landing, drawn once; :meth:`draw` moves them to a frame."""
+
+    def __init__(self, rec: dict[str, np.ndarray]) -> None:
+        self.fine_p = np.asarray(rec["fine_p"], float)  # (K, M, 3)
+        self.fine_pl = np.asarray(rec["fine_pl"], float)  # (K, 3)
+        self.fine_t = np.asarray(rec["fine_t"], float)
+        self.xl = np.asarray(rec["xl"], float)
+        self.plans = np.asarray(rec["plans"], float)  # (S, M, N+1, 9)
+        self.landed = np.asarray(rec["landed"], bool)
+        self.spots = np.asarray(rec["spots"], float)
+        self.names = [str(n) for n in np.asarray(rec["names"]).reshape(-1)]
+        self.M, self.S = self.fine_p.shape[1], self.plans.shape[0]
+        self.sub = max(int(_scalar(rec, "substeps", 1)), 1)
+        self.dt = _scalar(rec, "dt", 0.2)
+        self.r_pl, self.h_s = _scalar(rec, "r_platform", 2.5), _scalar(rec, "h_s", 2.0)
+        self.beta, self.r_safe = _scalar(rec, "beta", 1.0), _scalar(rec, "r_safe", 0.5)
+        self._axes()
+        self._vehicles()
+        self._legend()
+
+    def _axes(self) -> None:
+        fine_p, plans, fine_pl, r_pl = self.fine_p, self.plans, self.fine_pl, self.r_pl
+        reach = r_pl * 1.6
+        xs = [fine_p[..., 0], plans[..., 0], fine_pl[:, 0] - reach, fine_pl[:, 0] + reach]
+        ys = [fine_p[..., 1], plans[..., 1], fine_pl[:, 1] - reach, fine_pl[:, 1] + reach]
+        xlim, ylim = _limits(xs, 0.5), _limits(ys, 0.5)
+        zlim = (-0.3, max(_limits([fine_p[..., 2], plans[..., 2]], 0.0)[1], self.h_s) * 1.08)
+        fig, (top, side) = plt.subplots(1, 2, figsize=(11.0, 5.0), width_ratios=(1.0, 1.25))
+        fig.subplots_adjust(left=0.06, right=0.98, bottom=0.2, top=0.88, wspace=0.2)
+        top.set(xlim=xlim, ylim=ylim, aspect="equal", xlabel="x (east) [m]",
+                ylabel="y (north) [m]", title="top view")
+        side.set(xlim=xlim, ylim=zlim, xlabel="x (east) [m]", ylabel="z [m]",
+                 title="side view (funnel through the platform centre)")
+        for ax in (top, side):
+            ax.grid(alpha=0.3)
+        self.fig, self.top, self.side = fig, top, side
+        self.hull = Polygon(_hull(0, 0, 0, r_pl), closed=True, fc="0.85", ec="k", lw=1.0,
+                            zorder=1)
+        top.add_patch(self.hull)
+        self.deck = Circle((0, 0), r_pl, fc=_PLATFORM, alpha=0.2, ec=_PLATFORM, lw=1.5,
+                           zorder=2)
+        top.add_patch(self.deck)
+        self.deck_side, = side.plot([], [], color=_PLATFORM, lw=4, solid_capstyle="butt",
+                                    zorder=2)
+        self.hull_side, = side.plot([], [], color="k", lw=2, zorder=1)
+        self.funnel, = side.plot([], [], color="0.4", lw=1.0, ls="-.", zorder=1)
+        self.rho = np.linspace(-(xlim[1] - xlim[0]), xlim[1] - xlim[0], 400)
+
+    def _vehicles(self) -> None:
+        self.art = []
+        for i in range(self.M):
+            col = _COLORS[i % len(_COLORS)]
+            a = {
+                "spot": self.top.plot([], [], color=col, marker="x", ms=6, ls="none",
+                                      zorder=3)[0],
+                "spot_ring": Circle((0, 0), self.r_safe, fill=False, ec=col, lw=0.6,
+                                    alpha=0.7),
+            }
+            self.top.add_patch(a["spot_ring"])
+            for view, ax in (("t", self.top), ("s", self.side)):
+                a[f"path_{view}"] = ax.plot([], [], color=col, lw=1.4, zorder=4)[0]
+                a[f"plan_{view}"] = ax.plot([], [], color=col, lw=1.0, ls="--", alpha=0.9,
+                                            zorder=4)[0]
+                a[f"pos_{view}"] = ax.plot([], [], color=col, marker="o", mec="k", mew=0.5,
+                                           ms=7, ls="none", zorder=5)[0]
+            self.art.append(a)
+
+    def _legend(self) -> None:
+        self.label = self.fig.text(0.5, 0.95, "", ha="center", va="center", fontsize=12)
+        handles = [Line2D([], [], color=_COLORS[i % len(_COLORS)], marker="o",
+                          label=self.names[i]) for i in range(self.M)]
+        handles += [Line2D([], [], color="0.3", ls="--", label="plan made at this step"),
+                    Line2D([], [], color="0.3", marker="s", ls="none", label="landed"),
+                    Line2D([], [], color=_PLATFORM, lw=4,
+                           label=f"platform (r = {self.r_pl:g} m)"),
+                    Line2D([], [], color="0.4", ls="-.", label="funnel h_C = 0")]
+        self.fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 6),
+                        frameon=False, fontsize=8)
+
+    def draw(self, k: int) -> None:
+        sub, S, r_pl = self.sub, self.S, self.r_pl
+        s = min(k // sub, S - 1)  # the plan on show was made at this control step
+        s_state = min(k // sub, self.landed.shape[0] - 1)
+        c = self.fine_pl[k]
+        self.hull.set_xy(_hull(c[0], c[1], self.xl[s_state, 2], r_pl))
+        self.deck.set_center((c[0], c[1]))
+        self.deck_side.set_data([c[0] - r_pl, c[0] + r_pl], [0.0, 0.0])
+        self.hull_side.set_data([c[0] - 1.4 * r_pl, c[0] + 1.4 * r_pl], [-0.1, -0.1])
+        rho = self.rho
+        self.funnel.set_data(c[0] + rho, self.h_s / (1.0 + np.exp(-self.beta * (rho**2
+                                                                             - r_pl**2))))
+        for i, a in enumerate(self.art):
+            spot = (c[0] + self.spots[i, 0], c[1] + self.spots[i, 1])
+            a["spot"].set_data([spot[0]], [spot[1]])
+            a["spot_ring"].set_center(spot)
+            p = self.fine_p[: k + 1, i]
+            plan = self.plans[s, i, :, :3] if k < S * sub else np.full((1, 3), np.nan)
+            down = bool(self.landed[s_state, i])
+            for view, (u, v) in (("t", (0, 1)), ("s", (0, 2))):
+                a[f"path_{view}"].set_data(p[:, u], p[:, v])
+                a[f"plan_{view}"].set_data(plan[:, u], plan[:, v])
+                a[f"pos_{view}"].set_data([p[-1, u]], [p[-1, v]])
+                a[f"pos_{view}"].set_marker("s" if down else "o")
+        n_down = int(self.landed[s_state].sum())
+        self.label.set_text(f"step {k // sub}" + (f" + {k % sub}/{sub}" if k % sub else "")
+                            + f"   t = {self.fine_t[k]:.2f} s   (dt = {self.dt:g} s)   "
+                            f"landed {n_down}/{self.M}")
+
+
 def animate(rec: dict[str, np.ndarray], path: Path, fps: float = 8.0, frames_per_step: int = 2,
             dpi: int = 80) -> Path:
     """Render the landing of `rec` to `path` (.gif with Pillow, .mp4 with ffmpeg).
@@ -75,104 +185,17 @@ def animate(rec: dict[str, np.ndarray], path: Path, fps: float = 8.0, frames_per
     Artists are created once and only their data change per frame, which keeps a 40-step run
     to a few seconds.
     """
-    fine_p = np.asarray(rec["fine_p"], float)  # (K, M, 3)
-    fine_pl = np.asarray(rec["fine_pl"], float)  # (K, 3)
-    fine_t = np.asarray(rec["fine_t"], float)
-    xl = np.asarray(rec["xl"], float)
-    plans = np.asarray(rec["plans"], float)  # (S, M, N+1, 9)
-    landed = np.asarray(rec["landed"], bool)
-    spots = np.asarray(rec["spots"], float)
-    names = [str(n) for n in np.asarray(rec["names"]).reshape(-1)]
-    M, S = fine_p.shape[1], plans.shape[0]
-    sub = max(int(_scalar(rec, "substeps", 1)), 1)
-    dt = _scalar(rec, "dt", 0.2)
-    r_pl, h_s = _scalar(rec, "r_platform", 2.5), _scalar(rec, "h_s", 2.0)
-    beta, r_safe = _scalar(rec, "beta", 1.0), _scalar(rec, "r_safe", 0.5)
-    frames = animation_frames(rec, frames_per_step)
-
-    reach = r_pl * 1.6
-    xs = [fine_p[..., 0], plans[..., 0], fine_pl[:, 0] - reach, fine_pl[:, 0] + reach]
-    ys = [fine_p[..., 1], plans[..., 1], fine_pl[:, 1] - reach, fine_pl[:, 1] + reach]
-    xlim, ylim = _limits(xs, 0.5), _limits(ys, 0.5)
-    zlim = (-0.3, max(_limits([fine_p[..., 2], plans[..., 2]], 0.0)[1], h_s) * 1.08)
-
-    fig, (top, side) = plt.subplots(1, 2, figsize=(11.0, 5.0), width_ratios=(1.0, 1.25))
-    fig.subplots_adjust(left=0.06, right=0.98, bottom=0.2, top=0.88, wspace=0.2)
-    top.set(xlim=xlim, ylim=ylim, aspect="equal", xlabel="x (east) [m]", ylabel="y (north) [m]",
-            title="top view")
-    side.set(xlim=xlim, ylim=zlim, xlabel="x (east) [m]", ylabel="z [m]",
-             title="side view (funnel through the platform centre)")
-    for ax in (top, side):
-        ax.grid(alpha=0.3)
-    hull = Polygon(_hull(0, 0, 0, r_pl), closed=True, fc="0.85", ec="k", lw=1.0, zorder=1)
-    top.add_patch(hull)
-    deck = Circle((0, 0), r_pl, fc=_PLATFORM, alpha=0.2, ec=_PLATFORM, lw=1.5, zorder=2)
-    top.add_patch(deck)
-    deck_side, = side.plot([], [], color=_PLATFORM, lw=4, solid_capstyle="butt", zorder=2)
-    hull_side, = side.plot([], [], color="k", lw=2, zorder=1)
-    funnel, = side.plot([], [], color="0.4", lw=1.0, ls="-.", zorder=1)
-    rho = np.linspace(-(xlim[1] - xlim[0]), xlim[1] - xlim[0], 400)
-    art = []
-    for i in range(M):
-        col = _COLORS[i % len(_COLORS)]
-        a = {
-            "spot": top.plot([], [], color=col, marker="x", ms=6, ls="none", zorder=3)[0],
-            "spot_ring": Circle((0, 0), r_safe, fill=False, ec=col, lw=0.6, alpha=0.7),
-        }
-        top.add_patch(a["spot_ring"])
-        for view, ax in (("t", top), ("s", side)):
-            a[f"path_{view}"] = ax.plot([], [], color=col, lw=1.4, zorder=4)[0]
-            a[f"plan_{view}"] = ax.plot([], [], color=col, lw=1.0, ls="--", alpha=0.9,
-                                        zorder=4)[0]
-            a[f"pos_{view}"] = ax.plot([], [], color=col, marker="o", mec="k", mew=0.5, ms=7,
-                                       ls="none", zorder=5)[0]
-        art.append(a)
-    label = fig.text(0.5, 0.95, "", ha="center", va="center", fontsize=12)
-    handles = [Line2D([], [], color=_COLORS[i % len(_COLORS)], marker="o", label=names[i])
-               for i in range(M)]
-    handles += [Line2D([], [], color="0.3", ls="--", label="plan made at this step"),
-                Line2D([], [], color="0.3", marker="s", ls="none", label="landed"),
-                Line2D([], [], color=_PLATFORM, lw=4, label=f"platform (r = {r_pl:g} m)"),
-                Line2D([], [], color="0.4", ls="-.", label="funnel h_C = 0")]
-    fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 6), frameon=False,
-               fontsize=8)
-
-    def draw(k: int) -> None:
-        s = min(k // sub, S - 1)  # the plan on show was made at this control step
-        s_state = min(k // sub, landed.shape[0] - 1)
-        c = fine_pl[k]
-        psi = xl[s_state, 2]
-        hull.set_xy(_hull(c[0], c[1], psi, r_pl))
-        deck.set_center((c[0], c[1]))
-        deck_side.set_data([c[0] - r_pl, c[0] + r_pl], [0.0, 0.0])
-        hull_side.set_data([c[0] - 1.4 * r_pl, c[0] + 1.4 * r_pl], [-0.1, -0.1])
-        z_f = h_s / (1.0 + np.exp(-beta * (rho**2 - r_pl**2)))
-        funnel.set_data(c[0] + rho, z_f)
-        for i, a in enumerate(art):
-            a["spot"].set_data([c[0] + spots[i, 0]], [c[1] + spots[i, 1]])
-            a["spot_ring"].set_center((c[0] + spots[i, 0], c[1] + spots[i, 1]))
-            p = fine_p[: k + 1, i]
-            plan = plans[s, i, :, :3] if k < S * sub else np.full((1, 3), np.nan)
-            down = bool(landed[s_state, i])
-            for view, (u, v) in (("t", (0, 1)), ("s", (0, 2))):
-                a[f"path_{view}"].set_data(p[:, u], p[:, v])
-                a[f"plan_{view}"].set_data(plan[:, u], plan[:, v])
-                a[f"pos_{view}"].set_data([p[-1, u]], [p[-1, v]])
-                a[f"pos_{view}"].set_marker("s" if down else "o")
-        n_down = int(landed[s_state].sum())
-        label.set_text(f"step {k // sub}" + (f" + {k % sub}/{sub}" if k % sub else "")
-                       + f"   t = {fine_t[k]:.2f} s   (dt = {dt:g} s)   landed {n_down}/{M}")
-
+    scene = _Landing(rec)
     path = Path(path)
     writer = FFMpegWriter(fps=fps) if path.suffix == ".mp4" else PillowWriter(fps=fps)
     try:
         # grab_frame renders the figure once per frame (FuncAnimation.save would render twice)
-        with writer.saving(fig, str(path), dpi):
-            for k in frames:
-                draw(int(k))
+        with writer.saving(scene.fig, str(path), dpi):
+            for k in animation_frames(rec, frames_per_step):
+                scene.draw(int(k))
                 writer.grab_frame()
     finally:
-        plt.close(fig)
+        plt.close(scene.fig)
     return path
 
 

@@ -535,86 +535,96 @@ class EmulatedAutopilot:
         self._send(self.conn.mav.command_ack_send, cmd, result, 0, 0, src_sys, src_comp)
 
     def _do_command(self, cmd: int, p: list[float]) -> int:
+        """COMMAND_LONG / COMMAND_INT ``cmd`` with its 7 params: the MAV_RESULT to ack."""
         c = mav
-        q = self.quad
-        if cmd == c.MAV_CMD_COMPONENT_ARM_DISARM:
-            force = abs(p[1] - 21196.0) < 0.5
-            if p[0] > 0.5:
-                if self.armed:
-                    return c.MAV_RESULT_ACCEPTED
-                if self.mode not in ARMABLE_MODES and not force:
-                    self.statustext("Arm: Mode not armable", c.MAV_SEVERITY_WARNING)
-                    return c.MAV_RESULT_FAILED
-                self._arm()
-                return c.MAV_RESULT_ACCEPTED
-            if not self.armed:
-                return c.MAV_RESULT_ACCEPTED
-            if not q.landed and not force:
-                self.statustext("Disarm refused: flying", c.MAV_SEVERITY_WARNING)
-                return c.MAV_RESULT_DENIED
-            self._disarm()
+        done = {c.MAV_CMD_NAV_LAND: lambda: self._request_mode(LAND),
+                c.MAV_CMD_NAV_RETURN_TO_LAUNCH: lambda: self._request_mode(RTL),
+                c.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+                    lambda: self._send_by_id(c.MAVLINK_MSG_ID_AUTOPILOT_VERSION),
+                c.MAV_CMD_GET_HOME_POSITION: self._send_home,
+                c.MAV_CMD_DO_CHANGE_SPEED: lambda: None}.get(cmd)
+        if done is not None:  # carried out (or a no-op), and always acknowledged so
+            done()
             return c.MAV_RESULT_ACCEPTED
-        if cmd == c.MAV_CMD_DO_SET_MODE:
-            if int(p[0]) & c.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-                return self._request_mode(int(p[1]))
-            return c.MAV_RESULT_UNSUPPORTED
-        if cmd == c.MAV_CMD_NAV_TAKEOFF:
-            alt = float(p[6])
-            if self.mode != GUIDED or not self.armed or not q.landed:
-                self.statustext("Takeoff refused: need GUIDED, armed, landed",
-                                c.MAV_SEVERITY_WARNING)
+        handler = {c.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm,
+                   c.MAV_CMD_DO_SET_MODE: self._cmd_set_mode,
+                   c.MAV_CMD_NAV_TAKEOFF: self._cmd_takeoff,
+                   c.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
+                   c.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_set_interval,
+                   c.MAV_CMD_GET_MESSAGE_INTERVAL: self._cmd_get_interval}.get(cmd)
+        return c.MAV_RESULT_UNSUPPORTED if handler is None else handler(p)
+
+    def _cmd_arm(self, p: list[float]) -> int:
+        c = mav
+        force = abs(p[1] - 21196.0) < 0.5
+        if p[0] > 0.5:
+            if self.armed:
+                return c.MAV_RESULT_ACCEPTED
+            if self.mode not in ARMABLE_MODES and not force:
+                self.statustext("Arm: Mode not armable", c.MAV_SEVERITY_WARNING)
                 return c.MAV_RESULT_FAILED
-            alt_max = self.settings.fence_alt_max_m or 1000.0
-            if not (math.isfinite(alt) and 0.5 <= alt <= alt_max):
-                self.statustext("Takeoff refused: altitude out of range", c.MAV_SEVERITY_WARNING)
-                return c.MAV_RESULT_DENIED
-            x = q.state_enu()
-            self._takeoff_alt = alt
-            self._sp = None
-            self._sp_t = None
-            self._hold = np.array([x[0], x[1], q.surface_height(x[0], x[1])[0] + alt])
-            self._hold_yaw = float(x[Q_PSI])
-            self.statustext(f"Takeoff to {alt:.1f} m")
+            self._arm()
             return c.MAV_RESULT_ACCEPTED
-        if cmd == c.MAV_CMD_NAV_LAND:
-            self._request_mode(LAND)
+        if not self.armed:
             return c.MAV_RESULT_ACCEPTED
-        if cmd == c.MAV_CMD_NAV_RETURN_TO_LAUNCH:
-            self._request_mode(RTL)
-            return c.MAV_RESULT_ACCEPTED
-        if cmd == c.MAV_CMD_REQUEST_MESSAGE:
-            return c.MAV_RESULT_ACCEPTED if self._send_by_id(int(p[0])) \
-                else c.MAV_RESULT_UNSUPPORTED
-        if cmd == c.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-            self._send_by_id(c.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
-            return c.MAV_RESULT_ACCEPTED
-        if cmd == c.MAV_CMD_GET_HOME_POSITION:
-            self._send_home()
-            return c.MAV_RESULT_ACCEPTED
-        if cmd == c.MAV_CMD_SET_MESSAGE_INTERVAL:
-            mid, us = int(p[0]), float(p[1])
-            if not math.isfinite(us):
-                return c.MAV_RESULT_DENIED
-            if mid not in self._intervals:
-                return c.MAV_RESULT_UNSUPPORTED
-            if us < 0:
-                self._intervals[mid] = math.inf
-            elif us == 0:
-                self._intervals[mid] = 1.0 / self.settings.telemetry_hz
-            else:
-                self._intervals[mid] = max(us * 1e-6, 0.02)
-            self._next[mid] = self._t
-            self._due_t = -math.inf  # re-plan at the next control step
-            return c.MAV_RESULT_ACCEPTED
-        if cmd == c.MAV_CMD_GET_MESSAGE_INTERVAL:
-            mid = int(p[0])
-            iv = self._intervals.get(mid)
-            us = 0 if iv is None else (-1 if math.isinf(iv) else int(iv * 1e6))
-            self._send(self.conn.mav.message_interval_send, mid, us)
-            return c.MAV_RESULT_ACCEPTED
-        if cmd == c.MAV_CMD_DO_CHANGE_SPEED:
-            return c.MAV_RESULT_ACCEPTED
-        return c.MAV_RESULT_UNSUPPORTED
+        if not self.quad.landed and not force:
+            self.statustext("Disarm refused: flying", c.MAV_SEVERITY_WARNING)
+            return c.MAV_RESULT_DENIED
+        self._disarm()
+        return c.MAV_RESULT_ACCEPTED
+
+    def _cmd_set_mode(self, p: list[float]) -> int:
+        if int(p[0]) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return self._request_mode(int(p[1]))
+        return mav.MAV_RESULT_UNSUPPORTED
+
+    def _cmd_takeoff(self, p: list[float]) -> int:
+        c, q = mav, self.quad
+        alt = float(p[6])
+        if self.mode != GUIDED or not self.armed or not q.landed:
+            self.statustext("Takeoff refused: need GUIDED, armed, landed",
+                            c.MAV_SEVERITY_WARNING)
+            return c.MAV_RESULT_FAILED
+        alt_max = self.settings.fence_alt_max_m or 1000.0
+        if not (math.isfinite(alt) and 0.5 <= alt <= alt_max):
+            self.statustext("Takeoff refused: altitude out of range", c.MAV_SEVERITY_WARNING)
+            return c.MAV_RESULT_DENIED
+        x = q.state_enu()
+        self._takeoff_alt = alt
+        self._sp = None
+        self._sp_t = None
+        self._hold = np.array([x[0], x[1], q.surface_height(x[0], x[1])[0] + alt])
+        self._hold_yaw = float(x[Q_PSI])
+        self.statustext(f"Takeoff to {alt:.1f} m")
+        return c.MAV_RESULT_ACCEPTED
+
+    def _cmd_request_message(self, p: list[float]) -> int:
+        return mav.MAV_RESULT_ACCEPTED if self._send_by_id(int(p[0])) \
+            else mav.MAV_RESULT_UNSUPPORTED
+
+    def _cmd_set_interval(self, p: list[float]) -> int:
+        c = mav
+        mid, us = int(p[0]), float(p[1])
+        if not math.isfinite(us):
+            return c.MAV_RESULT_DENIED
+        if mid not in self._intervals:
+            return c.MAV_RESULT_UNSUPPORTED
+        if us < 0:
+            self._intervals[mid] = math.inf
+        elif us == 0:
+            self._intervals[mid] = 1.0 / self.settings.telemetry_hz
+        else:
+            self._intervals[mid] = max(us * 1e-6, 0.02)
+        self._next[mid] = self._t
+        self._due_t = -math.inf  # re-plan at the next control step
+        return c.MAV_RESULT_ACCEPTED
+
+    def _cmd_get_interval(self, p: list[float]) -> int:
+        mid = int(p[0])
+        iv = self._intervals.get(mid)
+        us = 0 if iv is None else (-1 if math.isinf(iv) else int(iv * 1e6))
+        self._send(self.conn.mav.message_interval_send, mid, us)
+        return mav.MAV_RESULT_ACCEPTED
 
     def _on_set_position_target_local_ned(self, msg: Any) -> None:
         self._position_target(msg)
