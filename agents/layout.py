@@ -15,6 +15,7 @@ __all__ = [
     "B_NU",
     "B_NX",
     "B_PSI",
+    "B_SURGE",
     "B_UV",
     "QATT",
     "QPOS",
@@ -53,6 +54,7 @@ BPOS = slice(0, 2)
 BETA = slice(0, 3)
 BNU = slice(3, 6)
 B_UV = slice(3, 5)  # surge and sway speed
+B_SURGE = 3
 B_PSI = 2
 B_NX = 6
 B_NU = 2

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from agents.collection import PLAN_DIMS, ReceivedPlan
-from agents.layout import Group
+from agents.layout import B_UV, BPOS, QPOS, QVEL, Group
 from agents.wire.errors import WireError, check_name, check_names
 
 __all__ = [
@@ -123,11 +123,11 @@ def _state_rows(states: np.ndarray, kind: str, what: str, lim: Limits) -> None:
     """Range checks on (..., n) plan/truth states of ``kind`` (finiteness checked before):
     a follower row is [p(3), v(3), ...], a leader row [x, y, psi, u, v, r]."""
     if kind == "follower":
-        _pos(states[..., 0:3], what, lim)
-        _speed(states[..., 3:6], what, lim)
+        _pos(states[..., QPOS], what, lim)
+        _speed(states[..., QVEL], what, lim)
     else:
-        _pos(states[..., 0:2], what, lim)
-        _speed(states[..., 3:5], what, lim)
+        _pos(states[..., BPOS], what, lim)
+        _speed(states[..., B_UV], what, lim)
 
 
 def _int_range(x: int, what: str) -> None:

@@ -17,6 +17,7 @@ from collections import defaultdict, deque
 import numpy as np
 
 from agents import wire
+from agents.layout import QPOS
 
 __all__ = ["WINDOW", "StatusBoard", "main"]
 
@@ -55,7 +56,7 @@ class StatusBoard:
             if isinstance(msg, wire.Manifest) and h.sender == wire.WORLD:
                 self.step = max(self.step or 0, h.step)
             elif isinstance(msg, wire.Truth):
-                self.pos[wire.process_of(key)] = msg.state[:3] if msg.agent_kind == \
+                self.pos[wire.process_of(key)] = msg.state[QPOS] if msg.agent_kind == \
                     "follower" else np.array([msg.state[0], msg.state[1], 0.0])
             elif isinstance(msg, wire.Status):
                 self.status[h.sender] = msg

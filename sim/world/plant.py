@@ -10,6 +10,7 @@ import numpy as np
 
 from agents import models
 from agents.config import Config
+from agents.layout import B_SURGE, Q_VZ, Q_Z, QVEL_XY
 from agents.rendezvous import follower_names, start_positions
 from sim.world.sensors import Measurements, Sweep
 
@@ -45,8 +46,8 @@ class World:
         self.names = follower_names(sc.followers)
         self.qp, self.bp = models.QuadParams(), models.BoatParams()
         self.xl = np.zeros(models.B_NX)
-        self.xl[2] = cfg.leader.heading
-        self.xl[3] = cfg.leader.speed
+        self.xl[models.B_PSI] = cfg.leader.heading
+        self.xl[B_SURGE] = cfg.leader.speed
         self.x = np.zeros((sc.followers, models.Q_NX))
         self.x[:, models.QPOS] = start_positions(cfg)
         self.t = 0.0
@@ -104,7 +105,7 @@ class World:
         for k in range(n, 0, -1):
             self.t = t0 - k / pr.meas_rate
             self.xl = xl0.copy()
-            self.xl[0:2] = xl0[0:2] + vw * (self.t - t0)
+            self.xl[models.BPOS] = xl0[models.BPOS] + vw * (self.t - t0)
             meas.extend(self.measure(observers))
         self.x, self.xl, self.t = x0, xl0, t0
         return meas
@@ -126,7 +127,7 @@ class World:
             wb = self.boat_dist.advance(h)
             xl0 = self.xl
             self.xl = models.rk4_np(models.boat_rhs_np, xl0, u_leader, h, self.bp)
-            self.xl[0:2] += wb * h  # current drift: a bounded world-frame velocity
+            self.xl[models.BPOS] += wb * h  # current drift: a bounded world-frame velocity
             wq = self.quad_dist.advance(h)  # (M, 3), in follower order
             flying = [i for i in range(len(self.names)) if i not in self.landed_offset]
             if flying:  # every flying follower in one RK4 step (the model is elementwise)
@@ -134,12 +135,12 @@ class World:
                 xf = models.rk4_np(models.quad_rhs_np, self.x[flying].T, u, h, self.qp).T
                 xf[:, models.QPOS] += 0.5 * wq[flying] * h * h
                 xf[:, models.QVEL] += wq[flying] * h
-                xf[:, 2] = np.maximum(xf[:, 2], 0.0)  # the sea (or deck) is a floor
+                xf[:, Q_Z] = np.maximum(xf[:, Q_Z], 0.0)  # the sea (or deck) is a floor
                 self.x[flying] = xf
             for i, off in self.landed_offset.items():
                 self.x[i, models.QPOS] = self.platform_centre() + off
-                self.x[i, 3:5] = models.boat_world_velocity(self.xl)
-                self.x[i, 5:] = 0.0
+                self.x[i, QVEL_XY] = models.boat_world_velocity(self.xl)
+                self.x[i, Q_VZ:] = 0.0  # no vertical speed, level
             self.t = (self.step_index + (s + 1) / self.sub) * dt
             fine_p[s] = self.x[:, models.QPOS]
             fine_pl[s] = self.platform_centre()

@@ -24,6 +24,8 @@ from pathlib import Path
 import jsbsim
 import numpy as np
 
+from agents.layout import Q_PSI, Q_Z, QATT, QPOS, QVEL
+
 FT = 0.3048  # m per ft
 LBF = 4.4482216152605  # N per lbf
 LBFFT = LBF * FT  # N m per lbf ft
@@ -33,9 +35,6 @@ WGS84_E2 = 6.69437999014e-3
 AIRCRAFT_ROOT = Path(__file__).resolve().parent
 AIRCRAFT_NAME = "quad_f450"
 
-POS = slice(0, 3)
-VEL = slice(3, 6)
-ATT = slice(6, 9)
 
 
 @dataclass(frozen=True)
@@ -264,7 +263,7 @@ class JSBSimQuad:
 
     def rotation(self) -> np.ndarray:
         """Body FLU -> ENU rotation matrix (3,3)."""
-        return euler_enu_to_rot(*self._x[ATT])
+        return euler_enu_to_rot(*self._x[QATT])
 
     def surface_height(self, x: float, y: float) -> tuple[float, bool]:
         """Height of whatever is below (x, y) and whether it is the deck."""
@@ -281,7 +280,7 @@ class JSBSimQuad:
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(w))):
             raise ValueError("teleport state must be finite")
         h, deck = self.surface_height(x[0], x[1])
-        if x[2] <= h + 1e-6:
+        if x[Q_Z] <= h + 1e-6:
             self._land_on(x, h, deck)
         else:
             self._contact = _Contact(landed=False, since_s=self._t)
@@ -318,7 +317,7 @@ class JSBSimQuad:
             node.set_double_value(t / LBF)
         nodes[4].set_double_value(self._yaw_moment(thrust) / LBFFT)
         c = self.params.drag_n_per_mps
-        ve, vn, vu = self._x[3:6].tolist()
+        ve, vn, vu = self._x[QVEL].tolist()
         we, wn, wu = self._wind_l
         de = -c * (ve - we)
         dn = -c * (vn - wn)
@@ -349,8 +348,8 @@ class JSBSimQuad:
         x[0] += v[0] * self.dt
         x[1] += v[1] * self.dt
         h, deck = self.surface_height(x[0], x[1])
-        x[2] = h
-        x[3:6] = v if deck else 0.0
+        x[Q_Z] = h
+        x[QVEL] = v if deck else 0.0
         x[6] = x[7] = 0.0
         self._rates[:] = 0.0
         self._contact.on_deck = deck
@@ -363,8 +362,8 @@ class JSBSimQuad:
 
     def _land_on(self, x: np.ndarray, h: float, deck: bool) -> None:
         x = x.copy()
-        x[2] = h
-        x[3:6] = np.array(self.deck.vel_enu) if (deck and self.deck is not None) else 0.0
+        x[Q_Z] = h
+        x[QVEL] = np.array(self.deck.vel_enu) if (deck and self.deck is not None) else 0.0
         x[6] = x[7] = 0.0
         self._x = x
         self._rates = np.zeros(3)
@@ -372,7 +371,7 @@ class JSBSimQuad:
 
     def _init_fdm(self, x: np.ndarray, w: np.ndarray) -> None:
         f = self._fdm
-        lat, lon, alt = self.home.to_geodetic(x[POS])
+        lat, lon, alt = self.home.to_geodetic(x[QPOS])
         f["ic/lat-geod-deg"] = lat
         f["ic/long-gc-deg"] = lon
         f["ic/h-sl-ft"] = alt / FT
@@ -382,7 +381,7 @@ class JSBSimQuad:
         f["ic/vd-fps"] = -x[5] / FT
         f["ic/phi-rad"] = x[6]
         f["ic/theta-rad"] = -x[7]
-        f["ic/psi-true-rad"] = (math.pi / 2.0 - x[8]) % (2.0 * math.pi)
+        f["ic/psi-true-rad"] = (math.pi / 2.0 - x[Q_PSI]) % (2.0 * math.pi)
         f["ic/p-rad_sec"] = w[0]
         f["ic/q-rad_sec"] = -w[1]
         f["ic/r-rad_sec"] = -w[2]
@@ -421,9 +420,6 @@ class JSBSimQuad:
 
 
 __all__ = [
-    "ATT",
-    "POS",
-    "VEL",
     "AirframeParams",
     "Deck",
     "Home",
