@@ -26,6 +26,8 @@ the keys whose segment names a subject (truth, measurements, the clock). Pure.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from agents.wire.errors import RUN_RE, WireError, check_name, check_run
 
 __all__ = [
@@ -82,52 +84,34 @@ def _n(name: str) -> str:
 # ----------------------------------------------------------------------------- concrete keys
 
 
-def key_traj(run: str, agent: str) -> str:
-    return _key(check_run(run), "traj", _n(agent))
+def _named(section: str) -> Callable[[str, str], str]:
+    """The builder of ``rdv/<run>/<section>/<name>``, the key of one agent or process."""
+    def key(run: str, name: str) -> str:
+        return _key(check_run(run), section, _n(name))
+
+    key.__name__ = key.__qualname__ = f"key_{section}"
+    return key
+
+
+key_traj = _named("traj")            # (run, agent) -> its published plan
+key_setpoint = _named("setpoint")    # (run, agent) -> its setpoint for the bridge
+key_input = _named("input")          # (run, agent) -> the input it applies
+key_status = _named("status")        # (run, agent) -> its last step, for live views
+key_telemetry = _named("telemetry")  # (run, agent) -> its vehicle's telemetry (the bridge)
+key_meas = _named("meas")            # (run, observer) -> the measurements it made
+key_truth = _named("truth")          # (run, agent) -> its true state (the world)
+key_manifest = _named("manifest")    # (run, process) -> its manifests (world, shaper)
+key_ack = _named("ack")              # (run, process) -> its StepAck
+key_alive = _named("alive")          # (run, process) -> its liveliness token
 
 
 def key_link(run: str, dst: str, src: str) -> str:
+    """The copy of ``src``'s plan the shaper delivers to ``dst``."""
     return _key(check_run(run), "link", _n(dst), _n(src), "traj")
-
-
-def key_setpoint(run: str, agent: str) -> str:
-    return _key(check_run(run), "setpoint", _n(agent))
-
-
-def key_input(run: str, agent: str) -> str:
-    return _key(check_run(run), "input", _n(agent))
-
-
-def key_status(run: str, agent: str) -> str:
-    return _key(check_run(run), "status", _n(agent))
-
-
-def key_telemetry(run: str, agent: str) -> str:
-    return _key(check_run(run), "telemetry", _n(agent))
-
-
-def key_meas(run: str, observer: str) -> str:
-    return _key(check_run(run), "meas", _n(observer))
-
-
-def key_truth(run: str, agent: str) -> str:
-    return _key(check_run(run), "truth", _n(agent))
 
 
 def key_clock(run: str) -> str:
     return _key(check_run(run), "clock")
-
-
-def key_manifest(run: str, process: str) -> str:
-    return _key(check_run(run), "manifest", _n(process))
-
-
-def key_ack(run: str, process: str) -> str:
-    return _key(check_run(run), "ack", _n(process))
-
-
-def key_alive(run: str, process: str) -> str:
-    return _key(check_run(run), "alive", _n(process))
 
 
 def key_shaper_config(run: str) -> str:
@@ -144,9 +128,20 @@ def key_mavlink(run: str, agent: str, msg_name: str) -> str:
 # ----------------------------------------------------------------------------- expressions
 
 
-def any_traj(run: str) -> str:
-    """Every agent's published plan."""
-    return _key(check_run(run), "traj", "*")
+def _every(section: str) -> Callable[[str], str]:
+    """The builder of ``rdv/<run>/<section>/*``: that key of every agent or process."""
+    def expr(run: str) -> str:
+        return _key(check_run(run), section, "*")
+
+    expr.__name__ = expr.__qualname__ = f"any_{section}"
+    return expr
+
+
+any_traj = _every("traj")    # every agent's published plan
+any_input = _every("input")  # every agent's input
+any_truth = _every("truth")  # every agent's true state
+any_status = _every("status")  # every agent's status
+any_alive = _every("alive")  # every process's liveliness token
 
 
 def links_to(run: str, dst: str) -> str:
@@ -157,23 +152,6 @@ def links_to(run: str, dst: str) -> str:
 def any_link(run: str) -> str:
     """Every plan copy the shaper delivers."""
     return _key(check_run(run), "link", "*", "*", "traj")
-
-
-def any_input(run: str) -> str:
-    return _key(check_run(run), "input", "*")
-
-
-def any_truth(run: str) -> str:
-    return _key(check_run(run), "truth", "*")
-
-
-def any_status(run: str) -> str:
-    return _key(check_run(run), "status", "*")
-
-
-def any_alive(run: str) -> str:
-    """Every process's liveliness token."""
-    return _key(check_run(run), "alive", "*")
 
 
 def run_keys(run: str) -> str:

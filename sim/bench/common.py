@@ -1,18 +1,15 @@
 """What every benchmark (and the campaigns that measure processes) shares: the machine the
-figures were measured on, how they are written, and how a started process is measured and
-stopped."""
+figures were measured on, how they are written, and how much memory a process holds."""
 
 from __future__ import annotations
 
 import json
 import os
 import platform
-import signal
-import subprocess
 import time
 from pathlib import Path
 
-__all__ = ["machine", "rss_kb", "stop_process", "write_figures"]
+__all__ = ["machine", "rss_kb", "write_figures"]
 
 
 def machine() -> dict:
@@ -28,17 +25,6 @@ def write_figures(res: dict, md: str, out: Path) -> None:
     out.with_suffix(".md").write_text(md + "\n")
     print(md)
     print(f"written {out} and {out.with_suffix('.md')}")
-
-
-def stop_process(p: subprocess.Popen) -> None:
-    """SIGTERM a process group started by us, SIGKILL after 10 s; reaped either way."""
-    if p.poll() is None:
-        os.killpg(p.pid, signal.SIGTERM)
-        try:
-            p.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
 
 
 def rss_kb(pid: int) -> int | None:

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from agents import wire
-from sim.bench.common import stop_process
+from sim.runtime.launch import stop_group
 
 __all__ = ["codec_us", "latency", "main", "multi_vs_inproc", "realtime"]
 
@@ -113,7 +113,7 @@ def latency(config: str, work: Path, n: int = 1000, rate_hz: float = 200.0) -> d
                         tok.undeclare()
     finally:
         for p in reversed(procs):
-            stop_process(p)
+            stop_group(p, 10.0)
     return out
 
 

@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from agents import wire
-from sim.bench.common import machine, rss_kb, stop_process, write_figures
+from sim.bench.common import machine, rss_kb, write_figures
+from sim.runtime.launch import stop_group
 
 __all__ = ["FLEETS", "ROOT", "TARGETS", "bench", "main", "markdown", "measure"]
 
@@ -66,7 +67,7 @@ def measure(config: str, agent: str, repeats: int, hold_s: float = 2.0) -> dict:
                 rss_up.append(rss[0])
                 rss_max.append(max(rss))
             finally:
-                stop_process(p)
+                stop_group(p, 10.0)
     return {"startup_s": {"median": float(np.median(startup)), "max": float(max(startup)),
                           "all": [round(v, 3) for v in startup]},
             "rss_mb_at_up": float(np.median(rss_up)), "rss_mb_max": float(max(rss_max))}

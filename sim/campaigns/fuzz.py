@@ -159,20 +159,11 @@ def campaign(cfg, config_args: list[str], out: Path, n_messages: int, seed: int 
     """Run the scenario through processes under fire; return the account (also written to
     out/fuzz.json). The run is slowed down where needed so that `n_messages` fit in it."""
     from agents.bus import free_port, open_client
-    from sim.runtime.launch import launch
+    from sim.runtime.launch import launch_in_thread
     from sim.runtime.runner import run_inproc
 
     port, run = free_port(), f"fuzz{os.getpid()}"
-    box: dict = {}
-
-    def target() -> None:
-        try:
-            box["res"] = launch(cfg, config_args, out, run=run, port=port, timeout_s=timeout_s)
-        except Exception as exc:  # reported below
-            box["err"] = exc
-
-    th = threading.Thread(target=target)
-    th.start()
+    th, box = launch_in_thread(cfg, config_args, out, run, port, timeout_s)
     fz = Fuzzer(run, seed)
     rss: dict[str, list[int]] = defaultdict(list)
     t0 = time.monotonic()

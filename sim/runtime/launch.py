@@ -28,9 +28,8 @@ from sim.runtime.sim_record import CHECKPOINT
 
 log = logging.getLogger(__name__)
 
-__all__ = [
-    "END_GRACE_S", "LaunchError", "Supervisor", "free_udp_base", "launch", "launch_in_thread",
-]
+__all__ = ["END_GRACE_S", "LaunchError", "Supervisor", "free_udp_base", "launch",
+           "launch_in_thread", "stop_group"]
 
 
 END_GRACE_S = 15.0  # after the sim has ended the run, how long the others have to stop
@@ -101,6 +100,20 @@ def _precompile() -> None:
     root = Path(__file__).resolve().parents[2]
     for pkg in _PACKAGES:  # failures (an unwritable tree) are reported by the return value
         compileall.compile_dir(root / pkg, quiet=2)
+
+
+def stop_group(p: subprocess.Popen, timeout_s: float, signal_first: bool = True) -> bool:
+    """Stop a process group started by us: SIGTERM (unless told already), SIGKILL after
+    ``timeout_s``; reaped either way. True when it ended on the SIGTERM."""
+    if signal_first and p.poll() is None:
+        os.killpg(p.pid, signal.SIGTERM)
+    try:
+        p.wait(timeout=timeout_s)
+        return True
+    except subprocess.TimeoutExpired:
+        os.killpg(p.pid, signal.SIGKILL)
+        p.wait()
+        return False
 
 
 class Supervisor:
@@ -195,15 +208,8 @@ class Supervisor:
         bridge = self.procs.get(wire.BRIDGE)
         if bridge is None or bridge.poll() is not None:
             return
-        os.killpg(bridge.pid, signal.SIGTERM)
-        try:
-            bridge.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            os.killpg(bridge.pid, signal.SIGKILL)
-            bridge.wait()
-        else:
-            if bridge.returncode in (0, -signal.SIGTERM):
-                bridge.returncode = 0
+        if stop_group(bridge, 5.0) and bridge.returncode in (0, -signal.SIGTERM):
+            bridge.returncode = 0
 
     def report(self) -> None:
         """Raise LaunchError if a process the run cannot lose failed; tell the user of the
@@ -221,15 +227,11 @@ class Supervisor:
         (self.work / "restarts.json").write_text(json.dumps(self.lives))
 
     def close(self) -> None:
-        for p in self.procs.values():
+        for p in self.procs.values():  # every one told first, then each waited for
             if p.poll() is None:
                 os.killpg(p.pid, signal.SIGTERM)
         for p in self.procs.values():
-            try:
-                p.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait()
+            stop_group(p, 5.0, signal_first=False)
         for f in self._logs:
             f.close()
 
