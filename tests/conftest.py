@@ -1,4 +1,7 @@
-"""Shared fixtures of the tests."""
+"""Shared fixtures of the tests, and each test's marker from its folder: unit (one process, no
+sockets), processes (real processes, Zenoh and MAVLink on loopback, lockstep), realtime (the
+wall clock: rates, deadlines, a SITL-paced autopilot), runs (whole scenarios, in one process
+and through processes). `slow` marks the long campaigns; the default run leaves them out."""
 
 from __future__ import annotations
 
@@ -10,6 +13,14 @@ import pytest
 from agents.config import Config, load_config
 
 PAPER = Path(__file__).resolve().parents[1] / "config" / "paper.toml"
+FOLDERS = ("unit", "processes", "realtime", "runs")  # each is a marker too
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        folder = Path(str(item.fspath)).parent.name
+        if folder in FOLDERS:
+            item.add_marker(getattr(pytest.mark, folder))
 
 
 @pytest.fixture(scope="session")

@@ -226,7 +226,7 @@ def _router_client(port: int):
 
 
 def _process_row(ctx: Context, row: str, seed: int, out: Path) -> dict:
-    """One fault row through real processes (as tests/scenario/test_faults_runtime.py)."""
+    """One fault row through real processes (as tests/runs/test_faults_runtime.py)."""
     m, res, replies = run_row_processes(ctx.config, row, seed, out, tuple(ctx.overrides),
                                         run=f"rel{row.split('_')[0]}s{seed}p{os.getpid()}")
     live = row == LIVE
@@ -396,7 +396,7 @@ KNOWN_LIMITS = (
 
 def _kill_run(ctx: Context, fault: ProcessFault, step: int, out: Path) -> tuple[Any, dict, int]:
     """One run through processes with `fault` applied at `step` (as
-    tests/integration/test_runtime.py); returns the launch result, the metrics and the
+    tests/processes/test_runtime.py); returns the launch result, the metrics and the
     step the signal was sent at."""
     from agents.bus import free_port
     from agents.config import load_config

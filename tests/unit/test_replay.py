@@ -53,6 +53,9 @@ def test_animation_frames() -> None:
 def test_replay_redraws_every_plot_and_the_movie(run_dir: Path, tmp_path: Path) -> None:
     out = tmp_path / "replay"
     t0 = time.perf_counter()
+    replay(run_dir, tmp_path / "plots_only", animation=False)
+    plots_s = time.perf_counter() - t0  # this machine's pace, now: the yardstick
+    t0 = time.perf_counter()
     paths = replay(run_dir, out, frames_per_step=1)
     elapsed = time.perf_counter() - t0
     assert [p.name for p in paths] == [*PLOTS, "landing.gif"]
@@ -69,7 +72,8 @@ def test_replay_redraws_every_plot_and_the_movie(run_dir: Path, tmp_path: Path) 
         middle = np.asarray(gif.convert("RGB"))
         gif.seek(gif.n_frames - 1)
         assert not np.array_equal(middle, np.asarray(gif.convert("RGB")))  # it moves
-    assert elapsed < 60.0
+    # the movie's artists are made once and only moved: its frames cost a few plots' worth
+    assert elapsed < 10.0 * plots_s, (elapsed, plots_s)
 
 
 def test_no_animation_writes_only_the_plots(run_dir: Path, tmp_path: Path,

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support import BIND_TOL, constraint_points, constraint_times
 
 from agents import models
 from agents.config import load_config
@@ -28,23 +29,6 @@ from agents.rendezvous import follower_reference
 from sim.runtime.runner import run_inproc
 
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
-BIND_TOL = 0.02  # m: a constraint within this of its radius counts as binding
-
-
-def _taus(ocp: FollowerOCP) -> np.ndarray:
-    return ocp.cfg.scenario.dt * (np.arange(ocp.N)[:, None] + np.asarray(ocp.fractions)[None])
-
-
-def _points(ocp: FollowerOCP, states: np.ndarray) -> np.ndarray:
-    """The OCP's constraint points of a plan (N, nf, 3): Taylor points inside every step."""
-    dt = ocp.cfg.scenario.dt
-    pts = np.empty((ocp.N, len(ocp.fractions), 3))
-    for f, fr in enumerate(ocp.fractions):
-        if fr == 1.0:
-            pts[:, f] = states[1:, models.QPOS]
-        else:
-            pts[:, f] = states[:-1, models.QPOS] + fr * dt * states[:-1, models.QVEL]
-    return pts
 
 
 def _inside(lo, hi, pts, tol=1e-6) -> bool:
@@ -99,8 +83,8 @@ def test_reach_box_holds_every_extreme_solve(cfg, ocp0, seed):
     ocp0.reset_warm_start()
     sol = ocp0.solve(x0, xref, centre, np.zeros((0, N, 2, 3)), np.zeros((0, N, 2)))
     assert sol.ok, sol.solver_status
-    lo, hi = reach_box(x0, cfg, _taus(ocp0).ravel())
-    assert _inside(lo, hi, _points(ocp0, sol.states), tol=0.02)
+    lo, hi = reach_box(x0, cfg, constraint_times(ocp0).ravel())
+    assert _inside(lo, hi, constraint_points(ocp0, sol.states), tol=0.02)
     # and the box is not loose by orders of magnitude: the solve reaches a good part of it
     moved = np.abs(sol.states[-1, :3] - x0[:3]).max()
     assert moved > 0.4 * np.abs(np.r_[hi[-1] - x0[:3], x0[:3] - lo[-1]]).max()
@@ -146,8 +130,8 @@ def test_selection_never_drops_a_binding_constraint(recorded):
     assert len(solves) > 100
     binding = kept = 0
     for x, nb_pos, nb_rad, ocp, plan in solves:
-        lo, hi = reach_box(x, cfg, _taus(ocp).ravel())
-        pts = _points(ocp, plan)
+        lo, hi = reach_box(x, cfg, constraint_times(ocp).ravel())
+        pts = constraint_points(ocp, plan)
         assert _inside(lo, hi, pts, tol=0.02)
         gaps = neighbour_gaps(lo, hi, nb_pos, nb_rad, cfg.safety.c_z)
         chosen, _ = select_neighbours(gaps, 0)
@@ -233,55 +217,3 @@ def test_all_fit_keeps_the_full_problem(default_cfg):
     assert default_cfg.safety.neighbour_slots >= default_cfg.scenario.followers - 1
 
 
-class _RankRecording(FollowerAgent):
-    """A follower that keeps, for every step solved on its K nearest neighbours, the numbers
-    of the relevant ones it left out and the plan it flew."""
-
-    log: list
-
-    def step(self, t, x):
-        escalated = self.selection.escalated
-        out = super().step(t, x)
-        rest = getattr(self, "_last_rest", None)
-        if rest is not None and out.mode in ("optimal", "acceptable"):
-            nb_pos, nb_rad, _ = self._nb
-            self.log.append((rest, nb_pos[rest], nb_rad[rest], out.plan,
-                             self.selection.escalated > escalated))
-        self._last_rest = None
-        return out
-
-    def _select(self, t, x, nb_pos, nb_rad):
-        res = super()._select(t, x, nb_pos, nb_rad)
-        self._last_rest = None if res[4] is None else res[4][0]
-        return res
-
-
-def test_ranked_slots_never_leave_out_a_binding_constraint():
-    """12 followers (seed 0): near the deck more neighbours can bind than there are slots, and
-    the K nearest the previous plan are constrained. Every plan flown from such a step keeps
-    every left-out neighbour's constraints, at the OCP's own constraint points, clear of
-    binding: none of them would have been active in the full problem. A step whose plan came
-    too near one is solved again on the full problem (escalated)."""
-    cfg = load_config(PAPER.parent / "scale12.toml", seed=0)
-    agents: list[_RankRecording] = []
-
-    def make(c, name, spot, neighbours):
-        agents.append(_RankRecording(c, name, spot, neighbours))
-        agents[-1].log = []
-        return agents[-1]
-
-    run_inproc(cfg, make_follower=make)
-    ranked = sum(a.selection.ranked for a in agents)
-    assert ranked > 50  # the rule is exercised, and it replaces most full-size solves
-    assert sum(a.selection.grown for a in agents) < ranked
-    checked = 0
-    C = np.array([1.0, 1.0, cfg.safety.c_z])
-    for a in agents:
-        for rest, nb_pos, nb_rad, plan, escalated in a.log:
-            if escalated:
-                continue  # flown from the full problem: every relevant neighbour was in it
-            pts = _points(a.ocp, plan)
-            dist = np.linalg.norm(C * (pts[None] - nb_pos), axis=-1)
-            assert np.all((nb_rad == 0) | (dist >= nb_rad + BIND_TOL)), (a.name, rest)
-            checked += len(rest)
-    assert checked > 100

@@ -255,11 +255,17 @@ def test_reason_oversized():
 
 
 def test_huge_array_header_rejected_quickly():
+    genuine = w.encode(samples()[0])
+    t0 = time.perf_counter()
+    for _ in range(20):
+        w.decode(genuine)
+    decode_s = (time.perf_counter() - t0) / 20  # a genuine message's decode, here and now
     for prefix in (b"\xdd", b"\xdf", b"\xc6", b"\xdb"):  # array32, map32, bin32, str32
         data = prefix + (2**31).to_bytes(4, "big")
         t0 = time.perf_counter()
         assert reason(data) == "malformed"
-        assert time.perf_counter() - t0 < 0.1
+        # refused before anything of its announced 2**31 entries is made (that takes seconds)
+        assert time.perf_counter() - t0 < 1000 * decode_s
     # nested inside a valid-looking map
     data = b"\x83\xa1k\xa4traj\xa1h\xdd" + (2**31).to_bytes(4, "big")
     assert reason(data) == "malformed"

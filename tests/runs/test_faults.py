@@ -1,7 +1,7 @@
 """Fault injection on the network, in one process: every run lands all followers or ends in a
 safe hold, and never comes closer than 0.95 R or below the funnel by more than 5 cm.
 
-The rows are in sim/faults.py; tests/scenario/test_faults_runtime.py runs them through real
+The rows are in sim/faults.py; tests/runs/test_faults_runtime.py runs them through real
 processes. CI runs seeds 0-1 of every row; `pytest -m slow` runs seeds 2-9 as well.
 """
 

@@ -296,7 +296,8 @@ def test_stream_staleness_rejects_and_telemetry() -> None:
             for v, f in zip(vehicles, followers, strict=True):
                 window = v.targets_between(t0, t1)
                 rate = len(window) / (t1 - t0)
-                assert 16.0 <= rate <= 24.0, f"sysid {v.sysid}: {rate:.1f} Hz"
+                assert 0.8 * settings.rate_hz <= rate <= 1.2 * settings.rate_hz, \
+                    f"sysid {v.sysid}: {rate:.1f} Hz"
                 m = window[-1]
                 assert m.coordinate_frame == 1 and m.type_mask == 0x0800
                 assert m.target_system == v.sysid
@@ -357,7 +358,8 @@ def test_stream_staleness_rejects_and_telemetry() -> None:
     assert s2["stale_events"] == 1 and s1["stale_events"] == 0
     assert s1["setpoints_forwarded"] > s1["setpoints_received"]
     assert s1["mavlink_sent"]["HEARTBEAT"] >= 3
-    assert s1["telemetry_published"] > 10 and s1["last_telemetry_age_s"] < 1.0
+    # the fake vehicle streams at 20 Hz: its newest sample is a few periods old at most
+    assert s1["telemetry_published"] > 10 and s1["last_telemetry_age_s"] < 20 / 20.0
     ms = 1e3 * np.asarray(lat)
     print(f"\nlatency put->vehicle ms: median {np.median(ms):.2f} "
           f"p99 {np.percentile(ms, 99):.2f} max {ms.max():.2f} (n={len(ms)})")

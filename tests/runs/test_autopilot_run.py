@@ -1,8 +1,9 @@
 """The autopilot plant end to end through real processes: sim (the emulated autopilots on
 JSBSim), shaper, bridge and seven agents over Zenoh and MAVLink/UDP on loopback, in lockstep
-(and once on the realtime clock).
+(its run on the realtime clock is in tests/realtime/test_wallclock_runs.py).
 
-CI runs seed 0 on both clocks and the fault cases; `pytest -m slow` adds seeds 1 and 2.
+CI runs seed 0 and the fault cases; `pytest -m slow` adds seeds 1 and 2 and the run whose every
+solve fails (about 5 minutes: each step waits out the targets that never come).
 """
 
 from __future__ import annotations
@@ -23,15 +24,8 @@ from agents.config import load_config
 from sim.analysis.metrics import compute_metrics
 from sim.cli.main import main
 from sim.runtime.launch import launch
+from support import autopilot_run
 
-CONFIG = Path(__file__).resolve().parents[2] / "config" / "autopilot.toml"
-
-
-def _run(seed: int, out: Path, sets: tuple[str, ...] = ()):
-    cfg = load_config(CONFIG, list(sets), seed=seed)
-    args = [str(CONFIG), "--seed", str(seed)] + [a for s in sets for a in ("--set", s)]
-    res = launch(cfg, args, out, timeout_s=400, step_timeout_s=200)
-    return cfg, res, compute_metrics(res.record, cfg.to_dict(), res.messages)
 
 
 def _check_landing(cfg, res, m) -> None:
@@ -50,7 +44,7 @@ def _check_landing(cfg, res, m) -> None:
 
 
 def test_autopilot_plant_lands_the_paper_scenario(tmp_path) -> None:
-    cfg, res, m = _run(0, tmp_path / "run")
+    cfg, res, m = autopilot_run(0, tmp_path / "run")
     _check_landing(cfg, res, m)
     # landed vehicles are carried by the deck: their last state is on it, near their spot
     x, xl = res.record["x"][-1], res.record["xl"][-1]
@@ -64,22 +58,8 @@ def test_autopilot_plant_lands_the_paper_scenario(tmp_path) -> None:
     strict=True, reason="measured: min pair distance 0.874 m < 0.9 R (f4/f5 crossing; the "
     "OCP's collision slacks open up against the tracking gap), see docs/AUTOPILOT.md"))))
 def test_autopilot_plant_lands_other_seeds(seed: int, tmp_path) -> None:
-    cfg, res, m = _run(seed, tmp_path / "run")
+    cfg, res, m = autopilot_run(seed, tmp_path / "run")
     _check_landing(cfg, res, m)
-
-
-def test_autopilot_plant_lands_on_the_realtime_clock(tmp_path) -> None:
-    """On the wall clock the emulated autopilots fly their timed targets as in lockstep,
-    each solve starts from the step boundary's telemetry sample, and a failed solve is
-    retried while a retry still ends before the deadline. Before (targets chased a step
-    ahead, no retry past 30 ms): 0.44-0.73 m, 10-15 fallbacks, two not landed."""
-    cfg, res, m = _run(0, tmp_path / "run", ("runtime.clock='realtime'", "scenario.max_steps=50"))
-    assert m["all_landed"], {n: a["landed"] for n, a in m["agents"].items()}
-    # lockstep keeps 0.912 m; on two shared cores the wall clock has come to 0.872-0.912 m
-    assert m["min_pair_distance_m"] >= 0.8 * cfg.safety.R, m["min_pair_distance_m"]
-    assert max(a["landing_error_m"] for a in m["agents"].values()) <= 0.25
-    assert m["solver_failures"] <= 5, m["modes"]
-    assert res.runtime["missed_deadlines"] <= 0.05 * 7 * m["steps"]  # a loaded machine
 
 
 def test_inproc_refuses_the_autopilot_plant(tmp_path, capsys) -> None:
@@ -170,6 +150,7 @@ def test_killing_one_follower_its_stream_stops_and_its_vehicle_fails_safe(tmp_pa
     assert m["min_pair_distance_m"] >= 0.9 * cfg.safety.R
 
 
+@pytest.mark.slow
 def test_when_every_solve_fails_setpoints_stop_and_the_autopilots_fail_safe(tmp_path) -> None:
     """The fallback ladder to its last rung: every solve fails (injected), each follower
     brakes, and after solver.max_fallback_steps fallbacks in a row it withholds its
@@ -178,7 +159,7 @@ def test_when_every_solve_fails_setpoints_stop_and_the_autopilots_fail_safe(tmp_
     limit, steps = 5, 30
     sets = (f"scenario.max_steps={steps}", "solver.inject_failures=1.0",
             f"solver.max_fallback_steps={limit}")
-    cfg, res, m = _run(0, tmp_path / "run", sets)
+    cfg, res, m = autopilot_run(0, tmp_path / "run", sets)
     modes = res.record["modes"]
     assert np.all(np.isin(modes, ["fallback_shifted", "fallback_brake", "fallback_iterate"]))
     ap = res.runtime["autopilot"]["vehicles"]

@@ -1,191 +1,20 @@
-"""Emulated autopilots over real MAVLink on 127.0.0.1: pymavlink and MAVSDK as clients."""
+"""Emulated autopilots over real MAVLink on 127.0.0.1, their time driven by the test (lockstep):
+pymavlink and MAVSDK requests as a client sends them. The autopilots at wall-clock pace are in
+tests/realtime/test_wallclock_autopilot.py."""
 
 from __future__ import annotations
 
 import math
-import os
-import signal
-import socket
-import subprocess
-import sys
-import threading
-import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import pytest
-from pymavlink import mavutil
-from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+from support import POS_YAW_MASK, VEL_MASK, gcs_heartbeat, mav, mavlink_client, target_ned
 
 from agents.bus import free_port
 from agents.config import AutopilotCfg
-from sim.world.autopilot import BRAKE, GUIDED, LAND, AutopilotFleet
-
-mav = mavlink2
-POS_MASK = 0x0DF8  # position only, yaw ignored (REFERENCE §5)
-POS_YAW_MASK = 0x09F8  # position + yaw
-VEL_MASK = 0x0DC7  # velocity only
-
-
-def _client(port: int, key: bytes | None = None) -> Any:
-    """A pymavlink GCS link speaking MAVLink 2 (bound per connection, not process-wide)."""
-    c = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255,
-                                   source_component=190)
-    c.mav = mavlink2.MAVLink(c, srcSystem=255, srcComponent=190)
-    c.WIRE_PROTOCOL_VERSION = "2.0"
-    c.first_byte = False
-    if key is not None:
-        c.setup_signing(key, sign_outgoing=True)
-    return c
-
-
-def _gcs_heartbeat(c: Any) -> None:
-    c.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
-
-
-def _target_ned(c: Any, north: float, east: float, down: float, mask: int = POS_MASK,
-                frame: int = mav.MAV_FRAME_LOCAL_NED, sysid: int = 1, **kw: float) -> None:
-    c.mav.set_position_target_local_ned_send(
-        0, sysid, 1, frame, mask, north, east, down, kw.get("vn", 0.0), kw.get("ve", 0.0),
-        kw.get("vd", 0.0), 0.0, 0.0, 0.0, kw.get("yaw", 0.0), 0.0)
-
-
-@contextmanager
-def served_fleet(n: int, settings: AutopilotCfg) -> Iterator[AutopilotFleet]:
-    """A fleet driven at real-time pace by a background thread."""
-    port = free_port()
-    fleet = AutopilotFleet(n, port, settings)
-    stop = threading.Event()
-
-    def loop() -> None:
-        t0 = time.monotonic()
-        sim_t = 0.0
-        while not stop.is_set():
-            fleet.poll()
-            lag = time.monotonic() - t0 - sim_t
-            if lag > 0.005:
-                step = min(lag, 0.05)
-                fleet.advance(step)
-                sim_t += step
-            else:
-                time.sleep(0.002)
-
-    th = threading.Thread(target=loop, daemon=True)
-    th.start()
-    try:
-        yield fleet
-    finally:
-        stop.set()
-        th.join(timeout=5.0)
-        fleet.close()
-
-
-class Pump:
-    """Reads a client's messages while keeping a GCS heartbeat (1 Hz) and an optional
-    setpoint stream (10 Hz) going, as a ground station would."""
-
-    def __init__(self, c: Any) -> None:
-        self.c = c
-        self.setpoint: Callable[[], None] | None = None
-        self.heartbeat = True
-        self.last: dict[str, Any] = {}
-        self.texts: list[tuple[float, str]] = []
-        self._hb_t = 0.0
-        self._sp_t = 0.0
-
-    def until(self, cond: Callable[[Pump], bool], timeout_s: float, what: str) -> float:
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < timeout_s:
-            now = time.monotonic()
-            if self.heartbeat and now - self._hb_t > 1.0:
-                _gcs_heartbeat(self.c)
-                self._hb_t = now
-            if self.setpoint is not None and now - self._sp_t > 0.1:
-                self.setpoint()
-                self._sp_t = now
-            m = self.c.recv_match(blocking=True, timeout=0.02)
-            while m is not None:
-                self.last[m.get_type()] = m
-                if m.get_type() == "STATUSTEXT":
-                    self.texts.append((time.monotonic(), m.text))
-                m = self.c.recv_match(blocking=False)
-            if cond(self):
-                return time.monotonic()
-        raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-
-    def ack(self, command: int, timeout_s: float = 3.0) -> int:
-        self.last.pop("COMMAND_ACK", None)
-        self.until(lambda p: "COMMAND_ACK" in p.last
-                   and p.last["COMMAND_ACK"].command == command, timeout_s, f"ACK {command}")
-        return int(self.last["COMMAND_ACK"].result)
-
-    def mode(self) -> int:
-        hb = self.last.get("HEARTBEAT")
-        return -1 if hb is None else int(hb.custom_mode)
-
-    def ned(self) -> np.ndarray:
-        m = self.last["LOCAL_POSITION_NED"]
-        return np.array([m.x, m.y, m.z])
-
-
-def test_pymavlink_guided_flight_refusal_and_setpoint_loss_failsafe() -> None:
-    settings = AutopilotCfg(telemetry_hz=20.0)
-    with served_fleet(2, settings) as fleet:
-        c = _client(fleet.ports[1])  # the second vehicle: sysid 2
-        try:
-            _gcs_heartbeat(c)
-            hb = c.wait_heartbeat(timeout=5)
-            assert hb is not None and c.target_system == 2
-            assert hb.type == mav.MAV_TYPE_QUADROTOR
-            assert hb.autopilot == mav.MAV_AUTOPILOT_ARDUPILOTMEGA
-            mapping = c.mode_mapping()
-            assert mapping["GUIDED"] == 4 and mapping["BRAKE"] == 17 and mapping["LAND"] == 9
-            p = Pump(c)
-            c.set_mode("GUIDED")
-            assert p.ack(mav.MAV_CMD_DO_SET_MODE) == mav.MAV_RESULT_ACCEPTED
-            c.arducopter_arm()
-            assert p.ack(mav.MAV_CMD_COMPONENT_ARM_DISARM) == mav.MAV_RESULT_ACCEPTED
-            p.until(lambda p: p.mode() == GUIDED and p.last["HEARTBEAT"].base_mode
-                    & mav.MAV_MODE_FLAG_SAFETY_ARMED, 3.0, "armed GUIDED heartbeat")
-            assert p.last["HEARTBEAT"].base_mode & mav.MAV_MODE_FLAG_GUIDED_ENABLED
-            c.mav.command_long_send(2, 1, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 5.0)
-            assert p.ack(mav.MAV_CMD_NAV_TAKEOFF) == mav.MAV_RESULT_ACCEPTED
-            start = fleet.vehicles[1].state_enu()[0:3]  # spawned 3 m east of the origin
-            p.until(lambda p: "LOCAL_POSITION_NED" in p.last and p.ned()[2] < -4.8, 12.0,
-                    "takeoff to 5 m")
-            assert p.last["EXTENDED_SYS_STATE"].landed_state in (
-                mav.MAV_LANDED_STATE_IN_AIR, mav.MAV_LANDED_STATE_TAKEOFF)
-
-            goal = np.array([4.0, start[0] + 2.0, -6.0])  # north, east, down
-            p.setpoint = lambda: _target_ned(c, *goal, sysid=2)
-            p.until(lambda p: np.linalg.norm(p.ned() - goal) < 0.2, 12.0, "reach the target")
-            ap = fleet.vehicles[1]
-            np.testing.assert_allclose(ap.state_enu()[0:3], [goal[1], goal[0], -goal[2]],
-                                       atol=0.2)
-            # Not a number and an unsupported frame: both dropped, neither moves the vehicle.
-            _target_ned(c, math.nan, 0.0, -6.0, sysid=2)
-            _target_ned(c, 0.0, 0.0, -6.0, frame=mav.MAV_FRAME_BODY_NED, sysid=2)
-            p.until(lambda p: any("frame" in t for _, t in p.texts), 3.0, "refusal STATUSTEXT")
-            assert ap.counters.setpoints_refused >= 1
-            assert ap.counters.setpoints_invalid >= 1
-            assert np.linalg.norm(p.ned() - goal) < 0.2
-
-            p.setpoint = None
-            t_stop = time.monotonic()
-            t_brake = p.until(lambda p: p.mode() == BRAKE, 3.0, "BRAKE after setpoint loss")
-            assert 0.8 <= t_brake - t_stop <= 1.5
-            p.until(lambda p: any("setpoint lost" in t for _, t in p.texts), 1.0,
-                    "the failsafe STATUSTEXT")
-            held = p.ned()
-            t_land = p.until(lambda p: p.mode() == LAND, 4.0, "LAND after the brake hold")
-            assert 1.5 <= t_land - t_brake <= 3.0
-            assert np.linalg.norm(held[0:2] - goal[0:2]) < 0.3
-            p.until(lambda p: p.ned()[2] > -5.5, 3.0, "descending")
-            assert fleet.vehicles[0].counters.setpoints_accepted == 0  # the other vehicle
-        finally:
-            c.close()
+from sim.world.autopilot import GUIDED, LAND, AutopilotFleet
 
 
 def _lockstep(fleet: AutopilotFleet, c: Any, seconds: float,
@@ -214,38 +43,38 @@ def _takeoff_lockstep(fleet: AutopilotFleet, c: Any, alt: float = 5.0) -> None:
                             mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED, 0, 0, 0, 0, 0)
     c.mav.command_long_send(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
     c.mav.command_long_send(1, 1, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, alt)
-    msgs = _lockstep(fleet, c, 6.0, lambda _t: _gcs_heartbeat(c))
+    msgs = _lockstep(fleet, c, 6.0, lambda _t: gcs_heartbeat(c))
     assert _acks(msgs, mav.MAV_CMD_NAV_TAKEOFF) == [mav.MAV_RESULT_ACCEPTED]
     assert fleet.vehicles[0].state_enu()[2] == pytest.approx(alt, abs=0.2)
 
 
 def test_type_masks_velocity_target_and_mode_gating_lockstep() -> None:
     with AutopilotFleet(1, free_port()) as fleet:
-        c = _client(fleet.ports[0])
+        c = mavlink_client(fleet.ports[0])
         try:
             ap = fleet.vehicles[0]
-            _target_ned(c, 1.0, 1.0, -3.0)  # not GUIDED yet: ignored, as ArduCopter
+            target_ned(c, 1.0, 1.0, -3.0)  # not GUIDED yet: ignored, as ArduCopter
             _lockstep(fleet, c, 0.1)
             assert ap.counters.setpoints_ignored_mode == 1
             _takeoff_lockstep(fleet, c)
 
             def vel(_t: float) -> None:
-                _gcs_heartbeat(c)
-                _target_ned(c, 0.0, 0.0, 0.0, mask=VEL_MASK, vn=1.0, ve=-0.5, vd=0.0)
+                gcs_heartbeat(c)
+                target_ned(c, 0.0, 0.0, 0.0, mask=VEL_MASK, vn=1.0, ve=-0.5, vd=0.0)
 
             _lockstep(fleet, c, 3.0, vel)
             v = ap.state_enu()[3:6]
             np.testing.assert_allclose(v, [-0.5, 1.0, 0.0], atol=0.05)  # ENU
             for bad in (0x0DFC, 0x0FFF, 0x0C00 | 0x0200):  # partial group, nothing, force
-                _target_ned(c, 0.0, 0.0, -5.0, mask=bad)
-            _target_ned(c, 0.0, 0.0, 1e9)  # absurdly far
+                target_ned(c, 0.0, 0.0, -5.0, mask=bad)
+            target_ned(c, 0.0, 0.0, 1e9)  # absurdly far
             _lockstep(fleet, c, 0.1, vel)
             assert ap.counters.setpoints_refused == 3
             assert ap.counters.setpoints_invalid == 1
 
             def pos_yaw(_t: float) -> None:
-                _gcs_heartbeat(c)
-                _target_ned(c, 2.0, 1.0, -4.0, mask=POS_YAW_MASK, yaw=math.pi / 2)  # face east
+                gcs_heartbeat(c)
+                target_ned(c, 2.0, 1.0, -4.0, mask=POS_YAW_MASK, yaw=math.pi / 2)  # face east
 
             _lockstep(fleet, c, 6.0, pos_yaw)
             x = ap.state_enu()
@@ -258,7 +87,7 @@ def test_type_masks_velocity_target_and_mode_gating_lockstep() -> None:
 def test_gcs_heartbeat_loss_and_geofence_land_lockstep() -> None:
     settings = AutopilotCfg(gcs_timeout_s=1.0, fence_alt_max_m=8.0)
     with AutopilotFleet(1, free_port(), settings) as fleet:
-        c = _client(fleet.ports[0])
+        c = mavlink_client(fleet.ports[0])
         try:
             ap = fleet.vehicles[0]
             _takeoff_lockstep(fleet, c)
@@ -275,9 +104,9 @@ def test_gcs_heartbeat_loss_and_geofence_land_lockstep() -> None:
             _takeoff_lockstep(fleet, c)
 
             def climb(t: float) -> None:
-                _target_ned(c, 0.0, 3.0, -10.0)
+                target_ned(c, 0.0, 3.0, -10.0)
                 if t % 1.0 < 0.02:
-                    _gcs_heartbeat(c)
+                    gcs_heartbeat(c)
 
             msgs = _lockstep(fleet, c, 4.0, climb)
             texts = [m.text for m in msgs if m.get_type() == "STATUSTEXT"]
@@ -291,7 +120,7 @@ def test_gcs_heartbeat_loss_and_geofence_land_lockstep() -> None:
 def test_land_on_moving_deck_is_carried_lockstep() -> None:
     """GUIDED follow of a deck at 1 m/s, descent onto it, disarm: carried by the deck."""
     with AutopilotFleet(1, free_port()) as fleet:
-        c = _client(fleet.ports[0])
+        c = mavlink_client(fleet.ports[0])
         try:
             ap = fleet.vehicles[0]
             _takeoff_lockstep(fleet, c, alt=4.0)
@@ -305,9 +134,9 @@ def test_land_on_moving_deck_is_carried_lockstep() -> None:
                 clock["t"] += 0.02
                 ctr = centre()
                 fleet.set_deck(1.0, deck_v, ctr, 1.5)
-                _gcs_heartbeat(c)
+                gcs_heartbeat(c)
                 z = max(3.0 - 0.5 * (_t if descend else 0.0), 0.8)  # ENU, ends below the deck
-                _target_ned(c, ctr[1], ctr[0], -z, mask=0x0DC0, vn=0.0, ve=1.0,
+                target_ned(c, ctr[1], ctr[0], -z, mask=0x0DC0, vn=0.0, ve=1.0,
                             vd=0.5 if descend and z > 0.8 else 0.0)
 
             _lockstep(fleet, c, 8.0, follow)
@@ -321,7 +150,7 @@ def test_land_on_moving_deck_is_carried_lockstep() -> None:
             def deck_only(_t: float) -> None:
                 clock["t"] += 0.02
                 fleet.set_deck(1.0, deck_v, centre(), 1.5)
-                _gcs_heartbeat(c)
+                gcs_heartbeat(c)
 
             msgs = _lockstep(fleet, c, 0.5, deck_only)
             assert _acks(msgs, mav.MAV_CMD_COMPONENT_ARM_DISARM) == [mav.MAV_RESULT_ACCEPTED]
@@ -339,14 +168,14 @@ def test_land_on_moving_deck_is_carried_lockstep() -> None:
 
 def test_rtl_returns_home_and_lands_lockstep() -> None:
     with AutopilotFleet(1, free_port(), AutopilotCfg(rtl_alt_m=6.0)) as fleet:
-        c = _client(fleet.ports[0])
+        c = mavlink_client(fleet.ports[0])
         try:
             ap = fleet.vehicles[0]
             _takeoff_lockstep(fleet, c, alt=4.0)
 
             def away(_t: float) -> None:
-                _gcs_heartbeat(c)
-                _target_ned(c, 8.0, -6.0, -4.0)
+                gcs_heartbeat(c)
+                target_ned(c, 8.0, -6.0, -4.0)
 
             _lockstep(fleet, c, 6.0, away)
             np.testing.assert_allclose(ap.state_enu()[0:3], [-6.0, 8.0, 4.0], atol=0.1)
@@ -355,7 +184,7 @@ def test_rtl_returns_home_and_lands_lockstep() -> None:
             tops = []
 
             def home(_t: float) -> None:
-                _gcs_heartbeat(c)
+                gcs_heartbeat(c)
                 tops.append(ap.state_enu()[2])
 
             msgs = _lockstep(fleet, c, 30.0, home)
@@ -369,7 +198,7 @@ def test_rtl_returns_home_and_lands_lockstep() -> None:
 
 def test_malformed_requests_never_stop_the_vehicle_lockstep() -> None:
     with AutopilotFleet(1, free_port()) as fleet:
-        c = _client(fleet.ports[0])
+        c = mavlink_client(fleet.ports[0])
         try:
             ap = fleet.vehicles[0]
             nan = math.nan
@@ -379,7 +208,7 @@ def test_malformed_requests_never_stop_the_vehicle_lockstep() -> None:
             c.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, nan, nan, 0, 0, 0, 0, 0)
             c.mav.param_set_send(1, 1, b"FS_GCS_TIMEOUT", nan, mav.MAV_PARAM_TYPE_REAL32)
             for _ in range(20):
-                _target_ned(c, 0.0, 0.0, -5.0, frame=mav.MAV_FRAME_GLOBAL)
+                target_ned(c, 0.0, 0.0, -5.0, frame=mav.MAV_FRAME_GLOBAL)
             msgs = _lockstep(fleet, c, 1.0)
             assert len([m for m in msgs if m.get_type() == "COMMAND_ACK"]) == 3
             assert ap.settings.gcs_timeout_s == 5.0
@@ -396,9 +225,9 @@ def test_signing_rejects_unsigned_and_accepts_signed() -> None:
     key = bytes(range(32))
     with AutopilotFleet(1, free_port(), signing_key=key) as fleet:
         ap = fleet.vehicles[0]
-        unsigned = _client(fleet.ports[0])
-        signed = _client(fleet.ports[0], key)
-        forger = _client(fleet.ports[0], bytes(32))
+        unsigned = mavlink_client(fleet.ports[0])
+        signed = mavlink_client(fleet.ports[0], key)
+        forger = mavlink_client(fleet.ports[0], bytes(32))
         try:
             unsigned.mav.command_long_send(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0,
                                            0, 0, 0, 0, 0)
@@ -432,7 +261,7 @@ def test_signing_rejects_unsigned_and_accepts_signed() -> None:
 def test_mavsdk_requests_are_answered() -> None:
     """What a MAVSDK-like client asks at connection: every COMMAND_LONG gets an ACK."""
     with AutopilotFleet(1, free_port()) as fleet:
-        c = _client(fleet.ports[0])
+        c = mavlink_client(fleet.ports[0])
         try:
             for cmd, p1 in ((mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION),
                             (mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_HOME_POSITION),
@@ -467,92 +296,6 @@ def test_settings_are_validated() -> None:
         assert fleet.vehicles[1].settings is slow and fleet.vehicles[1].sysid == 2
 
 
-@contextmanager
-def autopilot_process(n: int = 1) -> Iterator[tuple[int, subprocess.Popen[str]]]:
-    port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "sim.runtime.autopilotd", "--vehicles", str(n),
-                             "--base-port", str(port)], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-    try:
-        yield port, proc
-    finally:
-        if proc.poll() is None:
-            os.kill(proc.pid, signal.SIGINT)
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                os.kill(proc.pid, signal.SIGKILL)
-                proc.wait(timeout=5)
-        if proc.stdout is not None:
-            proc.stdout.close()
-
-
-def test_autopilot_main_serves_and_exits_cleanly_on_sigterm() -> None:
-    with autopilot_process(2) as (port, proc):
-        c = _client(port + 10)
-        try:
-            hb = None
-            t0 = time.monotonic()
-            while hb is None and time.monotonic() - t0 < 15.0:
-                _gcs_heartbeat(c)  # until the process listens and knows where to reply
-                hb = c.wait_heartbeat(timeout=0.5)
-            assert hb is not None and c.target_system == 2
-        finally:
-            c.close()
-        os.kill(proc.pid, signal.SIGTERM)
-        assert proc.wait(timeout=10) == 0
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", port))  # the port was released
-
-
-def test_mavsdk_arm_takeoff_offboard_position_and_land() -> None:
-    mavsdk = pytest.importorskip("mavsdk")
-    from mavsdk.plugins.action import Action
-    from mavsdk.plugins.offboard import Offboard, PositionNedYaw
-    from mavsdk.plugins.telemetry import FlightMode, Telemetry
-
-    def wait(cond: Callable[[], bool], timeout_s: float, what: str) -> None:
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < timeout_s:
-            if cond():
-                return
-            time.sleep(0.1)
-        raise AssertionError(f"timed out waiting for {what}")
-
-    with autopilot_process(1) as (port, _proc):
-        cfg = mavsdk.Configuration.create_with_component_type(mavsdk.ComponentType.GROUND_STATION)
-        with mavsdk.Mavsdk(cfg) as m:
-            assert m.add_any_connection(f"udpout://127.0.0.1:{port}") == \
-                mavsdk.ConnectionResult.SUCCESS
-            system = m.first_autopilot(20.0)
-            assert system is not None
-            tel, act, off = Telemetry(system), Action(system), Offboard(system)
-            wait(lambda: tel.position().latitude_deg == pytest.approx(43.0, abs=1e-6), 10.0,
-                 "a global position")
-            assert not tel.armed()
-            act.set_takeoff_altitude(4.0)
-            act.arm()
-            wait(tel.armed, 5.0, "armed")
-            act.takeoff()
-            wait(lambda: tel.position().relative_altitude_m > 3.8, 15.0, "takeoff to 4 m")
-            off.set_position_ned(PositionNedYaw(3.0, 2.0, -4.0, 0.0))
-            off.start()
-            wait(lambda: tel.flight_mode() == FlightMode.OFFBOARD, 5.0, "GUIDED (offboard)")
-
-            def near() -> bool:
-                p = tel.position_velocity_ned().position
-                return math.dist((p.north_m, p.east_m, p.down_m), (3.0, 2.0, -4.0)) < 0.2
-
-            wait(near, 15.0, "the offboard position")
-            off.stop()
-            act.land()
-            wait(lambda: tel.flight_mode() == FlightMode.LAND, 5.0, "LAND")
-            wait(lambda: not tel.armed(), 20.0, "landed and disarmed")
-            p = tel.position_velocity_ned().position
-            assert abs(p.down_m) < 0.05
-            assert math.dist((p.north_m, p.east_m), (3.0, 2.0)) < 0.3
-
-
 def test_airborne_start_timed_targets_and_motor_cut_on_deck_lockstep() -> None:
     """The autopilot plant's start (armed, GUIDED, hovering), a timed target (time_boot_ms =
     when it is due, flown back along its velocity until then), and a cut on the deck."""
@@ -561,9 +304,9 @@ def test_airborne_start_timed_targets_and_motor_cut_on_deck_lockstep() -> None:
                         timed_targets=True) as fleet:
         ap = fleet.vehicles[0]
         assert ap.armed and ap.mode == GUIDED and not ap.landed
-        c = _client(fleet.ports[0])
+        c = mavlink_client(fleet.ports[0])
         try:
-            _lockstep(fleet, c, 1.0, lambda _t: _gcs_heartbeat(c))
+            _lockstep(fleet, c, 1.0, lambda _t: gcs_heartbeat(c))
             np.testing.assert_allclose(ap.state_enu()[0:3], start, atol=0.05)  # hovers
             # a target due 1 s ahead, moving east at 1 m/s: at its due time the vehicle is
             # there, not 1 m ahead of the trajectory through it
@@ -571,7 +314,7 @@ def test_airborne_start_timed_targets_and_motor_cut_on_deck_lockstep() -> None:
             c.mav.set_position_target_local_ned_send(
                 due_ms, 1, 1, mav.MAV_FRAME_LOCAL_NED, 0x0DC0, 0.0, 1.0, -3.0, 0.0, 1.0, 0.0,
                 0.0, 0.0, 0.0, 0.0, 0.0)
-            _lockstep(fleet, c, 1.0, lambda _t: _gcs_heartbeat(c))
+            _lockstep(fleet, c, 1.0, lambda _t: gcs_heartbeat(c))
             assert ap.last_target_ms == due_ms
             x = ap.state_enu()
             # (from rest it is still catching up the 1 m/s: untimed, it would be ~1 m ahead)

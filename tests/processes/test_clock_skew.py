@@ -39,6 +39,7 @@ from sim.world.autopilot import EmulatedAutopilot
 KEY = bytes(range(32))
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
 ENV = CLOCK_OFFSET_ENV
+ACK_S = 0.5  # the link's command timeout: the start-up and the heal are counted in it
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -67,7 +68,7 @@ def _fly(monkeypatch: pytest.MonkeyPatch, bridge_skew: float, ap_skew: float,
     link = VehicleLink(f"udpout:127.0.0.1:{ap.port}", 1, signing_key=KEY, name="v1")
     monkeypatch.delenv(ENV)
     status = VehicleStatus("emulator")
-    machine = Startup(link, status, BridgeCfg(takeoff=False, ack_timeout_s=0.5))
+    machine = Startup(link, status, BridgeCfg(takeoff=False, ack_timeout_s=ACK_S))
     target = PositionTargetNED(0, 1, 0x0DF8, 0.0, 2.0, -5.0, 0.0, 0.0, 0.0,  # 2 m east
                                0.0, 0.0, 0.0, 0.0, 0.0)
     out: dict = {"telemetry": 0, "t_first_target": None}
@@ -144,7 +145,7 @@ def test_signed_link_with_a_skewed_clock_heals_and_reports_it(monkeypatch, caplo
         assert 1 <= r["ap_rejected"] <= 5, r
     else:
         assert r["ap_rejected"] == 0, r
-    assert r["t_first_target"] is not None and r["t_first_target"] < 5.0, r
+    assert r["t_first_target"] is not None and r["t_first_target"] < 10 * ACK_S, r
     # the skew is reported: one warning per side that saw an offset above 0.25 s
     def warned(who: str, offset: float) -> bool:
         return any(rec.getMessage().startswith(who) and abs(_logged_offset(rec) - offset) <= 0.2
@@ -154,7 +155,7 @@ def test_signed_link_with_a_skewed_clock_heals_and_reports_it(monkeypatch, caplo
     if rel < 0:  # the bridge (behind) saw the autopilot ahead
         assert warned("v1:", -rel), [rec.getMessage() for rec in warn]
     if rel < -60:
-        assert healed and r["heal_ms"] < 3000.0, r
+        assert healed and r["heal_ms"] < 6e3 * ACK_S, r
 
 
 def test_a_restarted_bridge_behind_a_running_autopilot_heals(monkeypatch):
@@ -177,7 +178,7 @@ def test_a_restarted_bridge_behind_a_running_autopilot_heals(monkeypatch):
         assert abs(r["link_offset"] - 90.0) <= 0.2, r
     assert abs(first["ap_offset"] + 90.0) <= 0.2, first
     assert 1 <= rejected <= 5 and 1 <= second["ap_rejected"] - rejected <= 5, second
-    assert second["t_first_target"] < 3.0, second
+    assert second["t_first_target"] < 6 * ACK_S, second
 
 
 def test_the_signing_clock_follows_the_skewed_wall_clock(monkeypatch):

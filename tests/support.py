@@ -1,0 +1,73 @@
+"""What tests in several folders share: a MAVLink ground station of the tests' own (a pymavlink
+client, its heartbeat and position targets), a run of the autopilot plant through processes
+with its metrics, and the OCP's constraint points of a plan."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from agents import models
+from agents.config import load_config
+from agents.ocp import FollowerOCP
+from sim.analysis.metrics import compute_metrics
+from sim.runtime.launch import launch
+
+mav = mavlink2
+POS_MASK = 0x0DF8  # position only, yaw ignored (REFERENCE §5)
+POS_YAW_MASK = 0x09F8  # position + yaw
+VEL_MASK = 0x0DC7  # velocity only
+BIND_TOL = 0.02  # m: a constraint within this of its radius counts as binding
+AUTOPILOT_CONFIG = Path(__file__).resolve().parents[1] / "config" / "autopilot.toml"
+
+
+def mavlink_client(port: int, key: bytes | None = None) -> Any:
+    """A pymavlink GCS link speaking MAVLink 2 (bound per connection, not process-wide)."""
+    c = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255,
+                                   source_component=190)
+    c.mav = mavlink2.MAVLink(c, srcSystem=255, srcComponent=190)
+    c.WIRE_PROTOCOL_VERSION = "2.0"
+    c.first_byte = False
+    if key is not None:
+        c.setup_signing(key, sign_outgoing=True)
+    return c
+
+
+def gcs_heartbeat(c: Any) -> None:
+    c.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+
+
+def target_ned(c: Any, north: float, east: float, down: float, mask: int = POS_MASK,
+                frame: int = mav.MAV_FRAME_LOCAL_NED, sysid: int = 1, **kw: float) -> None:
+    c.mav.set_position_target_local_ned_send(
+        0, sysid, 1, frame, mask, north, east, down, kw.get("vn", 0.0), kw.get("ve", 0.0),
+        kw.get("vd", 0.0), 0.0, 0.0, 0.0, kw.get("yaw", 0.0), 0.0)
+
+
+def autopilot_run(seed: int, out: Path, sets: tuple[str, ...] = ()):
+    """The autopilot plant's run of ``seed`` through processes: (config, result, metrics)."""
+    cfg = load_config(AUTOPILOT_CONFIG, list(sets), seed=seed)
+    args = [str(AUTOPILOT_CONFIG), "--seed", str(seed)] + [a for s in sets for a in ("--set", s)]
+    res = launch(cfg, args, out, timeout_s=400, step_timeout_s=200)
+    return cfg, res, compute_metrics(res.record, cfg.to_dict(), res.messages)
+
+
+def constraint_times(ocp: FollowerOCP) -> np.ndarray:
+    """The times of the OCP's constraint points after its step 0 (N, nf), s."""
+    return ocp.cfg.scenario.dt * (np.arange(ocp.N)[:, None] + np.asarray(ocp.fractions)[None])
+
+
+def constraint_points(ocp: FollowerOCP, states: np.ndarray) -> np.ndarray:
+    """The OCP's constraint points of a plan (N, nf, 3): Taylor points inside every step."""
+    dt = ocp.cfg.scenario.dt
+    pts = np.empty((ocp.N, len(ocp.fractions), 3))
+    for f, fr in enumerate(ocp.fractions):
+        if fr == 1.0:
+            pts[:, f] = states[1:, models.QPOS]
+        else:
+            pts[:, f] = states[:-1, models.QPOS] + fr * dt * states[:-1, models.QVEL]
+    return pts
