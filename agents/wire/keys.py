@@ -1,6 +1,6 @@
 """The key space of a run: every Zenoh key a process of the project puts, subscribes or
 watches is built here, every received key is parsed here, and what each process may put on
-is allotted here (the router's access control is derived from it, agents/security.py).
+is allotted here (the router's access control is derived from it, agents/runtime/security.py).
 
 Keys (``run`` and every name must match :data:`RUN_RE` / :data:`NAME_RE`)::
 

@@ -73,7 +73,10 @@ def _fleets(p: argparse.ArgumentParser) -> None:
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
-    bench = sub.add_parser("bench", help=f"a benchmark: {', '.join(WHATS)}")
+    bench = sub.add_parser("bench", help=f"a benchmark: {', '.join(WHATS)}",
+                           description="One benchmark by name. The earlier spellings "
+                           "(rdv bench-scale ..., and rdv bench with options only for the "
+                           "solve benchmark) are the same commands.")
     what = bench.add_subparsers(dest="what", required=True, metavar="WHAT")
     b = what.add_parser("solve", help="solve-time benchmark: default solver vs ipopt")
     add_config_args(b)

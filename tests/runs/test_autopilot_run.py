@@ -24,8 +24,7 @@ from agents.config import load_config
 from sim.analysis.metrics import compute_metrics
 from sim.cli.main import main
 from sim.runtime.launch import launch
-from support import autopilot_run
-
+from support import AUTOPILOT_CONFIG, autopilot_run
 
 
 def _check_landing(cfg, res, m) -> None:
@@ -63,7 +62,7 @@ def test_autopilot_plant_lands_other_seeds(seed: int, tmp_path) -> None:
 
 
 def test_inproc_refuses_the_autopilot_plant(tmp_path, capsys) -> None:
-    assert main(["run", str(CONFIG), "--inproc", "--out", str(tmp_path), "-q"]) == 2
+    assert main(["run", str(AUTOPILOT_CONFIG), "--inproc", "--out", str(tmp_path), "-q"]) == 2
     assert "plant.kind=autopilot needs the multi-process run" in capsys.readouterr().err
 
 
@@ -103,8 +102,8 @@ def test_killing_the_bridge_mid_descent_every_vehicle_fails_safe(tmp_path) -> No
     """SIGKILL the bridge at step 10 (t = 2 s, followers near 6 m): each flying vehicle enters
     BRAKE within setpoint_timeout + 0.5 s of simulated time, then LAND; none flies away."""
     sets = ("scenario.max_steps=32",)
-    cfg = load_config(CONFIG, list(sets), seed=0)
-    args = [str(CONFIG), "--seed", "0", "--set", sets[0]]
+    cfg = load_config(AUTOPILOT_CONFIG, list(sets), seed=0)
+    args = [str(AUTOPILOT_CONFIG), "--seed", "0", "--set", sets[0]]
     res, killed_at = _kill_during(cfg, args, tmp_path / "run", "kbridge", "bridge", 10)
     assert wire.BRIDGE in res.dead and killed_at <= res.dead[wire.BRIDGE] <= killed_at + 2
     dt, timeout = cfg.scenario.dt, cfg.autopilot.setpoint_timeout_s
@@ -133,8 +132,8 @@ def test_killing_one_follower_its_stream_stops_and_its_vehicle_fails_safe(tmp_pa
     """SIGKILL f3 at step 8: the bridge stops forwarding its setpoints within two stream
     periods, its vehicle brakes then lands, and the other five land."""
     sets = ("scenario.max_steps=45",)
-    cfg = load_config(CONFIG, list(sets), seed=0)
-    args = [str(CONFIG), "--seed", "0", "--set", sets[0]]
+    cfg = load_config(AUTOPILOT_CONFIG, list(sets), seed=0)
+    args = [str(AUTOPILOT_CONFIG), "--seed", "0", "--set", sets[0]]
     res, killed_at = _kill_during(cfg, args, tmp_path / "run", "kf3", "f3", 8)
     assert set(res.dead) == {"f3"} and killed_at <= res.dead["f3"] <= killed_at + 2
     v = res.runtime["autopilot"]["vehicles"]["f3"]

@@ -1,16 +1,20 @@
 """The house keeps its written rules: every import between packages is one docs/ARCHITECTURE.md
 allows, no modules import each other in a circle, pyproject.toml lists every package, and
-each public name is listed once, in the `__all__` of the module that defines it."""
+each public name is listed once, in the `__all__` of the module that defines it, and every hop
+of the document's two walks names a function or class its module defines."""
 
 from __future__ import annotations
 
 import ast
+import dataclasses
 import re
 import tomllib
 from collections.abc import Iterable
 from pathlib import Path
 
 import pytest
+
+from agents.config import Config
 
 ROOT = Path(__file__).resolve().parents[2]
 TOPS = ("agents", "bridge", "sim")
@@ -199,3 +203,44 @@ def test_public_names_are_listed_once_where_they_are_defined():
             if n[:1].isupper() and not n.isupper():  # a class (or a type alias)
                 assert n not in classes, f"{n} is a class of {classes[n]} and of {m}"
                 classes[n] = m
+
+
+def walk_names(doc: Path = ROOT / "docs" / "ARCHITECTURE.md") -> tuple[set[str], set[str]]:
+    """The modules the two walks of docs/ARCHITECTURE.md name, and the functions, classes
+    and methods (`Class.method`) they name."""
+    text = doc.read_text()
+    walks = text.split("## A trajectory", 1)[1]
+    files = set(re.findall(r"`((?:agents|bridge|sim)/[\w/]+\.py)`", walks))
+    sections = {f.name for f in dataclasses.fields(Config)}  # solver.x is a config key
+    names = {n for n in re.findall(r"`([A-Za-z_]\w*(?:\.\w+)?)`", walks)
+             if n.partition(".")[0] not in {"wire", *sections} and not n.endswith(".py")}
+    return files, names
+
+
+def defined(files: Iterable[str]) -> set[str]:
+    """Every top-level name of these files, and `Class.method` for each class's methods."""
+    out = set()
+    for f in files:
+        for node in ast.parse((ROOT / f).read_text()).body:
+            if isinstance(node, (ast.FunctionDef, ast.ClassDef)):
+                out.add(node.name)
+            if isinstance(node, ast.ClassDef):
+                out |= {f"{node.name}.{b.name}" for b in node.body
+                        if isinstance(b, (ast.FunctionDef, ast.AsyncFunctionDef))}
+            elif isinstance(node, (ast.Assign, ast.AnnAssign)):
+                targets = node.targets if isinstance(node, ast.Assign) else [node.target]
+                out |= {t.id for t in targets if isinstance(t, ast.Name)}
+    return out
+
+
+def test_every_hop_of_the_walks_is_in_the_code():
+    files, names = walk_names()
+    missing_files = [f for f in files if not (ROOT / f).exists()]
+    assert not missing_files, f"the walks name files that do not exist: {missing_files}"
+    assert len(names) > 40, "the walks should name each hop's function"
+    missing = sorted(names - defined(files))
+    from agents import wire
+
+    walks = ROOT.joinpath("docs", "ARCHITECTURE.md").read_text().split("## A trajectory", 1)[1]
+    missing += [n for n in re.findall(r"`wire\.(\w+)`", walks) if not hasattr(wire, n)]
+    assert not missing, f"docs/ARCHITECTURE.md names what its modules do not define: {missing}"
