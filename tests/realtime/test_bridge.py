@@ -20,10 +20,12 @@ pytest.importorskip("pymavlink")
 
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+from support import RecordingBus
 
 from agents import wire
-from agents.bus import ZenohBus, free_port, loopback_peer
+from agents.bus import ZenohBus, free_port, key_matches, loopback_peer
 from agents.config import BridgeCfg
+from agents.runtime.security import access_control, may_put
 from bridge.daemon import run_bridge
 from bridge.link import VehicleLink
 from bridge.mavlink.modes import arducopter_mode_number
@@ -532,6 +534,39 @@ def test_lockstep_stamps_targets_and_a_dead_controller_is_cut_at_once() -> None:
             stats = bridge.stop()["vehicles"]["f1"]
         assert stats["controller_lost"] == 1
         assert t_last is not None and t_last - t_lost <= 0.1  # two 50 ms stream periods
+    finally:
+        if follower is not None:
+            follower.close()
+        vehicle.close()
+
+
+def test_the_bridge_puts_only_on_the_keys_the_key_space_allots_it() -> None:
+    """Streaming to a vehicle, the bridge puts telemetry and the vehicle's republished
+    messages, all of which the router's access control (derived from the allotment) lets the
+    bridge's certificate put; everything it subscribes to, watches or declares is in its run."""
+    vehicle = FakeVehicle(1)
+    follower: Follower | None = None
+    try:
+        with _buses() as (abus, bbus):
+            rec = RecordingBus(bbus)
+            settings = BridgeCfg(vehicles=[vehicle.url], rate_hz=20.0, stale_s=5.0,
+                                 ack_timeout_s=0.5, takeoff=False)
+            bridge = Bridge(settings, rec, ["f1"])
+            follower = Follower(abus, "f1")
+            _wait(lambda: len(vehicle.targets) >= 3
+                  and any(k.startswith(wire.key_telemetry(RUN, "f1")) for k in rec.used["put"]),
+                  8.0, "setpoints at the vehicle and its telemetry back")
+            bridge.stop()
+        acl = access_control(1, RUN)
+        puts = rec.used["put"] | rec.used["prepare"]
+        assert wire.key_telemetry(RUN, "f1") in puts
+        assert any(k.startswith(wire.key_mavlink(RUN, "f1", "X")[:-1]) for k in puts), puts
+        refused = sorted(k for k in puts if not may_put(acl, wire.BRIDGE, k))
+        assert not refused, f"the bridge puts on keys the access control refuses: {refused}"
+        for what in ("subscribe", "watch", "token"):
+            outside = sorted(k for k in rec.used[what] if not key_matches(wire.run_keys(RUN), k))
+            assert not outside, f"the bridge's {what} outside its run: {outside}"
+        assert wire.key_setpoint(RUN, "f1") in rec.used["subscribe"]
     finally:
         if follower is not None:
             follower.close()

@@ -7,9 +7,9 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Iterable
 
 import pytest
+from support import RecordingBus
 
 from agents import wire
 from agents.bus import MemoryBus, MemoryHub, key_matches
@@ -20,58 +20,6 @@ from sim.runtime.shaperd import run_shaper
 from sim.runtime.simd import run_sim
 
 RUN = "acl"
-
-
-class RecordingBus:
-    """A bus that does what `inner` does and remembers every key it was asked to use."""
-
-    def __init__(self, inner: MemoryBus) -> None:
-        self.inner = inner
-        self.used: dict[str, set[str]] = {k: set() for k in (
-            "put", "subscribe", "token", "watch", "queryable", "prepare")}
-        self.lock = threading.Lock()
-
-    def _note(self, what: str, key: str) -> None:
-        with self.lock:
-            self.used[what].add(key)
-
-    def put(self, key: str, payload: bytes) -> None:
-        self._note("put", key)
-        self.inner.put(key, payload)
-
-    def prepare(self, keys: Iterable[str]) -> None:
-        keys = list(keys)
-        for k in keys:
-            self._note("prepare", k)
-        self.inner.prepare(keys)
-
-    def subscribe(self, key_expr, callback):
-        self._note("subscribe", key_expr)
-        return self.inner.subscribe(key_expr, callback)
-
-    def declare_token(self, key):
-        self._note("token", key)
-        return self.inner.declare_token(key)
-
-    def watch_liveliness(self, key_expr, callback):
-        self._note("watch", key_expr)
-        return self.inner.watch_liveliness(key_expr, callback)
-
-    def declare_queryable(self, key, handler):
-        self._note("queryable", key)
-        return self.inner.declare_queryable(key, handler)
-
-    def get(self, key, payload=None, timeout_s=2.0):
-        return self.inner.get(key, payload, timeout_s)
-
-    def close(self) -> None:
-        self.inner.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
 
 @pytest.fixture(scope="module")
