@@ -186,7 +186,8 @@ def follower_reference(leader_pos: np.ndarray, leader_vel: np.ndarray, spot: np.
 
 def landing_error(p: np.ndarray, leader_pos0: np.ndarray, spot: np.ndarray) -> float:
     """||p_i - (z_l + c_i)||, m (Algorithm 1 line 4, with the sign slip fixed)."""
-    return float(np.linalg.norm(np.asarray(p)[:3] - (np.asarray(leader_pos0)[:3] + spot)))
+    target = np.asarray(leader_pos0)[models.QPOS] + spot
+    return float(np.linalg.norm(np.asarray(p)[models.QPOS] - target))
 
 
 def has_landed(p: np.ndarray, leader_pos0: np.ndarray, spot: np.ndarray, eps: float) -> bool:

@@ -36,6 +36,7 @@ from foxglove.messages import (
 )
 
 from agents.constraints import h_c, scaled_distance
+from agents.layout import B_PSI
 from sim.analysis.metrics import solve_cpu_ms
 from sim.analysis.records import Run, RunDirError, load_run
 
@@ -208,7 +209,7 @@ def _transforms(run: Run) -> list[tuple[float, FrameTransforms]]:
     rec = run.record
     fine_t, t = np.asarray(rec["fine_t"], float), np.asarray(rec["t"], float)
     fine_p, fine_pl = np.asarray(rec["fine_p"], float), np.asarray(rec["fine_pl"], float)
-    psi_boat = _interp(fine_t, t, np.unwrap(np.asarray(rec["xl"], float)[:, 2]))
+    psi_boat = _interp(fine_t, t, np.unwrap(np.asarray(rec["xl"], float)[:, B_PSI]))
     att = _interp(fine_t, t, np.asarray(rec["x"], float)[:, :, 6:9])  # (K, M, 3) phi theta psi
     out = []
     for k, tk in enumerate(fine_t):

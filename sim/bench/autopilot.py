@@ -31,6 +31,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from agents import wire
 from agents.bus import BusConfig, ZenohBus, free_port
 from agents.config import AutopilotCfg, BridgeCfg
+from agents.layout import Q_Z
 from bridge.daemon import run_bridge
 from bridge.mavlink.targets import SET_POSITION_TARGET_LOCAL_NED
 from sim.runtime.launch import free_udp_base
@@ -186,7 +187,7 @@ def _physics(n: int = 6, seconds: float = 5.0, decimation: int = 2) -> dict:
         for _ in range(round(seconds / 0.02)):
             fleet.advance(0.02)
         wall = time.perf_counter() - t0
-        drift = float(np.max(np.abs(fleet.states_enu()[:, 2] - 10.0)))
+        drift = float(np.max(np.abs(fleet.states_enu()[:, Q_Z] - 10.0)))
     steps = n * seconds * s.rate_hz
     return {"vehicles": n, "rate_hz": s.rate_hz, "control_hz": s.rate_hz / s.control_decimation,
             "sim_s": seconds, "wall_s": wall, "vehicle_steps_per_s": steps / wall,
