@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support import AUTOPILOT_CONFIG, autopilot_run
 
 from agents import wire
 from agents.bus import free_port, open_client
@@ -24,7 +25,6 @@ from agents.config import load_config
 from sim.analysis.metrics import compute_metrics
 from sim.cli.main import main
 from sim.runtime.launch import launch
-from support import AUTOPILOT_CONFIG, autopilot_run
 
 
 def _check_landing(cfg, res, m) -> None:

@@ -1,7 +1,8 @@
 """The network fault rows through real processes: sim, shaper and seven agents over Zenoh on
 loopback, in lockstep. Row 10's changes go to the running shaper's control key.
 
-CI runs seeds 0-1 of every row; `pytest -m slow` runs seeds 2-9 as well.
+The default run takes seed 0 of every row (tests/runs/test_faults.py runs seeds 0-1 of each in
+one process); `pytest -m slow` runs seeds 1-9 as well.
 """
 
 from __future__ import annotations
@@ -28,13 +29,17 @@ def run_row(row: str, seed: int, out: Path):
     return run_row_processes(PAPER, row, seed, out)
 
 
-def cases(seeds) -> list:
-    """(row, seed) pairs, the known failures (sim/faults.py KNOWN) marked xfail (strict)."""
-    return [pytest.param(r, s, marks=pytest.mark.xfail(strict=True, reason=KNOWN[(r, s)]))
-            if (r, s) in KNOWN else pytest.param(r, s) for r in sorted(ROWS) for s in seeds]
+def cases(seeds, marks: tuple = ()) -> list:
+    """(row, seed) pairs with `marks`, the known failures (sim/campaigns/faults.py KNOWN) marked
+    xfail (strict) as well."""
+    def param(r: str, s: int):
+        known = (pytest.mark.xfail(strict=True, reason=KNOWN[(r, s)]),) if (r, s) in KNOWN else ()
+        return pytest.param(r, s, marks=(*marks, *known))
+
+    return [param(r, s) for r in sorted(ROWS) for s in seeds]
 
 
-@pytest.mark.parametrize(("row", "seed"), cases((0, 1)))
+@pytest.mark.parametrize(("row", "seed"), cases((0,)) + cases((1,), (pytest.mark.slow,)))
 def test_fault_row_through_processes(row: str, seed: int, tmp_path) -> None:
     m, res, _ = run_row(row, seed, tmp_path)
     assert not violations(m)

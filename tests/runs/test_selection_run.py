@@ -6,11 +6,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from support import BIND_TOL, constraint_points
 
 from agents.config import load_config
 from agents.follower import FollowerAgent
 from sim.runtime.runner import run_inproc
-from support import BIND_TOL, constraint_points
 
 CONFIGS = Path(__file__).resolve().parents[2] / "config"
 
