@@ -25,6 +25,7 @@ from support import RecordingBus
 from agents import wire
 from agents.bus import ZenohBus, free_port, key_matches, loopback_peer
 from agents.config import BridgeCfg
+from agents.layout import QATT, QPOS, QVEL
 from agents.runtime.security import access_control, may_put
 from bridge.daemon import run_bridge
 from bridge.link import VehicleLink
@@ -263,6 +264,74 @@ def _wait(cond, timeout: float, what: str) -> None:
         time.sleep(0.01)
 
 
+def _put_bad_setpoints(abus: ZenohBus, f1: Follower) -> None:
+    """Bad setpoints on f1's key: each must be dropped and counted by its reason."""
+    f1.put(b"\x93not msgpack")
+    f1.put(_raw_setpoint("f2", 10**6, 10**6, [POISON_X, 0, 0]))   # wrong sender
+    f1.put(_raw_setpoint("f1", 10**6, 10**6, [POISON_X, math.nan, 0]))  # non-finite
+    f1.put(_raw_setpoint("f1", 10**6, 10**6, [POISON_X, math.inf, 0]))
+    f1.put(_raw_setpoint("f1", 0, 0, [POISON_X, 0, 0]))  # replayed seq
+    f1.put_old_step()  # seq fine, step older than the last one
+    abus.put(wire.key_setpoint(RUN, "f1"), wire.encode(wire.Trajectory(
+        wire.Header("f1", 10**6, 0, 0.0), "follower", np.zeros((3, 9)))))  # wrong kind
+
+
+def _check_stream(v: FakeVehicle, f: Follower, rate_hz: float, t0: float, t1: float) -> None:
+    """The rate over [t0, t1] and the conversion of the last target of that window."""
+    window = v.targets_between(t0, t1)
+    rate = len(window) / (t1 - t0)
+    assert 0.8 * rate_hz <= rate <= 1.2 * rate_hz, f"sysid {v.sysid}: {rate:.1f} Hz"
+    m = window[-1]
+    assert m.coordinate_frame == 1 and m.type_mask == 0x0800
+    assert m.target_system == v.sysid
+    assert 10.0 <= m.y < 11.0  # x_enu -> y_ned
+    assert (m.x, m.z) == pytest.approx((-2.0, -f.z))
+    assert (m.vx, m.vy, m.vz) == pytest.approx((0.25, 0.5, 0.1))
+    assert (m.afx, m.afy, m.afz) == pytest.approx((0.02, 0.01, -0.03))
+    assert m.yaw == pytest.approx(math.pi / 2 - 0.3, abs=1e-6)
+
+
+def _latencies(v: FakeVehicle, f: Follower, t0: float) -> list[float]:
+    """Zenoh put -> MAVLink arrival of each new setpoint put after t0 (its first arrival)."""
+    lat = []
+    with v.lock:
+        seen: set[float] = set()
+        for t, m in v.targets:
+            y = round(float(m.y), 4)
+            if y not in seen and f.put_times.get(y, -1.0) >= t0:  # while streaming
+                seen.add(y)
+                lat.append(t - f.put_times[y])
+    return lat
+
+
+def _check_telemetry(telem: list[tuple[str, Any]]) -> None:
+    """f1's latest telemetry: the fake vehicle's NED state in the project's ENU layout."""
+    msg = next(m for k, m in reversed(telem) if k.endswith("/f1"))
+    assert isinstance(msg, wire.Telemetry) and msg.header.sender == wire.BRIDGE
+    x, y, _ = FakeVehicle.POS_NED
+    assert np.allclose(msg.state[QPOS], [y, x, 2.0])  # took off to the setpoint height
+    vx, vy, vz = FakeVehicle.VEL_NED
+    assert np.allclose(msg.state[QVEL], [vy, vx, -vz])
+    roll, pitch, yaw = FakeVehicle.ATT
+    assert np.allclose(msg.state[QATT], [roll, -pitch, math.pi / 2 - yaw])
+    assert msg.armed == 1 and msg.mode == "GUIDED" and msg.vehicle_time_s > 0
+
+
+def _check_stats(stats: dict[str, Any]) -> None:
+    s1, s2 = stats["vehicles"]["f1"], stats["vehicles"]["f2"]
+    r = s1["rejects"]
+    assert r["malformed"] >= 1 and r["sender"] == 1 and r["nonfinite"] == 2
+    assert r["replay"] == 1 and r["kind"] == 1 and r["stale"] == 1
+    assert s1["stale_dropped"] == 1
+    assert s1["state"] == s2["state"] == "STREAMING"
+    assert s1["transitions"] == ["SET_MODE", "ARM", "TAKEOFF", "CLIMB", "STREAMING"]
+    assert s2["stale_events"] == 1 and s1["stale_events"] == 0
+    assert s1["setpoints_forwarded"] > s1["setpoints_received"]
+    assert s1["mavlink_sent"]["HEARTBEAT"] >= 3
+    # the fake vehicle streams at 20 Hz: its newest sample is a few periods old at most
+    assert s1["telemetry_published"] > 10 and s1["last_telemetry_age_s"] < 20 / 20.0
+
+
 def test_stream_staleness_rejects_and_telemetry() -> None:
     vehicles = [FakeVehicle(1), FakeVehicle(2)]
     followers: list[Follower] = []
@@ -276,47 +345,20 @@ def test_stream_staleness_rejects_and_telemetry() -> None:
             abus.subscribe(f"rdv/{RUN}/telemetry/*", on_tel)
             abus.subscribe(wire.key_mavlink(RUN, "f1", "COMMAND_ACK"), lambda k, p: info.append(k))
             settings = BridgeCfg(vehicles=[v.url for v in vehicles], rate_hz=20.0,
-                                      stale_s=0.5, ack_timeout_s=0.5)
+                                 stale_s=0.5, ack_timeout_s=0.5)
             bridge = Bridge(settings, bbus, ["f1", "f2"])
             followers = [Follower(abus, "f1"), Follower(abus, "f2", z=3.0)]
             for v in vehicles:
                 _wait(lambda v=v: len(v.targets) >= 5, 8.0, f"setpoints at sysid {v.sysid}")
-            # -- bad setpoints on f1's key: never forwarded, counted by reason
             f1 = followers[0]
-            f1.put(b"\x93not msgpack")
-            f1.put(_raw_setpoint("f2", 10**6, 10**6, [POISON_X, 0, 0]))   # wrong sender
-            f1.put(_raw_setpoint("f1", 10**6, 10**6, [POISON_X, math.nan, 0]))  # non-finite
-            f1.put(_raw_setpoint("f1", 10**6, 10**6, [POISON_X, math.inf, 0]))
-            f1.put(_raw_setpoint("f1", 0, 0, [POISON_X, 0, 0]))  # replayed seq
-            f1.put_old_step()  # seq fine, step older than the last one
-            abus.put(wire.key_setpoint(RUN, "f1"), wire.encode(wire.Trajectory(
-                wire.Header("f1", 10**6, 0, 0.0), "follower", np.zeros((3, 9)))))  # wrong kind
+            _put_bad_setpoints(abus, f1)
             # -- rate and conversion over a 1.5 s window, both vehicles
             t0 = time.monotonic()
             time.sleep(1.5)
             t1 = time.monotonic()
             for v, f in zip(vehicles, followers, strict=True):
-                window = v.targets_between(t0, t1)
-                rate = len(window) / (t1 - t0)
-                assert 0.8 * settings.rate_hz <= rate <= 1.2 * settings.rate_hz, \
-                    f"sysid {v.sysid}: {rate:.1f} Hz"
-                m = window[-1]
-                assert m.coordinate_frame == 1 and m.type_mask == 0x0800
-                assert m.target_system == v.sysid
-                assert 10.0 <= m.y < 11.0  # x_enu -> y_ned
-                assert (m.x, m.z) == pytest.approx((-2.0, -f.z))
-                assert (m.vx, m.vy, m.vz) == pytest.approx((0.25, 0.5, 0.1))
-                assert (m.afx, m.afy, m.afz) == pytest.approx((0.02, 0.01, -0.03))
-                assert m.yaw == pytest.approx(math.pi / 2 - 0.3, abs=1e-6)
-            # -- latency Zenoh put -> MAVLink arrival (first arrival of each new setpoint)
-            lat = []
-            with vehicles[0].lock:
-                seen: set[float] = set()
-                for t, m in vehicles[0].targets:
-                    y = round(float(m.y), 4)
-                    if y not in seen and f1.put_times.get(y, -1.0) >= t0:  # while streaming
-                        seen.add(y)
-                        lat.append(t - f1.put_times[y])
+                _check_stream(v, f, settings.rate_hz, t0, t1)
+            lat = _latencies(vehicles[0], f1, t0)
             assert lat and float(np.median(lat)) < 0.02, lat
             # -- stop f2: its vehicle stops getting setpoints within stale_s + 0.2 s
             followers[1].on.clear()
@@ -330,15 +372,7 @@ def test_stream_staleness_rejects_and_telemetry() -> None:
             assert len(vehicles[0].targets_between(t2 - 0.5, t2)) >= 8  # f1 keeps flowing
             # -- telemetry on Zenoh
             _wait(lambda: any(k.endswith("/f2") for k, _ in telem), 3.0, "f2 telemetry")
-            msg = next(m for k, m in reversed(telem) if k.endswith("/f1"))
-            assert isinstance(msg, wire.Telemetry) and msg.header.sender == wire.BRIDGE
-            x, y, _ = FakeVehicle.POS_NED
-            assert np.allclose(msg.state[0:3], [y, x, 2.0])  # took off to the setpoint height
-            vx, vy, vz = FakeVehicle.VEL_NED
-            assert np.allclose(msg.state[3:6], [vy, vx, -vz])
-            roll, pitch, yaw = FakeVehicle.ATT
-            assert np.allclose(msg.state[6:9], [roll, -pitch, math.pi / 2 - yaw])
-            assert msg.armed == 1 and msg.mode == "GUIDED" and msg.vehicle_time_s > 0
+            _check_telemetry(telem)
             assert info, "COMMAND_ACK not republished"
             stats = bridge.stop()
     finally:
@@ -350,18 +384,8 @@ def test_stream_staleness_rejects_and_telemetry() -> None:
         assert v.gcs_heartbeats >= 3  # 1 Hz GCS heartbeat, sysid 255, MAV_TYPE_GCS
         assert all(m.y != POISON_X and all(math.isfinite(getattr(m, a)) for a in "xyz")
                    for _, m in v.targets)
-    s1, s2 = stats["vehicles"]["f1"], stats["vehicles"]["f2"]
-    r = s1["rejects"]
-    assert r["malformed"] >= 1 and r["sender"] == 1 and r["nonfinite"] == 2
-    assert r["replay"] == 1 and r["kind"] == 1 and r["stale"] == 1
-    assert s1["stale_dropped"] == 1
-    assert s1["state"] == s2["state"] == "STREAMING"
-    assert s1["transitions"] == ["SET_MODE", "ARM", "TAKEOFF", "CLIMB", "STREAMING"]
-    assert s2["stale_events"] == 1 and s1["stale_events"] == 0
-    assert s1["setpoints_forwarded"] > s1["setpoints_received"]
-    assert s1["mavlink_sent"]["HEARTBEAT"] >= 3
-    # the fake vehicle streams at 20 Hz: its newest sample is a few periods old at most
-    assert s1["telemetry_published"] > 10 and s1["last_telemetry_age_s"] < 20 / 20.0
+    _check_stats(stats)
+    s1 = stats["vehicles"]["f1"]
     ms = 1e3 * np.asarray(lat)
     print(f"\nlatency put->vehicle ms: median {np.median(ms):.2f} "
           f"p99 {np.percentile(ms, 99):.2f} max {ms.max():.2f} (n={len(ms)})")
