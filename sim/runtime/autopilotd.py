@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -131,15 +132,11 @@ def run(cfg: MainConfig, should_stop: Callable[[], bool]) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point: parse, install SIGINT/SIGTERM handlers, run."""
     cfg = parse_args(argv)
-    stop = {"flag": False}
-
-    def _on_signal(signum: int, _frame: object) -> None:
-        stop["flag"] = True
-
-    signal.signal(signal.SIGINT, _on_signal)
-    signal.signal(signal.SIGTERM, _on_signal)
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
-        return run(cfg, lambda: stop["flag"])
+        return run(cfg, stop.is_set)
     except OSError as e:  # e.g. a port already taken
         log.error("cannot serve: %s", e)
         return 1
