@@ -16,14 +16,22 @@ __all__ = [
     "B_NX",
     "B_PSI",
     "B_SURGE",
+    "B_SWAY",
+    "B_TAU_N",
+    "B_TAU_X",
     "B_UV",
+    "B_YAWRATE",
     "QATT",
     "QPOS",
     "QVEL",
     "QVEL_XY",
     "Q_NU",
     "Q_NX",
+    "Q_PHI",
     "Q_PSI",
+    "Q_THETA",
+    "Q_VX",
+    "Q_VY",
     "Q_VZ",
     "Q_Z",
     "U_PHI",
@@ -39,8 +47,8 @@ QVEL = slice(3, 6)
 QATT = slice(6, 9)
 QVEL_XY = slice(3, 5)  # the horizontal velocity
 Q_Z = 2  # the height
-Q_VZ = 5  # the vertical speed
-Q_PSI = 8  # the heading (yaw)
+Q_VX, Q_VY, Q_VZ = 3, 4, 5  # the velocity's components (Q_VZ: the vertical speed)
+Q_PHI, Q_THETA, Q_PSI = 6, 7, 8  # roll, pitch, heading (yaw)
 Q_NX = 9
 Q_NU = 4
 U_THRUST, U_PHI, U_THETA, U_YAWRATE = 0, 1, 2, 3
@@ -54,7 +62,8 @@ BPOS = slice(0, 2)
 BETA = slice(0, 3)
 BNU = slice(3, 6)
 B_UV = slice(3, 5)  # surge and sway speed
-B_SURGE = 3
 B_PSI = 2
+B_SURGE, B_SWAY, B_YAWRATE = 3, 4, 5
+B_TAU_X, B_TAU_N = 0, 1  # the inputs: surge force, yaw moment
 B_NX = 6
 B_NU = 2

@@ -18,11 +18,22 @@ from agents.layout import (  # noqa: F401
     B_NU,
     B_NX,
     B_PSI,
+    B_SURGE,
+    B_SWAY,
+    B_TAU_N,
+    B_TAU_X,
+    B_YAWRATE,
     BETA,
     BNU,
     BPOS,
     Q_NU,
     Q_NX,
+    Q_PHI,
+    Q_PSI,
+    Q_THETA,
+    Q_VX,
+    Q_VY,
+    Q_VZ,
     QATT,
     QPOS,
     QVEL,
@@ -64,26 +75,26 @@ class BoatParams:
 
 def _quad_rhs(x, u, p: QuadParams, lib):
     """Continuous quadrotor dynamics, written once for casadi and numpy (`lib`)."""
-    phi, theta, psi = x[6], x[7], x[8]
-    T = u[0]
+    phi, theta, psi = x[Q_PHI], x[Q_THETA], x[Q_PSI]
+    T = u[U_THRUST]
     cphi, sphi = lib.cos(phi), lib.sin(phi)
     cth, sth = lib.cos(theta), lib.sin(theta)
     cpsi, spsi = lib.cos(psi), lib.sin(psi)
     # R(phi, theta, psi) e3 for a ZYX (yaw-pitch-roll) rotation.
-    ax = T * (cphi * sth * cpsi + sphi * spsi) - p.drag[0] * x[3]
-    ay = T * (cphi * sth * spsi - sphi * cpsi) - p.drag[1] * x[4]
-    az = T * (cphi * cth) - p.g - p.drag[2] * x[5]
-    dphi = (p.k_phi * u[1] - phi) / p.tau_phi
-    dth = (p.k_theta * u[2] - theta) / p.tau_theta
-    dpsi = u[3]
-    return [x[3], x[4], x[5], ax, ay, az, dphi, dth, dpsi]
+    ax = T * (cphi * sth * cpsi + sphi * spsi) - p.drag[0] * x[Q_VX]
+    ay = T * (cphi * sth * spsi - sphi * cpsi) - p.drag[1] * x[Q_VY]
+    az = T * (cphi * cth) - p.g - p.drag[2] * x[Q_VZ]
+    dphi = (p.k_phi * u[U_PHI] - phi) / p.tau_phi
+    dth = (p.k_theta * u[U_THETA] - theta) / p.tau_theta
+    dpsi = u[U_YAWRATE]
+    return [x[Q_VX], x[Q_VY], x[Q_VZ], ax, ay, az, dphi, dth, dpsi]
 
 
 def _boat_rhs(x, u, p: BoatParams, lib):
     """Continuous boat dynamics: eta_dot = R(psi) nu, M nu_dot + C(nu) nu + D nu = tau."""
-    psi, su, sv, r = x[2], x[3], x[4], x[5]
+    psi, su, sv, r = x[B_PSI], x[B_SURGE], x[B_SWAY], x[B_YAWRATE]
     c, s = lib.cos(psi), lib.sin(psi)
-    tau_x, tau_n = u[0], u[1]
+    tau_x, tau_n = u[B_TAU_X], u[B_TAU_N]
     # C(nu) nu with C = [[0,0,-m22 v],[0,0,m11 u],[m22 v,-m11 u,0]].
     du = (tau_x + p.m22 * sv * r - p.d11 * su) / p.m11
     dv = (-p.m11 * su * r - p.d22 * sv) / p.m22
@@ -162,5 +173,5 @@ def hover_input(p: QuadParams) -> np.ndarray:
 def boat_world_velocity(x: np.ndarray) -> np.ndarray:
     """World-frame (ENU) horizontal velocity of the boat, (..., 2) from states (..., 6)."""
     psi = x[..., B_PSI]
-    su, sv = x[..., 3], x[..., 4]
+    su, sv = x[..., B_SURGE], x[..., B_SWAY]
     return np.stack([np.cos(psi) * su - np.sin(psi) * sv, np.sin(psi) * su + np.cos(psi) * sv], -1)
