@@ -3,19 +3,21 @@
 from __future__ import annotations
 
 from agents.config import iter_fields
-from sim.docgen import DOCS, cli_reference, config_reference
+from sim.cli.docgen import DOCS, cli_reference, config_reference
 
 
 def test_the_config_reference_lists_every_key_and_is_current():
     text = config_reference()
     for key, *_ in iter_fields():
         assert f"| `{key}` |" in text
-    assert (DOCS / "CONFIG.md").read_text() == text, "run: python -m sim.docgen"
+    assert (DOCS / "CONFIG.md").read_text() == text, "run: python -m sim.cli.docgen"
 
 
 def test_the_cli_reference_covers_every_command_and_is_current():
     text = cli_reference()
     for cmd in ("run", "sim", "shaper", "agent", "router", "bridge", "campaign", "report",
-                "replay", "export-mcap", "shaper-config", "bench", "bench-runtime"):
+                "replay", "export-mcap", "shaper-config", "bench"):
         assert f"## rdv {cmd}\n" in text
-    assert (DOCS / "CLI.md").read_text() == text, "run: python -m sim.docgen"
+    for what in ("solve", "scale", "suite", "startup", "runtime", "autopilot"):
+        assert f"### rdv bench {what}\n" in text
+    assert (DOCS / "CLI.md").read_text() == text, "run: python -m sim.cli.docgen"

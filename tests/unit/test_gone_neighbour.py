@@ -72,8 +72,9 @@ def test_a_gone_neighbour_is_predicted_braking_and_its_plans_are_refused(agent):
     # it stops well short of where its plan would have taken it
     assert np.linalg.norm(tr.pos[-1] - p) < 0.5 * np.linalg.norm(v) * N * DT
     assert tr.predicted.all() and np.all(tr.lam > 0)  # tightened by the EKF's covariance
-    # ... as the EKF spreads while it still moves, then held once its failsafe has it hover
-    free = agent.quads["f2"].predict(t * DT, DT, N).lam_max
+    # ... as the EKF spreads (with its calibrated factors) while it still moves, then held
+    # once its failsafe has it hover
+    free = agent._quad_prediction("f2", t).lam
     k = int(np.argmax(speed < 0.2))
     assert 0 < k < N and np.all(tr.lam[:k + 1] == free[:k + 1])
     assert np.all(tr.lam[k:] == tr.lam[k]) and tr.lam[-1] < free[-1]

@@ -1,5 +1,6 @@
-"""sim.records on a real (short) run: load_run gives back what the run wrote, the tables are
-long (one row per step and follower), and a directory that is not a run is named as such."""
+"""sim.analysis.records on a real (short) run: load_run gives back what the run wrote, the
+tables are long (one row per step and follower), and a directory that is not a run is named as
+such."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim.records import RUN_FILES, RunDirError, agents_table, load_run, steps_table
+from sim.analysis.records import RUN_FILES, RunDirError, agents_table, load_run, steps_table
 
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
 
@@ -55,7 +56,7 @@ def test_steps_table_has_a_row_per_step_and_follower(run_dir: Path) -> None:
     assert tab["iterations"][row] == rec["iterations"][7, 2]
     assert tab["src_f3"][row] == ""  # itself
     assert tab["src_leader"][row] == rec["sources"][7, 2, 0] == "ekf"  # the leader is unheard
-    assert set(tab["src_f1"]) <= {"", "plan", "shift", "ekf", "deck", "naive"}
+    assert set(tab["src_f1"]) <= {"", "plan", "shift", "spot", "ekf", "deck", "naive"}
     # plain Python values: the table serialises as it is
     json.loads(json.dumps(tab))
     assert all(isinstance(v, float) for v in tab["solve_ms"])
