@@ -12,8 +12,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from agents.config import load_config
-from sim.metrics import pair_distance_series
-from sim.runner import run_inproc
+from sim.analysis.metrics import pair_distance_series
+from sim.runtime.runner import run_inproc
 
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
 # two followers on a circle, each landing on the spot diagonally opposite: they cross
@@ -30,7 +30,7 @@ def _run(overrides: tuple[str, ...], seed: int) -> tuple[float, dict]:
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-def test_head_on_in_parallel_keeps_R(seed):
+def test_head_on_in_parallel_keeps_separation(seed):
     dmin, rec = _run((), seed)
     assert dmin >= 1.0
     assert rec["landed"][-1].all()
@@ -39,7 +39,7 @@ def test_head_on_in_parallel_keeps_R(seed):
                                       "fallback_iterate"]).any()
 
 
-def test_head_on_with_half_the_plans_lost_and_twice_the_disturbance_keeps_R():
+def test_head_on_with_half_the_plans_lost_and_twice_the_disturbance_keeps_separation():
     dmin, rec = _run(("comm.network={default={loss=0.5}}", "disturbance.quad_bound=0.3",
                       "disturbance.quad_sigma=0.2"), 3)
     assert dmin >= 1.0
@@ -51,7 +51,7 @@ def test_head_on_with_half_the_plans_lost_and_twice_the_disturbance_keeps_R():
 @given(loss=st.floats(0.0, 0.6), scale=st.floats(1.0, 2.0), height=st.floats(6.0, 15.0),
        radius=st.floats(4.0, 9.0), speed=st.floats(0.0, 2.0),
        heading=st.floats(-3.1, 3.1), seed=st.integers(0, 10_000))
-def test_random_pairs_ages_and_disturbances_keep_R(loss, scale, height, radius, speed,
+def test_random_pairs_ages_and_disturbances_keep_separation(loss, scale, height, radius, speed,
                                                    heading, seed):
     over = (f"comm.network={{default={{loss={loss:.3f}}}}}",
             f"disturbance.quad_bound={0.15 * scale:.4f}",
