@@ -73,9 +73,9 @@ class StepOutput:
     inputs: np.ndarray | None = None  # (N, 4) planned inputs from this step on (row 0 is u)
     relevant: int = 0  # neighbours whose constraints can bind at this step
     slots: int = 0  # neighbour slots of the OCP that solved (grows past safety.neighbour_slots)
-    # the EKF's honest prediction of every neighbour (in neighbour order) over the lookaheads
-    # whose sets constrain, k = 0..safety.predicted_steps: positions (n, K+1, 3) m and the
-    # claimed lambda_max (n, K+1) m^2 (what the consistency figure checks)
+    # the EKF's honest prediction of every other follower (rows f1..fM, NaN for itself) over
+    # the lookaheads whose sets constrain, k = 0..safety.predicted_steps: positions
+    # (M, K+1, 3) m and the claimed lambda_max (M, K+1) m^2 (what the consistency figure checks)
     pred_pos: np.ndarray | None = None
     pred_lam: np.ndarray | None = None
 
@@ -307,15 +307,16 @@ class FollowerAgent:
 
     def _claims(self, t: int) -> dict[str, np.ndarray]:
         """Every neighbour's honest prediction over the constrained lookaheads (StepOutput's
-        pred_pos, pred_lam; NaN for a neighbour not yet measured)."""
-        n, K = len(self.neighbours), self.cfg.safety.predicted_steps
-        pos, lam = np.full((n, K + 1, 3), np.nan), np.full((n, K + 1), np.nan)
-        live = [j for j, nb in enumerate(self.neighbours) if self.quads[nb].initialised]
-        if self.cfg.predictor.use_ekf and live:
-            names = [self.neighbours[j] for j in live]
+        pred_pos (M, K+1, 3), pred_lam (M, K+1), rows by follower index f1..fM; NaN for
+        itself and for a neighbour not yet measured)."""
+        M, K = self.cfg.scenario.followers, self.cfg.safety.predicted_steps
+        pos, lam = np.full((M, K + 1, 3), np.nan), np.full((M, K + 1), np.nan)
+        names = [nb for nb in self.neighbours if self.quads[nb].initialised]
+        if self.cfg.predictor.use_ekf and names:
+            rows = [follower_names(M).index(nb) for nb in names]
             p, _, lm = QuadPredictor.predict_many([self.quads[nb] for nb in names],
                                                   t * self.dt, self.dt, self.N)
-            pos[live], lam[live] = p[:, : K + 1], self._honest(lm, names)[:, : K + 1]
+            pos[rows], lam[rows] = p[:, : K + 1], self._honest(lm, names)[:, : K + 1]
         return {"pred_pos": pos, "pred_lam": lam}
 
     def _speed(self, name: str) -> float:

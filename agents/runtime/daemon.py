@@ -249,11 +249,20 @@ class AgentDaemon:
                     self.name, t, waited, ", ".join(stale) or "none")
         return True
 
+    def _claim(self, arr: np.ndarray | None, *tail: int) -> np.ndarray:
+        """A step's predictions of the others (NaN where it made none: landed)."""
+        if arr is not None:
+            return arr
+        K, M = self.cfg.safety.predicted_steps, self.cfg.scenario.followers
+        return np.full((M, K + 1, *tail), np.nan)
+
     def _record(self, t: int, d: Decision, busy0: float) -> None:
         out = d.out
         self.record.add(step=t, plan=out.plan, u=d.u, mode=out.mode, solve_ms=out.solve_ms,
                         solve_cpu_ms=out.solve_cpu_ms, iterations=out.iterations,
-                        max_slack=out.max_slack, lam_P=out.lam_leader, lam_P0=out.lam_leader0,
+                        max_slack=out.max_slack, compat_slack=out.compat_slack,
+                        pred_pos=self._claim(out.pred_pos, 3), pred_lam=self._claim(out.pred_lam),
+                        lam_P=out.lam_leader, lam_P0=out.lam_leader0,
                         landing_error_est=out.landing_error,
                         sources=[out.sources.get(s, "") for s in [LEADER, *self.gate.names]],
                         busy_ms=(time.perf_counter() - busy0) * 1e3)

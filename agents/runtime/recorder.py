@@ -18,7 +18,8 @@ __all__ = ["STEP_KEYS", "AgentRecord"]
 #: the per-step columns of an agent's record, in order (the follower's; the leader's are
 #: step, plan, u and solve_ms)
 STEP_KEYS = ("step", "plan", "u", "mode", "solve_ms", "solve_cpu_ms", "iterations",
-             "max_slack", "lam_P", "lam_P0", "landing_error_est", "sources", "busy_ms")
+             "max_slack", "compat_slack", "pred_pos", "pred_lam", "lam_P", "lam_P0",
+             "landing_error_est", "sources", "busy_ms")
 
 
 class AgentRecord:

@@ -50,7 +50,7 @@ def empty_record(cfg: Config, steps: int) -> dict[str, np.ndarray]:
     """The per-step arrays of a run of ``steps`` steps, before anything is filled in: NaN for
     the numbers, 0 for iterations and slack, "" for the modes and sources, not landed."""
     M, N, sub = cfg.scenario.followers, cfg.scenario.horizon, cfg.plant.substeps
-    S = steps
+    S, K = steps, cfg.safety.predicted_steps
     return {
         "x": np.full((S + 1, M, Q_NX), np.nan), "xl": np.full((S + 1, B_NX), np.nan),
         "fine_p": np.full((S * sub + 1, M, 3), np.nan),
@@ -61,6 +61,10 @@ def empty_record(cfg: Config, steps: int) -> dict[str, np.ndarray]:
         "landed": np.zeros((S + 1, M), bool), "solve_ms": np.full((S, M), np.nan),
         "solve_cpu_ms": np.full((S, M), np.nan),
         "iterations": np.zeros((S, M), int), "max_slack": np.zeros((S, M)),
+        "compat_slack": np.zeros((S, M)),
+        # each follower's honest prediction of every other over the constrained lookaheads
+        "pred_pos": np.full((S, M, M, K + 1, 3), np.nan),
+        "pred_lam": np.full((S, M, M, K + 1), np.nan),
         "lam_P": np.full((S, M), np.nan), "lam_P0": np.full((S, M), np.nan),
         "landing_error_est": np.full((S, M), np.nan),
         "leader_solve_ms": np.full(S, np.nan),

@@ -69,8 +69,10 @@ def _followers(rec: dict[str, np.ndarray], cfg: Config, work: Path, steps: int,
         for j, t in enumerate(k):
             rec["plans"][t, i] = np.nan if landed[j] else a["plan"][j]
             rec["u"][t, i] = np.nan if landed[j] else a["u"][j]
-        for key in ("solve_ms", "solve_cpu_ms", "iterations", "max_slack", "lam_P", "lam_P0",
-                    "landing_error_est"):
+        for key in ("solve_ms", "solve_cpu_ms", "iterations", "max_slack", "compat_slack",
+                    "pred_pos", "pred_lam", "lam_P", "lam_P0", "landing_error_est"):
+            if key not in a:  # a record of a version that did not keep it
+                continue
             rec[key][k, i] = a[key][: len(k)]
         rec["modes"][k, i] = a["mode"][: len(k)]
         rec["sources"][k, i] = a["sources"][: len(k)]

@@ -145,6 +145,9 @@ class InprocRun:
         rec["solve_cpu_ms"][t, i] = out.solve_cpu_ms
         rec["iterations"][t, i] = out.iterations
         rec["max_slack"][t, i] = out.max_slack
+        rec["compat_slack"][t, i] = out.compat_slack
+        if out.pred_pos is not None:
+            rec["pred_pos"][t, i], rec["pred_lam"][t, i] = out.pred_pos, out.pred_lam
         rec["lam_P"][t, i], rec["lam_P0"][t, i] = out.lam_leader, out.lam_leader0
         rec["landing_error_est"][t, i] = out.landing_error
         for j, src in enumerate([LEADER, *self.names]):
