@@ -29,7 +29,7 @@ from sim.runtime.launch import launch
 
 def _check_landing(cfg, res, m) -> None:
     assert m["all_landed"], {n: a["landed"] for n, a in m["agents"].items()}
-    assert m["min_pair_distance_m"] >= 0.9 * cfg.safety.R, m["min_pair_distance_m"]
+    assert m["min_pair_distance_m"] >= cfg.safety.R, m["min_pair_distance_m"]
     for n, a in m["agents"].items():
         assert a["landing_error_m"] <= 0.25, (n, a["landing_error_m"])
     ap = res.runtime["autopilot"]
@@ -146,7 +146,7 @@ def test_killing_one_follower_its_stream_stops_and_its_vehicle_fails_safe(tmp_pa
     others = {n: a for n, a in m["agents"].items() if n != "f3"}
     assert all(a["landed"] for a in others.values()), others
     assert not m["agents"]["f3"]["landed"]
-    assert m["min_pair_distance_m"] >= 0.9 * cfg.safety.R
+    assert m["min_pair_distance_m"] >= cfg.safety.R
 
 
 @pytest.mark.slow
@@ -171,4 +171,4 @@ def test_when_every_solve_fails_setpoints_stop_and_the_autopilots_fail_safe(tmp_
         # its setpoints stopped after step `limit`; the failsafe followed within its timeout
         assert brake[0] <= (limit + 1) * cfg.scenario.dt + cfg.autopilot.setpoint_timeout_s \
             + 0.5, (n, brake)
-    assert m["min_pair_distance_m"] >= 0.9 * cfg.safety.R
+    assert m["min_pair_distance_m"] >= cfg.safety.R
