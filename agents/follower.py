@@ -559,25 +559,17 @@ class FollowerAgent:
     # -- the step -----------------------------------------------------------------------
     def step(self, t: int, x: np.ndarray) -> StepOutput:
         """Algorithm 1 for this follower at step t with measured own state x (9,)."""
-        cfg, N = self.cfg, self.N
+        cfg = self.cfg
         if cfg.predictor.use_ekf:
             self._probe(t)
         lead, lsrc = self.track(LEADER, t)
-        lam_pred = self.leader_prediction(t).lam_max if cfg.predictor.use_ekf else np.zeros(N + 1)
+        lam_pred = (self.leader_prediction(t).lam_max if cfg.predictor.use_ekf
+                    else np.zeros(self.N + 1))
         out_common = {"lam_leader": float(np.max(lam_pred)), "lam_leader0": float(lam_pred[0]),
                       **self._claims(t)}
         err = landing_error(x, lead.pos[0], self.spot)
-        # The test is on the estimated platform position, whose error is horizontal only (the
-        # deck height is known): keep eps_sigmas standard deviations of the estimate inside
-        # epsilon so that the true error is within epsilon too.
-        sigma = float(np.sqrt(lam_pred[0])) if cfg.predictor.use_ekf else 0.0
-        d = x[:3] - (lead.pos[0] + self.spot)
-        err_conf = float(np.hypot(np.hypot(d[0], d[1]) + cfg.follower.eps_sigmas * sigma, d[2]))
-        if self.landed_step is not None or err_conf <= cfg.follower.eps:
-            if self.landed_step is None:
-                self.landed_step = t
-                self.deck_offset = x[:3] - lead.pos[0]
-            plan = np.zeros((N + 1, models.Q_NX))
+        if self._lands(t, x, lead, lam_pred):
+            plan = np.zeros((self.N + 1, models.Q_NX))
             plan[:, models.QPOS] = lead.pos + self.deck_offset
             plan[:, models.QVEL] = lead.vel
             return StepOutput(MODE_LANDED, None, plan, landing_error=err,
@@ -586,15 +578,47 @@ class FollowerAgent:
         x_meas, x = x, self._start(t, x)
         own_pos, own_rad = self._promise(t)
         self._t_now = t
-        sources = {LEADER: lsrc}
+        nb_pos, nb_rad, centre, sources, free = self._constraints(t, x, x_meas, lead, own_pos)
+        xref = follower_reference(lead.pos, lead.vel, self.spot,
+                                  cfg.follower.reference_velocity == "leader")
+        u_prev = self.prev[2][min(t - self.prev[0], self.N - 1)] if self.prev is not None else None
+        self._nb = (nb_pos, nb_rad, centre)  # what a fallback plan is checked against
+        promise = {"own_pos": None, "own_rad": None} if free else \
+            {"own_pos": own_pos, "own_rad": own_rad}
+        sol, ocp, relevant = self._solve(t, x, xref, centre, nb_pos, nb_rad, u_prev, promise)
+        sol = self._injected(sol)
+        out_common.update(relevant=relevant, slots=ocp.nb)
+        out = self._decide(t, x, sol, err, {LEADER: lsrc, **sources}, out_common)
+        self.sent = (t, out.plan)
+        return out
+
+    def _lands(self, t: int, x: np.ndarray, lead: Track, lam_pred: np.ndarray) -> bool:
+        """The landing test (kept landed once passed). It is on the estimated platform
+        position, whose error is horizontal only (the deck height is known): eps_sigmas
+        standard deviations of the estimate are kept inside epsilon so that the true error is
+        within epsilon too."""
+        cfg = self.cfg
+        sigma = float(np.sqrt(lam_pred[0])) if cfg.predictor.use_ekf else 0.0
+        d = x[:3] - (lead.pos[0] + self.spot)
+        err_conf = float(np.hypot(np.hypot(d[0], d[1]) + cfg.follower.eps_sigmas * sigma, d[2]))
+        if self.landed_step is None and err_conf <= cfg.follower.eps:
+            self.landed_step = t
+            self.deck_offset = x[:3] - lead.pos[0]
+        return self.landed_step is not None
+
+    def _constraints(self, t: int, x: np.ndarray, x_meas: np.ndarray, lead: Track,
+                     own_pos: np.ndarray | None) -> tuple:
+        """Every neighbour's constraint points and radii (n, N, nf, 3), (n, N, nf), the
+        platform centre at the points, each neighbour's source, and whether a neighbour known
+        from measurements only is near (then no promise is kept this step)."""
+        N, sf = self.N, self.cfg.safety
         nf = len(self.ocp.fractions)
-        fr = self.ocp.fractions
-        centre = hermite_points(lead.pos, lead.vel, fr, self.dt)[..., :2]
+        centre = hermite_points(lead.pos, lead.vel, self.ocp.fractions, self.dt)[..., :2]
         nb_pos = np.zeros((len(self.neighbours), N, nf, 3))
         nb_rad = np.zeros((len(self.neighbours), N, nf))
-        sf = cfg.safety
+        sources: dict[str, str] = {}
         tracked: list[tuple[int, Track]] = []  # the neighbours constrained along a track
-        free = False  # a neighbour known from measurements only is near: no promise kept
+        free = False
         for j, (name, (tr, src)) in enumerate(zip(self.neighbours, self.neighbour_tracks(t),
                                                   strict=True)):
             spot = None
@@ -627,13 +651,15 @@ class FollowerAgent:
         if tracked:  # all at once: 23 neighbours' points and radii in a few array operations
             idx = [j for j, _ in tracked]
             nb_pos[idx], nb_rad[idx] = self._radii(x, [tr for _, tr in tracked], own_pos)
-        xref = follower_reference(lead.pos, lead.vel, self.spot,
-                                  cfg.follower.reference_velocity == "leader")
-        u_prev = self.prev[2][min(t - self.prev[0], N - 1)] if self.prev is not None else None
-        self._nb = (nb_pos, nb_rad, centre)  # what a fallback plan is checked against
+        return nb_pos, nb_rad, centre, sources, free
+
+    def _solve(self, t: int, x: np.ndarray, xref: np.ndarray, centre: np.ndarray,
+               nb_pos: np.ndarray, nb_rad: np.ndarray, u_prev: np.ndarray | None,
+               promise: dict) -> tuple[Solution, FollowerOCP, int]:
+        """The OCP over the selected neighbours (grown to all when one left out would
+        bind), solved on or cold while it ran out of iterations and the step has time."""
+        cfg = self.cfg
         ocp, s_pos, s_rad, relevant, unverified = self._select(t, x, nb_pos, nb_rad)
-        promise = {"own_pos": None, "own_rad": None} if free else \
-            {"own_pos": own_pos, "own_rad": own_rad}
         sol = ocp.solve(x, xref, centre, s_pos, s_rad, u_prev=u_prev, **promise)
         if unverified is not None and not (sol.ok and self._keeps(sol.states, unverified[0])):
             # a neighbour left out would bind (or the solve failed): the full problem after all
@@ -647,6 +673,7 @@ class FollowerAgent:
         retry_budget = (RETRY_BUDGET_FRAC * cfg.runtime.deadline_frac * self.dt
                         if cfg.runtime.clock == "realtime"
                         else float("inf"))
+
         def again(sol: Solution, cold: bool) -> Solution:
             if cold:
                 ocp.reset_warm_start()
@@ -666,11 +693,7 @@ class FollowerAgent:
             if sol.ok or sol.solve_s >= retry_budget:
                 break
             sol = again(sol, cold)
-        sol = self._injected(sol)
-        out_common.update(relevant=relevant, slots=ocp.nb)
-        out = self._decide(t, x, sol, err, sources, out_common)
-        self.sent = (t, out.plan)
-        return out
+        return sol, ocp, relevant
 
     def _start(self, t: int, x: np.ndarray) -> np.ndarray:
         """The state the OCP plans from: the measured one, or, under an autopilot, the
