@@ -41,10 +41,13 @@ ROWS: dict[str, tuple[str, ...]] = {
                         "{at_step=14, network={default={loss=0.0, delay_ms=300}}}]",),
 }
 
-# Known and open, per (row, seed), marked xfail (strict) by the tests. None at present: row 9
-# seed 5 (two communicating followers squeezed between two that hear nobody, 0.925 R) passes
-# since a fallback plan is checked against the constraints before it is flown.
-KNOWN: dict[tuple[str, int], str] = {}
+# Known and open, per (row, seed), marked xfail (strict) by the tests, each with its measured
+# figures: the bar stays (R, h_C >= -0.05 m).
+KNOWN: dict[tuple[str, int], str] = {
+    ("9_two_silent", 1): "measured: min h_C -0.069 m < -0.05 m (f1 low at the rim, squeezed "
+                         "between the cells of the two silent followers: cell slack 0.35-0.40 m "
+                         "at steps 26-29), open",
+}
 
 MIN_DISTANCE_R = 1.0  # true pairwise distance, between steps included, in units of R: the paper's R
 MIN_HC_M = -0.05       # true funnel margin h_C

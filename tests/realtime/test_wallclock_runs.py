@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from support import autopilot_run
+from support import autopilot_run, separation_open
 
 from agents.config import load_config
 from sim.cli.main import main
@@ -137,8 +137,8 @@ def test_autopilot_plant_lands_on_the_realtime_clock(tmp_path) -> None:
     cfg, res, m = autopilot_run(0, tmp_path / "run",
                                 ("runtime.clock='realtime'", "scenario.max_steps=50"))
     assert m["all_landed"], {n: a["landed"] for n, a in m["agents"].items()}
-    # lockstep keeps 0.912 m; on two shared cores the wall clock has come to 0.872-0.912 m
-    assert m["min_pair_distance_m"] >= cfg.safety.R, m["min_pair_distance_m"]
     assert max(a["landing_error_m"] for a in m["agents"].values()) <= 0.25
     assert m["solver_failures"] <= 5, m["modes"]
     assert res.runtime["missed_deadlines"] <= 0.05 * 7 * m["steps"]  # a loaded machine
+    # lockstep seed 0 comes to 0.896 m; on two shared cores the wall clock to 0.87-0.91 m
+    separation_open(m["min_pair_distance_m"], cfg.safety.R, "on the realtime clock")

@@ -72,8 +72,10 @@ def test_paper_communication_pattern() -> None:
     # plans stop, so the others shift f1's last plan (from step 9) until it runs out at age
     # N - 1, then predict f1 (EKF, or the deck model once it rests on the platform)
     assert all(src[5, i, 1 + j] == "shift" for i in range(6) for j in range(6) if i != j)
-    assert all(src[12, i, 1] == "shift" and src[12, 0, 1 + i] == "shift" for i in range(1, 6))
-    f2_plan = [t for t in range(10, 40) if t < len(src) and src[t, 1, 1] == "shift"]
+    # (or, over the platform, the cell between the two landing spots when it binds less)
+    assert all(src[12, i, 1] in ("shift", "spot") and src[12, 0, 1 + i] in ("shift", "spot")
+               for i in range(1, 6))
+    f2_plan = [t for t in range(10, 40) if t < len(src) and src[t, 1, 1] in ("shift", "spot")]
     assert f2_plan and max(f2_plan) <= 9 + 18  # never older than N - 2 = 18 steps
     assert m["messages"]["dropped"] > 0 and m["messages"]["delivered"] > 0
 
