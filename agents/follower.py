@@ -214,6 +214,7 @@ class FollowerAgent:
         # every follower's spot (the assignment is the configuration's, known to all)
         names = follower_names(cfg.scenario.followers)
         self._spots = dict(zip(names, landing_spots(cfg), strict=True)) if name in names else {}
+        self._spot_pairs: set[str] = set()  # neighbours kept apart by the spots' plane
         self.neighbours = list(neighbours)
         sc, pr = cfg.scenario, cfg.predictor
         self.N, self.dt = sc.horizon, sc.dt
@@ -752,6 +753,7 @@ class FollowerAgent:
         theirs = float(-n @ (track.pos[0] - plat - mid))
         over = [np.hypot(*(p - plat)[:2]) <= pc.radius for p in (x[models.QPOS], track.pos[0])]
         if mine < 0.0 or theirs < 0.0 or not all(over):
+            self._spot_pairs.discard(name)
             return None
         # the platform estimate's share at every constraint point (it grows with the
         # lookahead), the larger of a step's two ends
@@ -760,6 +762,15 @@ class FollowerAgent:
         if age is not None and float(self.budget.spread(age, np.array(1.0))) <= share[0, 0]:
             return None  # the plan's tube is the tighter bound
         buffer = self.budget.cell_buffer() + share
+        # The planes keep the pair apart by the sum of the two offsets: a pair enters the
+        # rule only when both are beyond the buffer (theirs by my estimate, its error
+        # added), so that sum is at least R with the budget's terms; once in, a drift
+        # inside the buffer is held where it stands (the budget's own terms cover it)
+        if name not in self._spot_pairs:
+            seen = float(np.sqrt(chi2_scale(sf.p) * track.lam[0]))
+            if mine < buffer[0, 0] or theirs < buffer[0, 0] + seen:
+                return None
+            self._spot_pairs.add(name)
         pts = np.zeros((*centre.shape[:-1], 3))
         pts[..., :2] = centre
         # already inside the buffer: the plane where I stand, or where I promised to be at
