@@ -344,6 +344,8 @@ class FollowerAgent:
         """The lambda_max (n, N+1) of the predictions of `names` with the calibrated factors
         of each one's motion: the sets the measurements showed hold a share p."""
         lam = np.asarray(lam, float)
+        if not self.cfg.predictor.calibrate:
+            return lam
         var = self.cfg.predictor.sigma_p ** 2
         cls = np.array([self.calibration.motion_class(self._speed(n)) for n in names])
         c = self.calibration.factors(cls, lam.shape[-1])
