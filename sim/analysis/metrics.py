@@ -19,6 +19,9 @@ from agents.follower import (
 )
 
 HOLD_SPEED = 0.5  # m/s: a follower slower than this at the end, above the funnel, is holding
+# the funnel's tolerance below h_C = 0 (issue of record: a violation is never silent); the
+# separation's is none: the true distance must stay >= R
+FUNNEL_TOL = 0.05
 
 
 def _pct(values: np.ndarray) -> dict[str, float | None]:
@@ -86,6 +89,7 @@ def compute_metrics(rec: dict[str, np.ndarray], cfg_dict: dict[str, Any],
             "fallbacks": int(np.isin(modes, FALLBACK_MODES).sum()),
             "softened_steps": int((rec["max_slack"][:, i] > 1e-4).sum()),
         }
+    safety = safety_verdict(rec, names, d, pairs, hc)
     k_min = int(np.argmin(d.min(axis=1))) if d.size else None
     pair_min = None
     if k_min is not None:
@@ -117,6 +121,7 @@ def compute_metrics(rec: dict[str, np.ndarray], cfg_dict: dict[str, Any],
         "min_pair_distance_at_s": float(fine_t[k_min]) if k_min is not None else None,
         "min_pair": pair_min,
         "min_hc": float(hc.min()),
+        **safety,
         "lambda_max_P": float(np.nanmax(lam)) if np.isfinite(lam).any() else None,
         "theorem2_bound": bound,
         "theorem2_holds": bool(held.all()),
@@ -135,3 +140,44 @@ def compute_metrics(rec: dict[str, np.ndarray], cfg_dict: dict[str, Any],
         "messages": messages,
         "links": links or {},
     }
+
+
+def _step_of(rec: dict[str, np.ndarray], k: int) -> int:
+    """The control step a fine sample k falls in."""
+    return min(int(float(rec["fine_t"][k]) / float(rec["dt"]) + 1e-9), rec["x"].shape[0] - 1)
+
+
+def _source(rec: dict[str, np.ndarray], step: int, i: int, j: int) -> str:
+    """Where follower i's picture of follower j came from at `step` ('' when not recorded)."""
+    src = rec.get("sources")
+    if src is None or step >= src.shape[0]:
+        return ""
+    return str(src[step, i, 1 + j])
+
+
+def safety_verdict(rec: dict[str, np.ndarray], names: list[str], d: np.ndarray,
+                   pairs: list[tuple[int, int]], hc: np.ndarray) -> dict[str, Any]:
+    """`separation_ok` (true distance >= R at every substep), `funnel_ok` (h_C >= -FUNNEL_TOL)
+    and every violation: the pair or follower, when, by how much, and for a pair the data
+    source each used for the other at that step."""
+    R = float(rec["R"])
+    seps = []
+    for c, (i, j) in enumerate(pairs):
+        k = int(np.argmin(d[:, c]))
+        if d[k, c] < R:
+            step = _step_of(rec, k)
+            seps.append({"pair": [names[i], names[j]], "min_distance_m": float(d[k, c]),
+                         "below_R_m": R - float(d[k, c]), "t_s": float(rec["fine_t"][k]),
+                         "step": step, "first_step": _step_of(rec, int(np.argmax(d[:, c] < R))),
+                         "sources": {names[i]: _source(rec, step, i, j),
+                                     names[j]: _source(rec, step, j, i)}})
+    funnel = []
+    for i, n in enumerate(names):
+        k = int(np.argmin(hc[:, i]))
+        if hc[k, i] < -FUNNEL_TOL:
+            funnel.append({"agent": n, "min_hc": float(hc[k, i]), "t_s": float(rec["fine_t"][k]),
+                           "step": _step_of(rec, k)})
+    seps.sort(key=lambda v: v["min_distance_m"])
+    funnel.sort(key=lambda v: v["min_hc"])
+    return {"separation_ok": not seps, "funnel_ok": not funnel, "funnel_tol_m": FUNNEL_TOL,
+            "separation_violations": seps, "funnel_violations": funnel}

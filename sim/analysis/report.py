@@ -12,7 +12,7 @@ from typing import Any
 
 from sim.analysis.records import RunDirError, load_run
 
-__all__ = ["format_table", "main", "report"]
+__all__ = ["format_table", "main", "report", "violation_lines"]
 
 
 def _fmt(v: Any, spec: str = "") -> str:
@@ -53,6 +53,22 @@ def _agents(m: dict) -> str:
     return "followers (solve times in ms)\n" + format_table(head, rows)
 
 
+def violation_lines(m: dict) -> list[str]:
+    """Every loss of separation and every funnel breach, one line each (none: no line)."""
+    lines = []
+    for v in m.get("separation_violations", []):
+        src = ", ".join(f"{a} used {s or '-'}" for a, s in v["sources"].items())
+        lines.append(f"  SEPARATION LOST: {' and '.join(v['pair'])} at "
+                     f"{v['min_distance_m']:.3f} m, {v['below_R_m']:.3f} m below R, "
+                     f"t = {v['t_s']:.2f} s (step {v['step']}, below R from step "
+                     f"{v['first_step']}; {src})")
+    for v in m.get("funnel_violations", []):
+        lines.append(f"  FUNNEL BREACHED: {v['agent']} at h_C {v['min_hc']:+.3f} m "
+                     f"(tolerance -{m.get('funnel_tol_m', 0.05)} m), t = {v['t_s']:.2f} s "
+                     f"(step {v['step']})")
+    return lines
+
+
 def _fleet(m: dict) -> str:
     lines = ["fleet"]
     d = m.get("min_pair_distance_m")
@@ -63,6 +79,10 @@ def _fleet(m: dict) -> str:
                      f"(R = {_fmt(m.get('R'))} m)")
     if m.get("min_hc") is not None:
         lines.append(f"  min h_C {m['min_hc']:+.3f} m (funnel margin, every plant substep)")
+    if "separation_ok" in m:
+        lines.append(f"  separation >= R: {m['separation_ok']}   funnel >= "
+                     f"-{m.get('funnel_tol_m', 0.05)} m: {m['funnel_ok']}")
+        lines += violation_lines(m)
     if "lambda_max_P" in m:
         lam = m["lambda_max_P"]
         verdict = "holds" if m.get("theorem2_holds") else (

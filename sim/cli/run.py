@@ -8,9 +8,10 @@ import time
 from pathlib import Path
 
 from sim.analysis.records import write_results
+from sim.analysis.report import violation_lines
 from sim.cli.args import add_config_args, config_argv, load
 
-__all__ = ["add_commands", "summary"]
+__all__ = ["add_commands", "exit_code", "summary"]
 
 
 def summary(m: dict) -> str:
@@ -24,6 +25,7 @@ def summary(m: dict) -> str:
                      f"fallbacks {a['fallbacks']}")
     lines.append(f"  all landed: {m['all_landed']}   min pair distance "
                  f"{m['min_pair_distance_m']:.3f} m (R = {m['R']})   min h_C {m['min_hc']:+.3f} m")
+    lines += violation_lines(m)
     lines.append(f"  Theorem 2: lambda_max(P) = {m['lambda_max_P']:.4f} < "
                  f"{m['theorem2_bound']:.3f}: {m['theorem2_holds']}")
     lines += _solve_lines(m)
@@ -31,6 +33,13 @@ def summary(m: dict) -> str:
     lines.append(f"  messages: sent {msg['sent']}, delivered {msg['delivered']}, "
                  f"dropped {msg['dropped']}   wall {m['wall_s']:.1f} s")
     return "\n".join(lines)
+
+
+def exit_code(m: dict) -> int:
+    """0 landed and safe; 4 separation below R or the funnel breached; 3 not all landed."""
+    if not (m.get("separation_ok", True) and m.get("funnel_ok", True)):
+        return 4
+    return 0 if m["all_landed"] else 3
 
 
 def _solve_lines(m: dict) -> list[str]:
@@ -77,7 +86,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     metrics = write_results(result, out, time.perf_counter() - t0, plots=not args.no_plots)
     print(summary(metrics))
     print(f"results in {out}/ (metrics.json, record.npz, plots)")
-    return 0 if metrics["all_landed"] else 3
+    return exit_code(metrics)
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
