@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.constraints import h_c, scaled_distance
+from agents.constraints import chi2_scale, h_c, scaled_distance
 from agents.follower import (
     FALLBACK_MODES,
     MODE_ACCEPTABLE,
@@ -90,6 +90,7 @@ def compute_metrics(rec: dict[str, np.ndarray], cfg_dict: dict[str, Any],
             "softened_steps": int((rec["max_slack"][:, i] > 1e-4).sum()),
         }
     safety = safety_verdict(rec, names, d, pairs, hc)
+    safety["consistency"] = consistency(rec, float(cfg_dict["safety"]["p"]))
     k_min = int(np.argmin(d.min(axis=1))) if d.size else None
     pair_min = None
     if k_min is not None:
@@ -107,6 +108,7 @@ def compute_metrics(rec: dict[str, np.ndarray], cfg_dict: dict[str, Any],
     speeds = np.linalg.norm(rec["x"][-1, :, 3:6], axis=1)
     holding = bool(np.all(speeds[flying_end] < HOLD_SPEED) and np.all(hc[-1, flying_end] > 0.0))
     outcome = "landed" if not flying_end.any() else ("safe_hold" if holding else "in_flight")
+    safety["hold_reason"] = hold_reason(rec, names, hc, speeds, float(cfg_dict["follower"]["eps"]))
     flying = all_modes != "landed"
     return {
         "scenario": cfg_dict["scenario"]["name"], "seed": cfg_dict["scenario"]["seed"],
@@ -181,3 +183,52 @@ def safety_verdict(rec: dict[str, np.ndarray], names: list[str], d: np.ndarray,
     funnel.sort(key=lambda v: v["min_hc"])
     return {"separation_ok": not seps, "funnel_ok": not funnel, "funnel_tol_m": FUNNEL_TOL,
             "separation_violations": seps, "funnel_violations": funnel}
+
+
+def consistency(rec: dict[str, np.ndarray], p: float) -> dict[str, Any] | None:
+    """The predictor's honesty: per lookahead k of the constrained steps, the share of the
+    true positions of the flying followers inside the set their neighbours claimed for them
+    (the ball of radius sqrt(s lambda_max) around the prediction, the set a collision
+    constraint is tightened by). `share_inside` counts the claims that constrained (the
+    neighbour's track came from the EKF: source `ekf` or `spot`), `share_inside_all` every
+    claim (also those of neighbours whose plans were avoided instead); `ok` when every
+    share of the first is at least p. None without predictions in the record."""
+    pred, lam = rec.get("pred_pos"), rec.get("pred_lam")
+    if pred is None or lam is None or not np.isfinite(lam).any():
+        return None
+    S, K1 = pred.shape[0], pred.shape[3]
+    s = chi2_scale(p)
+    used, every, counts = [], [], []
+    for k in range(K1):
+        t = np.arange(max(S - k, 0))
+        truth = rec["x"][t + k][:, None, :, :3]  # (T, 1, M, 3): follower j at step t + k
+        err2 = np.sum((truth - pred[t, :, :, k]) ** 2, -1)  # (T, M, M): by i, j
+        held = (np.isfinite(err2) & np.isfinite(lam[t, :, :, k])
+                & ~rec["landed"][t + k][:, None, :])
+        inside = err2 <= s * lam[t, :, :, k]
+        src = rec["sources"][t, :, 1:]
+        constrained = held & np.isin(src, ("ekf", "spot"))
+        counts.append(int(constrained.sum()))
+        used.append(float(inside[constrained].mean()) if constrained.any() else None)
+        every.append(float(inside[held].mean()) if held.any() else None)
+    return {"p": p, "share_inside": used, "count": counts, "share_inside_all": every,
+            "ok": all(v is None or v >= p for v in used)}
+
+
+def hold_reason(rec: dict[str, np.ndarray], names: list[str], hc: np.ndarray,
+                speeds: np.ndarray, eps: float) -> str | None:
+    """Why the followers still flying at the end did not land (None when all did): where
+    each is, how fast, and what its landing test saw last."""
+    landed = rec["landed"][-1]
+    if landed.all():
+        return None
+    steps = int(rec["solve_ms"].shape[0])
+    parts = []
+    for i in np.flatnonzero(~landed):
+        est = rec["landing_error_est"][:, i]
+        seen = est[np.isfinite(est)]
+        test = (f"its estimated landing error {seen[-1]:.2f} m vs eps {eps}" if seen.size
+                else "no landing estimate")
+        parts.append(f"{names[i]} {hc[-1, i]:+.2f} m above the funnel at "
+                     f"{speeds[i]:.2f} m/s, {test}, last mode {rec['modes'][-1, i] or '-'}")
+    return f"not landed after {steps} steps: " + "; ".join(parts)

@@ -48,6 +48,10 @@ def run_case(case: Case) -> dict:
             "max_landing_error_m": max((a["landing_error_m"] for a in m["agents"].values()
                                         if a["landed"]), default=None),
             "lambda_max_P": m["lambda_max_P"],
+            "separation_ok": m["separation_ok"], "funnel_ok": m["funnel_ok"],
+            "separation_violations": m["separation_violations"],
+            "funnel_violations": m["funnel_violations"], "consistency": m["consistency"],
+            "hold_reason": m["hold_reason"], "eps": cfg.follower.eps,
             "violations": violations(m), "wall_s": time.perf_counter() - t0}
 
 

@@ -5,6 +5,7 @@ class, and the reliability document)."""
 from __future__ import annotations
 
 import argparse
+import sys
 
 from sim.cli.args import add_config_args, config_argv
 
@@ -18,6 +19,18 @@ def cmd_fuzz(args: argparse.Namespace) -> int:
 
 
 def cmd_campaign(args: argparse.Namespace) -> int:
+    if args.random is not None:
+        from pathlib import Path
+
+        from sim.campaigns.campaign import default_jobs
+        from sim.campaigns.randomized import main as random_main
+
+        if args.random < 1 or args.config is not None or args.sweep:
+            print("rdv: --random N takes N >= 1, its own scenarios (no config file) and no "
+                  "--sweep", file=sys.stderr)
+            return 2
+        return random_main(args.random, args.seed or 0, tuple(args.overrides),
+                           args.jobs or default_jobs(), Path(args.out), args.quiet)
     from sim.campaigns.campaign import main
 
     return main(args)
@@ -40,6 +53,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     cp.add_argument("--seeds", default="0-9", help="e.g. 0-9 or 0,3,5 (default %(default)s)")
     cp.add_argument("--sweep", default=None, metavar="KEY=V1,V2,...",
                     help="sweep one config value instead of running the fault rows")
+    cp.add_argument("--random", type=int, default=None, metavar="N",
+                    help="N scenarios drawn at random (the distribution of docs/RELIABILITY.md) "
+                         "from --seed, judged by the safety acceptance")
     cp.add_argument("--jobs", type=int, default=0, help="parallel runs (default: cores)")
     cp.add_argument("--out", default="runs/campaign")
     cp.add_argument("-q", "--quiet", action="store_true")
