@@ -154,7 +154,7 @@ def plot_sweep(rows: list[dict], key: str, R: float, path: Path) -> None:
                    for r in rows], "o-")
     ax[1].set_ylabel("last landing step (mean)")
     ax[2].plot(x, [r["min_distance_m"] for r in rows], "o-")
-    ax[2].axhline(0.95 * R, color="r", ls="--", lw=1, label="0.95 R")
+    ax[2].axhline(R, color="r", ls="--", lw=1, label="R")
     ax[2].set_ylabel("min pair distance (m)")
     ax[2].legend()
     for a in ax:

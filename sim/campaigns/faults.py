@@ -46,7 +46,7 @@ ROWS: dict[str, tuple[str, ...]] = {
 # since a fallback plan is checked against the constraints before it is flown.
 KNOWN: dict[tuple[str, int], str] = {}
 
-MIN_DISTANCE_R = 0.95  # true pairwise distance, between steps included, in units of R
+MIN_DISTANCE_R = 1.0  # true pairwise distance, between steps included, in units of R: the paper's R
 MIN_HC_M = -0.05       # true funnel margin h_C
 
 

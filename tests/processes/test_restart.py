@@ -80,7 +80,7 @@ def test_a_killed_follower_is_restarted_rejoins_and_lands(tmp_path):
     m = compute_metrics(res.record, cfg.to_dict(), res.messages)
     assert all(a["landed"] for a in m["agents"].values()), m["agents"]
     assert m["outcome"] == "landed"
-    assert m["min_pair_distance_m"] >= 0.95 * m["R"]
+    assert m["min_pair_distance_m"] >= m["R"]
     assert m["min_hc"] >= -0.05
 
 
@@ -100,7 +100,7 @@ def test_a_killed_shaper_is_restarted_and_the_run_goes_on(tmp_path):
     assert totals["sent"] > first["sent"] > 0
     m = compute_metrics(res.record, res.config.to_dict(), totals)
     assert all(a["landed"] for a in m["agents"].values()), m["agents"]
-    assert m["min_pair_distance_m"] >= 0.95 * m["R"]
+    assert m["min_pair_distance_m"] >= m["R"]
     assert m["min_hc"] >= -0.05
 
 
@@ -127,5 +127,5 @@ def test_a_killed_sim_is_restarted_and_resumes_from_its_checkpoint(tmp_path):
     assert np.abs(flown).max() < 0.1
     m = compute_metrics(res.record, res.config.to_dict(), res.messages)
     assert all(a["landed"] for a in m["agents"].values()), m["agents"]
-    assert m["min_pair_distance_m"] >= 0.95 * m["R"]
+    assert m["min_pair_distance_m"] >= m["R"]
     assert m["min_hc"] >= -0.05

@@ -160,7 +160,7 @@ def test_a_killed_follower_is_treated_as_silent_and_the_run_goes_on(tmp_path):
                  if st > res.dead["f3"] + 1 and mode != "landed"]
         assert after and set(after) <= {"brake", "deck"}, (n, set(after))
     m = compute_metrics(res.record, cfg.to_dict(), res.messages)
-    assert m["min_pair_distance_m"] >= 0.95 * m["R"]
+    assert m["min_pair_distance_m"] >= m["R"]
     assert m["min_hc"] >= -0.05
     others = [a for n, a in m["agents"].items() if n != "f3"]
     assert all(a["landed"] for a in others)

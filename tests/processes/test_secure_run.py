@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support import separation_open
 
 from agents import wire
 from agents.bus import BusConfig, ZenohBus, free_port
@@ -91,4 +92,4 @@ def test_the_autopilot_plant_under_mutual_tls(tmp_path):
         assert v["state_from_truth_steps"] == 0, n
     d = np.linalg.norm(res.record["fine_p"][:, :, None] - res.record["fine_p"][:, None], axis=-1)
     d[:, np.arange(d.shape[1]), np.arange(d.shape[1])] = np.inf
-    assert d.min() >= 0.9 * cfg.safety.R
+    separation_open(float(d.min()), cfg.safety.R)

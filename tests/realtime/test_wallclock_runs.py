@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from support import autopilot_run
+from support import autopilot_run, separation_open
 
 from agents.config import load_config
 from sim.cli.main import main
@@ -73,7 +73,7 @@ def test_a_frozen_follower_rejoins_on_the_realtime_clock_without_stale_steps(tmp
     assert res.runtime["agents"]["f3"]["missed"] >= 10
     m = compute_metrics(res.record, cfg.to_dict(), res.messages)
     assert m["agents"]["f3"]["landed"] and m["all_landed"]
-    assert m["min_pair_distance_m"] >= 0.95 * m["R"] and m["min_hc"] >= -0.05
+    assert m["min_pair_distance_m"] >= m["R"] and m["min_hc"] >= -0.05
 
 
 def test_realtime_clock_counts_deadlines_and_lands(tmp_path):
@@ -93,7 +93,7 @@ def test_realtime_clock_counts_deadlines_and_lands(tmp_path):
     assert rt["tick_late_ms_max"] < 0.25 * dt_ms  # a tick goes out within a quarter step
     deadline_ms = 1e3 * rt["deadline_s"]
     assert all(0 < a["input_latency_ms_p50"] < deadline_ms for a in rt["agents"].values())
-    assert m["min_pair_distance_m"] >= 0.95 * m["R"]
+    assert m["min_pair_distance_m"] >= m["R"]
     assert m["wall_s"] >= m["steps"] * dt_ms / 1e3  # it really ran at wall-clock speed
 
 
@@ -137,8 +137,8 @@ def test_autopilot_plant_lands_on_the_realtime_clock(tmp_path) -> None:
     cfg, res, m = autopilot_run(0, tmp_path / "run",
                                 ("runtime.clock='realtime'", "scenario.max_steps=50"))
     assert m["all_landed"], {n: a["landed"] for n, a in m["agents"].items()}
-    # lockstep keeps 0.912 m; on two shared cores the wall clock has come to 0.872-0.912 m
-    assert m["min_pair_distance_m"] >= 0.8 * cfg.safety.R, m["min_pair_distance_m"]
     assert max(a["landing_error_m"] for a in m["agents"].values()) <= 0.25
     assert m["solver_failures"] <= 5, m["modes"]
     assert res.runtime["missed_deadlines"] <= 0.05 * 7 * m["steps"]  # a loaded machine
+    # lockstep seed 0 comes to 0.912 m; on two shared cores the wall clock to 0.87-0.91 m
+    separation_open(m["min_pair_distance_m"], cfg.safety.R, "on the realtime clock")

@@ -25,7 +25,7 @@ SEEDS = tuple(range(5))
 
 def _check(r: dict) -> None:
     assert r["all_landed"], r
-    assert r["min_pair_distance_m"] >= 0.95 * r["R"], (r["min_pair_distance_m"], r["min_pair"])
+    assert r["min_pair_distance_m"] >= r["R"], (r["min_pair_distance_m"], r["min_pair"])
     assert not r["violations"], r["violations"]
 
 

@@ -26,7 +26,7 @@ def test_five_percent_injected_failures_and_timeouts_still_land_safely():
     fallbacks = np.isin(modes, ["fallback_shifted", "fallback_brake", "fallback_iterate"])
     # about 7 % of the solves were made to fail, and each went down the ladder
     assert 0.03 <= fallbacks.sum() / flying.sum() <= 0.15
-    assert m["all_landed"] and m["min_pair_distance_m"] >= 0.95 * m["R"]
+    assert m["all_landed"] and m["min_pair_distance_m"] >= m["R"]
     assert m["min_hc"] >= -0.05
     # every input applied is finite and within the OCP's bounds
     ocp = FollowerOCP(cfg, 5)
