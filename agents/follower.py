@@ -439,29 +439,46 @@ class FollowerAgent:
         lam_pred = self.leader_prediction(t).lam_max if cfg.predictor.use_ekf else np.zeros(N + 1)
         out_common = {"lam_leader": float(np.max(lam_pred)), "lam_leader0": float(lam_pred[0])}
         err = landing_error(x, lead.pos[0], self.spot)
-        # The test is on the estimated platform position, whose error is horizontal only (the
-        # deck height is known): keep eps_sigmas standard deviations of the estimate inside
-        # epsilon so that the true error is within epsilon too.
-        sigma = float(np.sqrt(lam_pred[0])) if cfg.predictor.use_ekf else 0.0
-        d = x[:3] - (lead.pos[0] + self.spot)
-        err_conf = float(np.hypot(np.hypot(d[0], d[1]) + cfg.follower.eps_sigmas * sigma, d[2]))
-        if self.landed_step is not None or err_conf <= cfg.follower.eps:
-            if self.landed_step is None:
-                self.landed_step = t
-                self.deck_offset = x[:3] - lead.pos[0]
+        if self._lands(t, x, lead, lam_pred):
             plan = np.zeros((N + 1, models.Q_NX))
             plan[:, models.QPOS] = lead.pos + self.deck_offset
             plan[:, models.QVEL] = lead.vel
             return StepOutput(MODE_LANDED, None, plan, landing_error=err,
                               sources={LEADER: lsrc}, **out_common)
 
-        sources = {LEADER: lsrc}
-        nf = len(self.ocp.fractions)
-        fr = self.ocp.fractions
+        nb_pos, nb_rad, centre, sources = self._constraints(t, x, lead)
+        xref = follower_reference(lead.pos, lead.vel, self.spot,
+                                  cfg.follower.reference_velocity == "leader")
+        u_prev = self.prev[2][min(t - self.prev[0], N - 1)] if self.prev is not None else None
+        self._nb = (nb_pos, nb_rad, centre)  # what a fallback plan is checked against
+        sol, ocp, relevant = self._solve(t, x, xref, centre, nb_pos, nb_rad, u_prev)
+        sol = self._injected(sol)
+        out_common.update(relevant=relevant, slots=ocp.nb)
+        return self._decide(t, x, sol, err, {LEADER: lsrc, **sources}, out_common)
+
+    def _lands(self, t: int, x: np.ndarray, lead: Track, lam_pred: np.ndarray) -> bool:
+        """The landing test (kept landed once passed). It is on the estimated platform
+        position, whose error is horizontal only (the deck height is known): eps_sigmas
+        standard deviations of the estimate are kept inside epsilon so that the true error is
+        within epsilon too."""
+        cfg = self.cfg
+        sigma = float(np.sqrt(lam_pred[0])) if cfg.predictor.use_ekf else 0.0
+        d = x[:3] - (lead.pos[0] + self.spot)
+        err_conf = float(np.hypot(np.hypot(d[0], d[1]) + cfg.follower.eps_sigmas * sigma, d[2]))
+        if self.landed_step is None and err_conf <= cfg.follower.eps:
+            self.landed_step = t
+            self.deck_offset = x[:3] - lead.pos[0]
+        return self.landed_step is not None
+
+    def _constraints(self, t: int, x: np.ndarray, lead: Track) -> tuple:
+        """Every neighbour's constraint points and radii (n, N, nf, 3), (n, N, nf), the
+        platform centre at the points, and each neighbour's source."""
+        N, sf, fr = self.N, self.cfg.safety, self.ocp.fractions
+        nf = len(fr)
         centre = hermite_points(lead.pos, lead.vel, fr, self.dt)[..., :2]
         nb_pos = np.zeros((len(self.neighbours), N, nf, 3))
         nb_rad = np.zeros((len(self.neighbours), N, nf))
-        sf = cfg.safety
+        sources: dict[str, str] = {}
         tracked: list[tuple[int, Track]] = []  # the neighbours constrained along a track
         for j, (name, (tr, src)) in enumerate(zip(self.neighbours, self.neighbour_tracks(t),
                                                   strict=True)):
@@ -490,10 +507,14 @@ class FollowerAgent:
             # (its tightened set would swallow the platform); the receding horizon replans.
             far = pred & (np.arange(N) >= sf.predicted_steps)
             nb_rad[idx] = np.where(far, 0.0, rad)[:, :, None]
-        xref = follower_reference(lead.pos, lead.vel, self.spot,
-                                  cfg.follower.reference_velocity == "leader")
-        u_prev = self.prev[2][min(t - self.prev[0], N - 1)] if self.prev is not None else None
-        self._nb = (nb_pos, nb_rad, centre)  # what a fallback plan is checked against
+        return nb_pos, nb_rad, centre, sources
+
+    def _solve(self, t: int, x: np.ndarray, xref: np.ndarray, centre: np.ndarray,
+               nb_pos: np.ndarray, nb_rad: np.ndarray, u_prev: np.ndarray | None
+               ) -> tuple[Solution, FollowerOCP, int]:
+        """The OCP over the selected neighbours (grown to all when one left out would
+        bind), retried cold once when it failed and the step has time."""
+        cfg = self.cfg
         ocp, s_pos, s_rad, relevant, unverified = self._select(t, x, nb_pos, nb_rad)
         sol = ocp.solve(x, xref, centre, s_pos, s_rad, u_prev=u_prev)
         if unverified is not None and not (sol.ok and self._keeps(sol.states, unverified[0])):
@@ -516,9 +537,7 @@ class FollowerAgent:
             ocp.reset_warm_start()
             sol = ocp.solve(x, xref, centre, s_pos, s_rad, u_prev=u_prev)
             sol = _after(first, sol)
-        sol = self._injected(sol)
-        out_common.update(relevant=relevant, slots=ocp.nb)
-        return self._decide(t, x, sol, err, sources, out_common)
+        return sol, ocp, relevant
 
     def _injected(self, sol: Solution) -> Solution:
         """solver.inject_*: turn this solve into a failure or an overrun (tests of the

@@ -56,18 +56,10 @@ def hc_series(rec: dict[str, np.ndarray]) -> np.ndarray:
                float(rec["r_platform"]))
 
 
-def compute_metrics(rec: dict[str, np.ndarray], cfg_dict: dict[str, Any],
-                    messages: dict[str, int], links: dict[str, dict[str, int]] | None = None
-                    ) -> dict[str, Any]:
-    """The run's metrics.json content."""
-    names = [str(n) for n in rec["names"]]
-    M = len(names)
-    steps = int(rec["solve_ms"].shape[0])
-    landed = rec["landed"]
-    spots = rec["spots"]
-    d, pairs = pair_distance_series(rec)
-    hc = hc_series(rec)
-    fine_t = rec["fine_t"]
+def _agent_metrics(rec: dict[str, np.ndarray], names: list[str], d: np.ndarray,
+                   pairs: list[tuple[int, int]], hc: np.ndarray) -> dict[str, dict]:
+    """Per follower: its landing, margins, solve times and fallbacks."""
+    M, landed, spots = len(names), rec["landed"], rec["spots"]
     cpu = solve_cpu_ms(rec)
     agents = {}
     for i, n in enumerate(names):
@@ -89,6 +81,21 @@ def compute_metrics(rec: dict[str, np.ndarray], cfg_dict: dict[str, Any],
             "fallbacks": int(np.isin(modes, FALLBACK_MODES).sum()),
             "softened_steps": int((rec["max_slack"][:, i] > 1e-4).sum()),
         }
+    return agents
+
+
+def compute_metrics(rec: dict[str, np.ndarray], cfg_dict: dict[str, Any],
+                    messages: dict[str, int], links: dict[str, dict[str, int]] | None = None
+                    ) -> dict[str, Any]:
+    """The run's metrics.json content."""
+    names = [str(n) for n in rec["names"]]
+    M = len(names)
+    steps = int(rec["solve_ms"].shape[0])
+    landed = rec["landed"]
+    d, pairs = pair_distance_series(rec)
+    hc = hc_series(rec)
+    fine_t = rec["fine_t"]
+    agents = _agent_metrics(rec, names, d, pairs, hc)
     safety = safety_verdict(rec, names, d, pairs, hc)
     safety["consistency"] = consistency(rec, float(cfg_dict["safety"]["p"]))
     k_min = int(np.argmin(d.min(axis=1))) if d.size else None
@@ -132,7 +139,7 @@ def compute_metrics(rec: dict[str, np.ndarray], cfg_dict: dict[str, Any],
         "solve_ms": _pct(rec["solve_ms"]),
         # without step 0, the cold sequential initialisation (the paper's remark)
         "solve_ms_steady": _pct(rec["solve_ms"][1:]),
-        "solve_cpu_ms": _pct(cpu),
+        "solve_cpu_ms": _pct(solve_cpu_ms(rec)),
         "leader_solve_ms": _pct(rec["leader_solve_ms"]),
         "solver_failures": int(np.isin(all_modes, FALLBACK_MODES).sum()),
         "modes": {m: int((all_modes == m).sum())

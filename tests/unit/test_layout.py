@@ -244,3 +244,19 @@ def test_every_hop_of_the_walks_is_in_the_code():
     walks = ROOT.joinpath("docs", "ARCHITECTURE.md").read_text().split("## A trajectory", 1)[1]
     missing += [n for n in re.findall(r"`wire\.(\w+)`", walks) if not hasattr(wire, n)]
     assert not missing, f"docs/ARCHITECTURE.md names what its modules do not define: {missing}"
+
+
+# the one function allowed to be long: the OCP's construction, one symbolic problem
+LONG_OK = {("agents.ocp", "__init__")}
+MAX_LINES = 80
+
+
+def test_no_function_is_longer_than_80_lines():
+    long = []
+    for m, f in modules().items():
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                n = node.end_lineno - node.lineno + 1
+                if n > MAX_LINES and (m, node.name) not in LONG_OK:
+                    long.append(f"{m}.{node.name}: {n} lines")
+    assert not long, long
