@@ -306,9 +306,20 @@ class BridgeCfg(Checked):
     takeoff_min_m: float = _f(1.0, lo=0.0, hi=100.0, doc="lowest takeoff height, m")
     takeoff_timeout_s: float = _f(20.0, lo=1.0, hi=300.0, doc="climb confirmed within, s")
     ack_timeout_s: float = _f(1.0, lo=0.05, hi=30.0, doc="a command is re-sent after, s")
-    retries: int = _f(3, lo=0, hi=20, doc="re-sends of an unconfirmed command")
+    retries: int = _f(3, lo=0, hi=20, doc="re-sends of an unconfirmed command (then backoff)")
     heartbeat_timeout_s: float = _f(30.0, lo=0.5, hi=600.0,
-                                    doc="wait for the vehicle's heartbeat, s")
+                                    doc="ardupilot/px4: no vehicle heartbeat this long is a "
+                                        "lost link (start again); all: warn while waiting, s")
+    backoff_s: float = _f(1.0, lo=0.05, hi=60.0,
+                          doc="pause after a refused or unconfirmed command before the "
+                              "start-up begins again; doubled each time, s")
+    backoff_max_s: float = _f(10.0, lo=0.05, hi=600.0, doc="longest backoff pause, s")
+    give_up_s: float = _f(0.0, lo=0.0, hi=86400.0,
+                          doc="FAILED (for good) after this long without reaching STREAMING; "
+                              "0: retry for ever, s")
+    position_max_age_s: float = _f(2.0, lo=0.1, hi=60.0,
+                                   doc="ardupilot/px4: a LOCAL_POSITION_NED older than this "
+                                       "is no position estimate (no arming), s")
     prestream_s: float = _f(1.2, lo=1.0, hi=10.0, lo_open=True,
                             doc="px4: stream setpoints this long before OFFBOARD, s")
     lockstep: bool = _f(False, doc="a lockstep simulator: every telemetry sample published, the "
@@ -322,6 +333,12 @@ class BridgeCfg(Checked):
                 raise ConfigError(f"bridge.vehicles: {url!r} must start with one of {schemes}")
         if not self.base_host or ":" in self.base_host:
             raise ConfigError(f"bridge.base_host: {self.base_host!r} must be a host name")
+        if self.backoff_max_s < self.backoff_s:
+            raise ConfigError(f"bridge.backoff_max_s {self.backoff_max_s} must be >= "
+                              f"bridge.backoff_s {self.backoff_s}")
+        if self.profile == "px4" and self.rate_hz <= 2.0:
+            raise ConfigError(f"bridge.rate_hz {self.rate_hz} must be > 2 for px4 (PX4 leaves "
+                              "OFFBOARD when setpoints come at 2 Hz or less)")
         if self.profile == "px4" and self.stale_action in ("brake", "loiter"):
             raise ConfigError("bridge.stale_action must be 'auto' or 'none' for px4 (PX4's own "
                               "offboard-loss failsafe COM_OF_LOSS_T acts)")

@@ -16,6 +16,7 @@ for SYS_STATUS, COMMAND_ACK, STATUSTEXT, EXTENDED_SYS_STATE.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import signal
@@ -28,6 +29,7 @@ from typing import Any
 from agents import wire
 from agents.bus import Bus
 from agents.config import BridgeCfg, ConfigError, load_config
+from agents.fields import rule_text
 from bridge.link import VehicleLink
 from bridge.mavlink.signing import load_signing_key
 from bridge.setpoints import ProfileError, SetpointProfile
@@ -43,7 +45,16 @@ SHORTHANDS: tuple[tuple[str, str, type], ...] = (
     ("--port-spacing", "port_spacing", int), ("--profile", "profile", str),
     ("--rate-hz", "rate_hz", float), ("--stale-s", "stale_s", float),
     ("--telemetry-hz", "telemetry_hz", float), ("--component", "component", int),
-    ("--content", "content", str), ("--stale-action", "stale_action", str))
+    ("--content", "content", str), ("--stale-action", "stale_action", str),
+    # every start-up timing (docs/BRIDGE.md "Profiles and start-up")
+    ("--heartbeat-hz", "heartbeat_hz", float), ("--ack-timeout-s", "ack_timeout_s", float),
+    ("--retries", "retries", int), ("--heartbeat-timeout-s", "heartbeat_timeout_s", float),
+    ("--backoff-s", "backoff_s", float), ("--backoff-max-s", "backoff_max_s", float),
+    ("--give-up-s", "give_up_s", float),
+    ("--position-max-age-s", "position_max_age_s", float),
+    ("--takeoff-min-m", "takeoff_min_m", float),
+    ("--takeoff-timeout-s", "takeoff_timeout_s", float),
+    ("--prestream-s", "prestream_s", float))
 
 
 def _open_vehicles(settings: BridgeCfg, bus: Bus, run: str,
@@ -151,6 +162,14 @@ def run_bridge(settings: BridgeCfg, bus: Bus, run: str, agents: Sequence[str],
 # ----------------------------------------------------------------------------- CLI
 
 
+def _key_help(key: str) -> str:
+    """A shorthand's help: its key, meaning, default and range, from the config field."""
+    f = {f.name: f for f in dataclasses.fields(BridgeCfg)}[key]
+    rule = rule_text(f)
+    return (f"bridge.{key}: {f.metadata.get('doc', '')} (default {f.default}"
+            f"{'; ' + rule if rule else ''})").replace("%", "%%")
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="rdv bridge", description="Stream the followers' setpoints to their autopilots "
@@ -175,7 +194,7 @@ def _parser() -> argparse.ArgumentParser:
     where.add_argument("--base-port", type=int, help="bridge.base_port: vehicle i at "
                        "base-port + spacing*i")
     for flag, key, kind in SHORTHANDS:
-        p.add_argument(flag, dest=key, type=kind, default=None, help=f"bridge.{key}")
+        p.add_argument(flag, dest=key, type=kind, default=None, help=_key_help(key))
     p.add_argument("--signing-key", dest="signing_key_file", metavar="FILE",
                    help="bridge.signing_key_file: MAVLink 2 signing key (32 bytes)")
     p.add_argument("--no-yaw", action="store_true", help="bridge.use_yaw=false")

@@ -23,8 +23,8 @@ from bridge.mavlink.targets import PositionTargetNED
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DEFAULT_COMPONENT", "GCS_SYSID", "LINK_REJECTS", "URL_SCHEMES", "VehicleLink",
-           "VehicleStatus"]
+__all__ = ["DEFAULT_COMPONENT", "GCS_SYSID", "LINK_REJECTS", "REFUSAL_PREFIXES", "URL_SCHEMES",
+           "VehicleLink", "VehicleStatus"]
 
 GCS_SYSID = 255
 DEFAULT_COMPONENT = mavlink2.MAV_COMP_ID_MISSIONPLANNER  # 190
@@ -183,6 +183,15 @@ class VehicleLink:
 # ----------------------------------------------------------------------------- vehicle status
 
 
+#: EKF_STATUS_REPORT flags a usable position needs (ArduPilot): horizontal position (relative
+#: or absolute) and vertical position; and the ones that say it is not usable yet
+EKF_NEED_HORIZ = (mavlink2.EKF_POS_HORIZ_REL | mavlink2.EKF_POS_HORIZ_ABS)
+EKF_NEED_VERT = mavlink2.EKF_POS_VERT_ABS
+EKF_NOT_YET = (mavlink2.EKF_CONST_POS_MODE | mavlink2.EKF_UNINITIALIZED)
+#: STATUSTEXT prefixes of ArduPilot's arming refusals (the reason is the rest of the text)
+REFUSAL_PREFIXES = ("PreArm:", "Arm:")
+
+
 @dataclass
 class VehicleStatus:
     """What the bridge knows of one vehicle, from its messages (monotonic times, s)."""
@@ -191,11 +200,17 @@ class VehicleStatus:
     last_heartbeat: float | None = None
     custom_mode: int | None = None
     armed: bool = False
+    disarmed_at: float | None = None  # a heartbeat said disarmed after one said armed
     have_origin: bool = False
     pos_ned: tuple[float, float, float] | None = None
+    pos_at: float | None = None  # arrival of the latest finite LOCAL_POSITION_NED
     vel_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
     att_ned: tuple[float, float, float] | None = None
     time_boot_ms: int = 0
+    ekf_flags: int | None = None  # the latest EKF_STATUS_REPORT's flags (ArduPilot)
+    prearm_ok: bool | None = None  # SYS_STATUS's prearm bit, if the vehicle reports it
+    refusal: str = ""  # the latest "PreArm:"/"Arm:" STATUSTEXT
+    refusal_at: float | None = None
     acks: list[tuple[int, int]] = field(default_factory=list)
 
     @property
@@ -207,6 +222,19 @@ class VehicleStatus:
     def alt_m(self) -> float | None:
         return None if self.pos_ned is None else -self.pos_ned[2]
 
+    def position_ready(self, now: float, max_age_s: float) -> tuple[bool, str]:
+        """Has the vehicle a position estimate to arm on? (yes/no, and why not)."""
+        if self.pos_at is None or now - self.pos_at > max_age_s:
+            return False, "no LOCAL_POSITION_NED"
+        if self.ekf_flags is not None:
+            f = self.ekf_flags
+            if not f & EKF_NEED_HORIZ or not f & EKF_NEED_VERT or f & EKF_NOT_YET:
+                return False, f"EKF flags 0x{f:04x} (no position yet)"
+        if self.prearm_ok is False:
+            return False, "prearm checks failing" + (f" ({self.refusal})" if self.refusal
+                                                     else "")
+        return True, ""
+
     def update(self, msg: Any, now: float) -> str:
         """Fold one message in; returns its type."""
         mtype = msg.get_type()
@@ -216,20 +244,41 @@ class VehicleStatus:
                 return mtype  # another GCS or a peripheral, not the autopilot
             self.last_heartbeat = now
             self.custom_mode = int(msg.custom_mode)
-            self.armed = bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
+            armed = bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
+            if self.armed and not armed:
+                self.disarmed_at = now
+            self.armed = armed
         elif mtype == "LOCAL_POSITION_NED":
-            vals = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
-            if all(math.isfinite(v) for v in vals):
-                self.pos_ned = (msg.x, msg.y, msg.z)
-                self.vel_ned = (msg.vx, msg.vy, msg.vz)
-                self.have_origin = True
-                self.time_boot_ms = int(msg.time_boot_ms)
+            self._local_position(msg, now)
         elif mtype == "GPS_GLOBAL_ORIGIN":
             self.have_origin = True
         elif mtype == "ATTITUDE":
             vals = (msg.roll, msg.pitch, msg.yaw)
             if all(math.isfinite(v) for v in vals):
                 self.att_ned = vals
+        elif mtype == "EKF_STATUS_REPORT":
+            self.ekf_flags = int(msg.flags)
+        elif mtype == "SYS_STATUS":
+            self._sys_status(msg)
+        elif mtype == "STATUSTEXT":
+            text = str(msg.text).rstrip("\x00").strip()
+            if text.startswith(REFUSAL_PREFIXES):
+                self.refusal, self.refusal_at = text, now
         elif mtype == "COMMAND_ACK":
             self.acks.append((int(msg.command), int(msg.result)))
         return mtype
+
+    def _local_position(self, msg: Any, now: float) -> None:
+        vals = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
+        if all(math.isfinite(v) for v in vals):
+            self.pos_ned = (msg.x, msg.y, msg.z)
+            self.vel_ned = (msg.vx, msg.vy, msg.vz)
+            self.pos_at = now
+            self.have_origin = True
+            self.time_boot_ms = int(msg.time_boot_ms)
+
+    def _sys_status(self, msg: Any) -> None:
+        bit = mavlink2.MAV_SYS_STATUS_PREARM_CHECK
+        if msg.onboard_control_sensors_present & bit \
+                and msg.onboard_control_sensors_enabled & bit:
+            self.prearm_ok = bool(msg.onboard_control_sensors_health & bit)

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import logging
 import math
-import time
 
 from agents.config import BridgeCfg
 from bridge.link import VehicleLink, VehicleStatus
@@ -26,24 +25,41 @@ _CMD_NAMES = {mavlink2.MAV_CMD_DO_SET_MODE: "DO_SET_MODE",
               mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL: "SET_MESSAGE_INTERVAL"}
 
 
-STATES: tuple[str, ...] = ("WAIT_HEARTBEAT", "WAIT_ORIGIN", "PRESTREAM", "SET_MODE", "ARM",
-                           "TAKEOFF", "CLIMB", "STREAMING", "FAILED")
+STATES: tuple[str, ...] = ("WAIT_HEARTBEAT", "WAIT_READY", "WAIT_SETPOINT", "PRESTREAM",
+                           "SET_MODE", "ARM", "TAKEOFF", "CLIMB", "STREAMING", "BACKOFF",
+                           "FAILED")
+#: where each profile goes once it hears the vehicle
+_AFTER_HEARTBEAT = {"emulator": "SET_MODE", "ardupilot": "WAIT_READY", "px4": "WAIT_READY"}
+#: where it goes once the vehicle can arm
+_AFTER_READY = {"ardupilot": "WAIT_SETPOINT", "px4": "PRESTREAM"}
+#: what the bridge asks ArduPilot/PX4 to stream (beyond their defaults): the telemetry, and
+#: what says whether it can arm
+_INTERVALS = (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink2.MAVLINK_MSG_ID_ATTITUDE,
+              mavlink2.MAVLINK_MSG_ID_SYS_STATUS, mavlink2.MAVLINK_MSG_ID_EKF_STATUS_REPORT)
+_REFUSED = (mavlink2.MAV_RESULT_TEMPORARILY_REJECTED, mavlink2.MAV_RESULT_DENIED,
+            mavlink2.MAV_RESULT_FAILED)
 
 
 class Startup:
-    """Brings one vehicle from "unknown" to STREAMING, then watches for re-entry.
+    """Brings one vehicle from "unknown" to STREAMING, then watches it.
 
     Profiles (every transition logged, every command bounded by ``retries`` x
-    ``ack_timeout_s``; running out of them ends in FAILED, which never streams):
+    ``ack_timeout_s``):
 
     - emulator:  WAIT_HEARTBEAT -> SET_MODE(GUIDED) -> ARM -> TAKEOFF -> CLIMB -> STREAMING
-    - ardupilot: WAIT_HEARTBEAT -> WAIT_ORIGIN -> SET_MODE(GUIDED) -> ARM -> TAKEOFF -> CLIMB
-      -> STREAMING (ArduCopter's position targets never time out: see ``on_stale``)
-    - px4:       WAIT_HEARTBEAT -> PRESTREAM (fresh setpoints > 2 Hz for ``prestream_s``)
-      -> SET_MODE(OFFBOARD) -> ARM -> STREAMING
+      (a lockstep simulator owns these vehicles: no watching after start-up)
+    - ardupilot: WAIT_HEARTBEAT -> WAIT_READY (a current LOCAL_POSITION_NED, EKF flags with a
+      position, prearm checks passing) -> WAIT_SETPOINT (a fresh setpoint) -> SET_MODE(GUIDED)
+      -> ARM -> TAKEOFF -> CLIMB -> STREAMING (position targets never time out: ``on_stale``)
+    - px4:       WAIT_HEARTBEAT -> WAIT_READY -> PRESTREAM (fresh setpoints > 2 Hz for
+      ``prestream_s``) -> SET_MODE(OFFBOARD) -> ARM -> STREAMING
 
-    TAKEOFF/CLIMB are skipped when ``takeoff`` is off or the vehicle is already at height; a
-    vehicle already armed skips ARM. After start-up the bridge never arms again by itself.
+    A refused command, or one unconfirmed after its retries, leads to BACKOFF (``backoff_s``,
+    doubled each time up to ``backoff_max_s``) and the sequence begins again; FAILED (never
+    streams) only after ``give_up_s`` without STREAMING. ArduPilot/PX4: a disarm seen in a
+    heartbeat goes back to WAIT_READY (re-armed only with fresh setpoints), a heartbeat silent
+    for ``heartbeat_timeout_s`` back to WAIT_HEARTBEAT. TAKEOFF/CLIMB are skipped when
+    ``takeoff`` is off or the vehicle is already at height; a vehicle already armed skips ARM.
     """
 
     def __init__(self, link: VehicleLink, status: VehicleStatus, cfg: BridgeCfg,
@@ -56,32 +72,64 @@ class Startup:
         self.name = name or link.name
         self.state = "WAIT_HEARTBEAT"
         self.transitions: list[tuple[float, str]] = []
-        self._entered = time.monotonic()
+        self.stale_requests = 0  # BRAKE/LOITER requests sent
+        self.backoffs = 0  # BACKOFF entered, in all
+        self._entered: float | None = None  # set by the first poll: time is passed in
+        self._since: float | None = None  # this start attempt began (give_up_s)
         self._attempts = 0
         self._last_send = -math.inf
         self._acked: int | None = None
+        self._refused: tuple[int, int] | None = None
         self._takeoff_alt = 0.0
         self._fresh_since: float | None = None
-        self._intervals_requested = False
         self._held = False  # setpoints went stale while streaming
+        self._stale_pending = False  # went stale before STREAMING: act on reaching it
         self._set_mode_msg = False
-        self._started = False  # reached STREAMING once
+        self._started = False  # reached STREAMING since the last (re)start
+        self._armed_at: float | None = None
+        self._backoff_n = 0  # consecutive backoffs (reset by STREAMING)
+        self._backoff_for = 0.0
+        self._next_warn = math.inf
 
     # -- helpers
+    @property
+    def watches(self) -> bool:
+        """Does the machine follow the vehicle after start-up (disarm, lost heartbeat)?"""
+        return self.autopilot != "emulator"
+
     def _goto(self, state: str, now: float, why: str = "") -> None:
         log.info("%s: %s -> %s%s", self.name, self.state, state, f" ({why})" if why else "")
         self.state = state
         self.transitions.append((now, state))
         self._entered = now
+        self._next_warn = now + self.cfg.heartbeat_timeout_s
         self._attempts = 0
         self._last_send = -math.inf
         self._acked = None
+        self._refused = None
         if state == "STREAMING":
             self._started = True
+            self._backoff_n = 0
 
     def _fail(self, now: float, why: str) -> None:
         log.error("%s: start-up failed in %s: %s", self.name, self.state, why)
         self._goto("FAILED", now, why)
+
+    def _backoff(self, now: float, why: str) -> None:
+        self._backoff_for = min(self.cfg.backoff_s * 2 ** self._backoff_n,
+                                self.cfg.backoff_max_s)
+        self._backoff_n += 1
+        self.backoffs += 1
+        log.warning("%s: %s in %s; again in %.1f s", self.name, why, self.state,
+                    self._backoff_for)
+        self._goto("BACKOFF", now, why)
+
+    def _restart(self, now: float, state: str, why: str) -> None:
+        """The vehicle left the state the stream needs (disarmed, link lost): start again."""
+        self._started = False
+        self._armed_at = None
+        self._since = now
+        self._goto(state, now, why)
 
     @property
     def wanted_mode(self) -> str:
@@ -108,14 +156,28 @@ class Startup:
             self._acked = command
         elif command == mavlink2.MAV_CMD_DO_SET_MODE and result == mavlink2.MAV_RESULT_UNSUPPORTED:
             self._set_mode_msg = True  # an older autopilot: use the SET_MODE message
+        elif result in _REFUSED and command != mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
+            self._refused = (command, result)
+
+    def _refusal(self, now: float) -> str:
+        """Why the last command was refused: its result and the vehicle's recent text."""
+        cmd, res = self._refused or (0, 0)
+        why = f"{_CMD_NAMES.get(cmd, cmd)} refused ({_RESULT_NAMES.get(res, res)})"
+        s = self.status
+        if s.refusal and s.refusal_at is not None and now - s.refusal_at <= 2.0:
+            why += f": {s.refusal}"
+        return why
 
     def _command(self, now: float, command: int, *params: float) -> None:
-        """(Re)send ``command`` when due; FAILED once the retries are used up."""
+        """(Re)send ``command`` when due; BACKOFF once refused or the retries are used up."""
+        if self._refused is not None:
+            self._backoff(now, self._refusal(now))
+            return
         if now - self._last_send < self.cfg.ack_timeout_s:
             return
         if self._attempts > self.cfg.retries:
-            self._fail(now, f"{_CMD_NAMES.get(command, command)} not confirmed after "
-                       f"{self._attempts} attempts")
+            self._backoff(now, f"{_CMD_NAMES.get(command, command)} not confirmed after "
+                          f"{self._attempts} attempts")
             return
         self._attempts += 1
         self._last_send = now
@@ -126,8 +188,8 @@ class Startup:
         if now - self._last_send < self.cfg.ack_timeout_s:
             return
         if self._attempts > self.cfg.retries:
-            self._fail(now, f"mode {self.wanted_mode} not reported after {self._attempts} "
-                       "SET_MODE messages")
+            self._backoff(now, f"mode {self.wanted_mode} not reported after {self._attempts} "
+                          "SET_MODE messages")
             return
         self._attempts += 1
         self._last_send = now
@@ -143,16 +205,15 @@ class Startup:
         return flag, float(arducopter_mode_number("GUIDED"))
 
     def _request_intervals(self) -> None:
-        """Ask for LOCAL_POSITION_NED and ATTITUDE at the telemetry rate (no ACK needed)."""
-        if self._intervals_requested:
-            return
-        self._intervals_requested = True
+        """Ask for the telemetry and the readiness messages at the telemetry rate (no ACK
+        needed; asked again after every heartbeat gap: a rebooted vehicle forgets)."""
         us = 1e6 / self.cfg.telemetry_hz
-        for msg_id in (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
-                       mavlink2.MAVLINK_MSG_ID_ATTITUDE):
+        for msg_id in _INTERVALS:
             self.link.command_long(mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, us)
 
     def _after_arm(self, now: float, sp_alt: float | None) -> None:
+        if self._armed_at is None:
+            self._armed_at = now
         alt = self.status.alt_m
         if self.autopilot == "px4" or not self.cfg.takeoff:
             self._goto("STREAMING", now)
@@ -165,88 +226,171 @@ class Startup:
         else:
             self._goto("TAKEOFF", now, f"to {self._takeoff_alt:.2f} m")
 
+    def _in_state(self, now: float) -> float:
+        """Seconds since the current state was entered."""
+        return 0.0 if self._entered is None else now - self._entered
+
+    def _waiting(self, now: float, what: str) -> None:
+        """A warning every ``heartbeat_timeout_s`` while a wait goes on."""
+        if now >= self._next_warn:
+            self._next_warn = now + self.cfg.heartbeat_timeout_s
+            log.warning("%s: still in %s after %.0f s: %s", self.name, self.state,
+                        self._in_state(now), what)
+
     # -- the machine
     def poll(self, now: float, fresh_alt_m: float | None) -> None:
         """Advance; ``fresh_alt_m`` is the ENU height of the current fresh setpoint, or None."""
-        st, s = self.state, self.status
-        if st == "FAILED":
+        if self._entered is None:
+            self._entered = self._since = now
+            self._next_warn = now + self.cfg.heartbeat_timeout_s
+        if self.state == "FAILED" or self._watch(now):
             return
-        if st == "WAIT_HEARTBEAT":
-            if s.last_heartbeat is not None:
-                if self.autopilot != "emulator":
-                    self._request_intervals()
-                nxt = {"emulator": "SET_MODE", "ardupilot": "WAIT_ORIGIN",
-                       "px4": "PRESTREAM"}[self.autopilot]
-                self._goto(nxt, now, f"heartbeat, mode {s.mode}, armed {s.armed}")
-            elif now - self._entered > self.cfg.heartbeat_timeout_s:
-                self._fail(now, f"no heartbeat in {self.cfg.heartbeat_timeout_s} s")
-        elif st == "WAIT_ORIGIN":
-            if s.have_origin:
-                self._goto("SET_MODE", now, "EKF origin / local position known")
-            elif now - self._entered > self.cfg.heartbeat_timeout_s:
-                self._fail(now, "no GPS_GLOBAL_ORIGIN / LOCAL_POSITION_NED")
-        elif st == "PRESTREAM":
-            if fresh_alt_m is None:
-                self._fresh_since = None
-            elif self._fresh_since is None:
-                self._fresh_since = now
-            elif now - self._fresh_since >= self.cfg.prestream_s:
-                self._goto("SET_MODE", now, f"streamed {self.cfg.prestream_s} s")
-        elif st == "SET_MODE":
-            if self.autopilot == "px4" and fresh_alt_m is None:
-                self._goto("PRESTREAM", now, "setpoints stale before OFFBOARD")
-            elif self._in_wanted_mode() or self._acked == mavlink2.MAV_CMD_DO_SET_MODE:
-                if self._started:
-                    self._goto("STREAMING", now, f"mode {self.wanted_mode} again")
-                elif s.armed:
-                    self._after_arm(now, fresh_alt_m)
-                else:
-                    self._goto("ARM", now, f"mode {self.wanted_mode}")
-            elif self._set_mode_msg:
-                self._mode_message(now)
+        if self.state != "STREAMING" and not self._started and self.cfg.give_up_s > 0 \
+                and self._since is not None \
+                and now - self._since > self.cfg.give_up_s:
+            self._fail(now, f"not streaming after {self.cfg.give_up_s:.0f} s")
+            return
+        getattr(self, f"_poll_{self.state.lower()}")(now, fresh_alt_m)
+
+    def _watch(self, now: float) -> bool:
+        """ArduPilot/PX4: a disarm or a silent vehicle starts again (True if it did)."""
+        s = self.status
+        if not self.watches or self.state == "WAIT_HEARTBEAT":
+            return False
+        if s.last_heartbeat is not None and now - s.last_heartbeat > self.cfg.heartbeat_timeout_s:
+            self._restart(now, "WAIT_HEARTBEAT", f"no heartbeat for "
+                          f"{now - s.last_heartbeat:.1f} s")
+            return True
+        if self._armed_at is not None and s.disarmed_at is not None \
+                and s.disarmed_at > self._armed_at:
+            self._restart(now, "WAIT_READY", "the vehicle disarmed")
+            return True
+        return False
+
+    def _poll_wait_heartbeat(self, now: float, _fresh: float | None) -> None:
+        s = self.status
+        if s.last_heartbeat is not None and \
+                now - s.last_heartbeat <= self.cfg.heartbeat_timeout_s:
+            if self.watches:
+                self._request_intervals()
+            self._goto(_AFTER_HEARTBEAT[self.autopilot], now,
+                       f"heartbeat, mode {s.mode}, armed {s.armed}")
+        else:
+            self._waiting(now, "no heartbeat")
+
+    def _poll_wait_ready(self, now: float, _fresh: float | None) -> None:
+        ready, why = self.status.position_ready(now, self.cfg.position_max_age_s)
+        if ready:
+            self._goto(_AFTER_READY[self.autopilot], now, "position estimate, prearm ok")
+        else:
+            self._waiting(now, why)
+
+    def _poll_wait_setpoint(self, now: float, fresh: float | None) -> None:
+        if fresh is not None:
+            self._goto("SET_MODE", now, "fresh setpoints")
+        else:
+            self._waiting(now, "no fresh setpoint")
+
+    def _poll_prestream(self, now: float, fresh: float | None) -> None:
+        if fresh is None:
+            self._fresh_since = None
+        elif self._fresh_since is None:
+            self._fresh_since = now
+        elif now - self._fresh_since >= self.cfg.prestream_s:
+            self._goto("SET_MODE", now, f"streamed {self.cfg.prestream_s} s")
+
+    def _not_fresh(self, now: float, fresh: float | None, what: str) -> bool:
+        """ArduPilot/PX4 arm only on fresh setpoints, PX4 enters OFFBOARD only on a stream:
+        back to waiting for them if stale."""
+        if fresh is not None or self.autopilot == "emulator" \
+                or (self._started and self.autopilot != "px4"):
+            return False
+        back = "PRESTREAM" if self.autopilot == "px4" else "WAIT_SETPOINT"
+        self._goto(back, now, f"setpoints stale before {what}")
+        return True
+
+    def _poll_set_mode(self, now: float, fresh: float | None) -> None:
+        s = self.status
+        if self._not_fresh(now, fresh, self.wanted_mode):
+            return
+        if self._in_wanted_mode() or self._acked == mavlink2.MAV_CMD_DO_SET_MODE:
+            if self._started:
+                self._goto("STREAMING", now, f"mode {self.wanted_mode} again")
+            elif s.armed:
+                self._after_arm(now, fresh)
             else:
-                self._command(now, mavlink2.MAV_CMD_DO_SET_MODE, *self._set_mode_params())
-        elif st == "ARM":
-            if self.autopilot == "px4" and fresh_alt_m is None:
-                self._goto("PRESTREAM", now, "setpoints stale before arming")
-            elif s.armed or self._acked == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM:
-                self._after_arm(now, fresh_alt_m)
-            else:
-                self._command(now, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
-        elif st == "TAKEOFF":
-            if self._acked == mavlink2.MAV_CMD_NAV_TAKEOFF:
-                self._goto("CLIMB", now)
-            else:
-                # param4 (yaw) 0, not NaN: nothing non-finite goes on the wire
-                self._command(now, mavlink2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0,
-                              self._takeoff_alt)
-        elif st == "CLIMB":
-            alt = s.alt_m
-            if alt is not None and alt >= 0.9 * self._takeoff_alt:
-                self._goto("STREAMING", now, f"at {alt:.2f} m")
-            elif now - self._entered > self.cfg.takeoff_timeout_s:
-                log.warning("%s: climb not confirmed in %.0f s, streaming anyway", self.name,
-                            self.cfg.takeoff_timeout_s)
-                self._goto("STREAMING", now, "climb timeout")
-        elif st == "STREAMING" and fresh_alt_m is not None and self._held:
-            # the controller is back after a stale period: restore the offboard mode
+                self._goto("ARM", now, f"mode {self.wanted_mode}")
+        elif self._set_mode_msg:
+            self._mode_message(now)
+        else:
+            self._command(now, mavlink2.MAV_CMD_DO_SET_MODE, *self._set_mode_params())
+
+    def _poll_arm(self, now: float, fresh: float | None) -> None:
+        if self._not_fresh(now, fresh, "arming"):
+            return
+        if self.status.armed or self._acked == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM:
+            self._after_arm(now, fresh)
+        else:
+            self._command(now, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+
+    def _poll_takeoff(self, now: float, _fresh: float | None) -> None:
+        if self._acked == mavlink2.MAV_CMD_NAV_TAKEOFF:
+            self._goto("CLIMB", now)
+        else:  # param4 (yaw) 0, not NaN: nothing non-finite goes on the wire
+            self._command(now, mavlink2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0,
+                          self._takeoff_alt)
+
+    def _poll_climb(self, now: float, _fresh: float | None) -> None:
+        alt = self.status.alt_m
+        if alt is not None and alt >= 0.9 * self._takeoff_alt:
+            self._goto("STREAMING", now, f"at {alt:.2f} m")
+        elif self._in_state(now) > self.cfg.takeoff_timeout_s:
+            log.warning("%s: climb not confirmed in %.0f s, streaming anyway", self.name,
+                        self.cfg.takeoff_timeout_s)
+            self._goto("STREAMING", now, "climb timeout")
+
+    def _poll_streaming(self, now: float, fresh: float | None) -> None:
+        s = self.status
+        if fresh is None:
+            if self._stale_pending:  # stale since before STREAMING: act now
+                self._stale_pending = False
+                self._stale_request()
+            return
+        self._stale_pending = False
+        if self._held:  # the controller is back after a stale period: restore the mode
             self._held = False
             if s.custom_mode is not None and not self._in_wanted_mode():
                 self._goto("PRESTREAM" if self.autopilot == "px4" else "SET_MODE", now,
                            f"setpoints resumed in mode {s.mode}")
 
+    def _poll_backoff(self, now: float, _fresh: float | None) -> None:
+        if self._in_state(now) >= self._backoff_for:
+            self._goto("WAIT_HEARTBEAT", now, "after backoff")
+
+    def _poll_failed(self, _now: float, _fresh: float | None) -> None:
+        return
+
     def on_stale(self, now: float) -> bool:
-        """The follower's setpoints went stale while streaming: stop, and (emulator/ardupilot,
-        if configured) request BRAKE or LOITER once. Returns True if a request was sent."""
+        """The follower's setpoints went stale: stop, and (emulator/ardupilot, if configured)
+        request BRAKE or LOITER once -- now if streaming, else on reaching STREAMING while
+        still stale. Returns True if a request was sent now."""
         self._held = True
         if self.state != "STREAMING":
+            self._stale_pending = self._resolved_action() != "none"
             return False
-        act = self.cfg.resolved_stale_action()
-        if self.autopilot == "px4" or act == "none":
+        return self._stale_request()
+
+    def _resolved_action(self) -> str:
+        return "none" if self.autopilot == "px4" else self.cfg.resolved_stale_action()
+
+    def _stale_request(self) -> bool:
+        act = self._resolved_action()
+        if act == "none":
             return False
         mode = {"brake": "BRAKE", "loiter": "LOITER"}[act]
         log.warning("%s: setpoints stale, requesting %s", self.name, mode)
         self.link.command_long(mavlink2.MAV_CMD_DO_SET_MODE,
                                float(mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
                                float(arducopter_mode_number(mode)))
+        self.stale_requests += 1
         return True

@@ -95,7 +95,6 @@ class Vehicle:
         self.stale_dropped = 0
         self.forwarded = 0
         self.stale_events = 0
-        self.stale_requests = 0
         self.telemetry_published = 0
         self.telemetry_rejected = 0
         self.info_published = 0
@@ -186,8 +185,7 @@ class Vehicle:
                     self.stale_events += 1
                     log.warning("%s: setpoints stale (%.2f s old): streaming stopped",
                                 self.agent, now - arrival)
-                    if self.machine.on_stale(now):
-                        self.stale_requests += 1
+                    self.machine.on_stale(now)
                 was_fresh = fresh
                 self.machine.poll(now, float(sp.pos_m[2]) if fresh and sp is not None else None)
                 if not self.machine.streaming:
@@ -291,7 +289,9 @@ class Vehicle:
             "mode": self.status.mode, "armed": self.status.armed,
             "setpoints_received": self.received, "setpoints_forwarded": self.forwarded,
             "stale_dropped": self.stale_dropped, "stale_events": self.stale_events,
-            "stale_requests": self.stale_requests,
+            "stale_requests": self.machine.stale_requests,
+            "backoffs": self.machine.backoffs, "prearm_ok": self.status.prearm_ok,
+            "ekf_flags": self.status.ekf_flags, "refusal": self.status.refusal,
             "rejects": rejects, "rejects_total": sum(rejects.values()),
             "link_rejects": dict(self.link.rejects),
             "mavlink_sent": dict(self.link.sent),
