@@ -1,6 +1,6 @@
-"""The `rdv` command line: runs, daemons, benchmarks, campaigns and run inspection. Each group
-of commands is its own module (run, roles, inspect, campaigns, bench); this one assembles the
-parser and runs a command."""
+"""The `rdv` command line: runs, daemons, benchmarks, campaigns, run inspection and SITL
+instances. Each group of commands is its own module (run, roles, inspect, campaigns, bench,
+sitl); this one assembles the parser and runs a command."""
 
 from __future__ import annotations
 
@@ -11,12 +11,12 @@ import sys
 from pathlib import Path
 
 from agents.config import ConfigError
-from sim.cli import bench, campaigns, inspect, roles, run
+from sim.cli import bench, campaigns, inspect, roles, run, sitl
 
 __all__ = ["build_parser", "main"]
 
 #: the groups of commands, in the order `rdv --help` lists them
-GROUPS = (run, roles, inspect, campaigns, bench)
+GROUPS = (run, roles, inspect, campaigns, bench, sitl)
 
 
 def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParser]]:
