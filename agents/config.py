@@ -302,6 +302,9 @@ class BridgeCfg(Checked):
     stale_action: str = _f("auto", choices=STALE_ACTIONS,
                            doc="asked of a vehicle whose setpoints go stale (auto: brake on "
                                "ardupilot, none otherwise; px4 has its own failsafe)")
+    stale_land_s: float = _f(0.0, lo=0.0, hi=3600.0,
+                             doc="emulator/ardupilot: still stale this long after the stale "
+                                 "action, ask for LAND (a dead follower lands; 0: never), s")
     takeoff: bool = _f(True, doc="emulator/ardupilot: NAV_TAKEOFF before streaming")
     takeoff_min_m: float = _f(1.0, lo=0.0, hi=100.0, doc="lowest takeoff height, m")
     takeoff_timeout_s: float = _f(20.0, lo=1.0, hi=300.0, doc="climb confirmed within, s")
@@ -339,6 +342,8 @@ class BridgeCfg(Checked):
         if self.profile == "px4" and self.rate_hz <= 2.0:
             raise ConfigError(f"bridge.rate_hz {self.rate_hz} must be > 2 for px4 (PX4 leaves "
                               "OFFBOARD when setpoints come at 2 Hz or less)")
+        if self.profile == "px4" and self.stale_land_s > 0:
+            raise ConfigError("bridge.stale_land_s must be 0 for px4 (COM_OBL_RC_ACT decides)")
         if self.profile == "px4" and self.stale_action in ("brake", "loiter"):
             raise ConfigError("bridge.stale_action must be 'auto' or 'none' for px4 (PX4's own "
                               "offboard-loss failsafe COM_OF_LOSS_T acts)")

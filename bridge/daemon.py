@@ -46,6 +46,7 @@ SHORTHANDS: tuple[tuple[str, str, type], ...] = (
     ("--rate-hz", "rate_hz", float), ("--stale-s", "stale_s", float),
     ("--telemetry-hz", "telemetry_hz", float), ("--component", "component", int),
     ("--content", "content", str), ("--stale-action", "stale_action", str),
+    ("--stale-land-s", "stale_land_s", float),
     # every start-up timing (docs/BRIDGE.md "Profiles and start-up")
     ("--heartbeat-hz", "heartbeat_hz", float), ("--ack-timeout-s", "ack_timeout_s", float),
     ("--retries", "retries", int), ("--heartbeat-timeout-s", "heartbeat_timeout_s", float),

@@ -72,7 +72,7 @@ class Startup:
         self.name = name or link.name
         self.state = "WAIT_HEARTBEAT"
         self.transitions: list[tuple[float, str]] = []
-        self.stale_requests = 0  # BRAKE/LOITER requests sent
+        self.stale_requests = 0  # BRAKE/LOITER/LAND requests sent
         self.backoffs = 0  # BACKOFF entered, in all
         self._entered: float | None = None  # set by the first poll: time is passed in
         self._since: float | None = None  # this start attempt began (give_up_s)
@@ -84,6 +84,7 @@ class Startup:
         self._fresh_since: float | None = None
         self._held = False  # setpoints went stale while streaming
         self._stale_pending = False  # went stale before STREAMING: act on reaching it
+        self._stale_at: float | None = None  # the stale action was asked for then
         self._set_mode_msg = False
         self._started = False  # reached STREAMING since the last (re)start
         self._armed_at: float | None = None
@@ -354,9 +355,14 @@ class Startup:
         if fresh is None:
             if self._stale_pending:  # stale since before STREAMING: act now
                 self._stale_pending = False
-                self._stale_request()
+                self._stale_request(now)
+            elif self._stale_at is not None and self.cfg.stale_land_s > 0 \
+                    and now - self._stale_at >= self.cfg.stale_land_s:
+                self._stale_at = None  # once per stale period
+                self._mode_request("LAND", f"setpoints stale {self.cfg.stale_land_s:.0f} s")
             return
         self._stale_pending = False
+        self._stale_at = None
         if self._held:  # the controller is back after a stale period: restore the mode
             self._held = False
             if s.custom_mode is not None and not self._in_wanted_mode():
@@ -378,19 +384,23 @@ class Startup:
         if self.state != "STREAMING":
             self._stale_pending = self._resolved_action() != "none"
             return False
-        return self._stale_request()
+        return self._stale_request(now)
 
     def _resolved_action(self) -> str:
         return "none" if self.autopilot == "px4" else self.cfg.resolved_stale_action()
 
-    def _stale_request(self) -> bool:
+    def _stale_request(self, now: float) -> bool:
         act = self._resolved_action()
         if act == "none":
             return False
-        mode = {"brake": "BRAKE", "loiter": "LOITER"}[act]
-        log.warning("%s: setpoints stale, requesting %s", self.name, mode)
+        self._stale_at = now  # stale_land_s counts from here
+        self._mode_request({"brake": "BRAKE", "loiter": "LOITER"}[act], "setpoints stale")
+        return True
+
+    def _mode_request(self, mode: str, why: str) -> None:
+        """One DO_SET_MODE to an ArduCopter mode (not retried: the heartbeat shows it)."""
+        log.warning("%s: %s, requesting %s", self.name, why, mode)
         self.link.command_long(mavlink2.MAV_CMD_DO_SET_MODE,
                                float(mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
                                float(arducopter_mode_number(mode)))
         self.stale_requests += 1
-        return True

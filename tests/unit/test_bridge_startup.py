@@ -218,6 +218,21 @@ def test_stale_before_streaming_brakes_once_it_streams() -> None:
     assert copter.mode == 17  # BRAKE
 
 
+def test_a_dead_follower_brakes_then_lands_if_configured() -> None:
+    copter = Copter(ekf_ready_s=6.0, prearm_ok_s=7.0)
+    cfg = BridgeCfg(profile="ardupilot", stale_land_s=5.0)
+    machine = _run(copter, cfg, 20.0, fresh_from=8.0)
+    assert machine.state == "STREAMING"
+    machine.on_stale(20.0)
+    assert copter.mode == 17  # BRAKE at once
+    machine = _run(copter, cfg, 24.9, fresh_from=1e9, machine=machine, t0=20.1)
+    assert copter.mode == 17
+    machine = _run(copter, cfg, 30.0, fresh_from=1e9, machine=machine, t0=25.0)
+    assert copter.mode == 9 and machine.stale_requests == 2  # LAND, once
+    with pytest.raises(ConfigError, match="stale_land_s"):
+        BridgeCfg(profile="px4", stale_land_s=5.0)
+
+
 def test_emulator_sequence_is_unchanged_and_not_watched() -> None:
     copter = Copter(ekf_ready_s=0.0, prearm_ok_s=0.0)
     machine = _run(copter, BridgeCfg(profile="emulator", takeoff=False), 3.0)
