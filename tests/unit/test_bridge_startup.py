@@ -270,3 +270,21 @@ def test_timings_are_config_keys_with_ranges() -> None:
         BridgeCfg(give_up_s=-1.0)
     with pytest.raises(ConfigError, match="position_max_age_s"):
         BridgeCfg(position_max_age_s=0.0)
+
+
+def test_every_timing_is_a_flag_of_rdv_bridge() -> None:
+    from bridge.daemon import SHORTHANDS, _parser, _settings
+
+    timings = [f for f in BridgeCfg.__dataclass_fields__ if f.endswith(("_s", "_hz"))
+               or f in ("retries", "takeoff_min_m")]
+    flagged = {key for _, key, _ in SHORTHANDS}
+    assert set(timings) <= flagged, set(timings) - flagged
+    args = _parser().parse_args(["--run-id", "r", "--router-port", "7447", "--base-port",
+                                 "5760", "--profile", "ardupilot", "--give-up-s", "120",
+                                 "--backoff-s", "2", "--retries", "5", "--stale-land-s", "10"])
+    settings, agents = _settings(args)
+    assert (settings.give_up_s, settings.backoff_s, settings.retries, settings.stale_land_s) \
+        == (120.0, 2.0, 5, 10.0) and agents == ["f1"]
+    with pytest.raises(ConfigError, match=r"bridge\.give_up_s"):
+        _settings(_parser().parse_args(["--run-id", "r", "--router-port", "7447",
+                                        "--base-port", "5760", "--give-up-s", "-1"]))
