@@ -171,7 +171,7 @@ class Startup:
 
     def _command(self, now: float, command: int, *params: float) -> None:
         """(Re)send ``command`` when due; BACKOFF once refused or the retries are used up."""
-        if self._refused is not None:
+        if self._refused is not None and self._refused[0] == command:
             self._backoff(now, self._refusal(now))
             return
         if now - self._last_send < self.cfg.ack_timeout_s:

@@ -288,3 +288,17 @@ def test_every_timing_is_a_flag_of_rdv_bridge() -> None:
     with pytest.raises(ConfigError, match=r"bridge\.give_up_s"):
         _settings(_parser().parse_args(["--run-id", "r", "--router-port", "7447",
                                         "--base-port", "5760", "--give-up-s", "-1"]))
+
+
+def test_a_late_refusal_of_another_command_does_not_back_off() -> None:
+    status = VehicleStatus("emulator")
+    link = Copter()
+    link.t = 0.0
+    machine = Startup(link, status, BridgeCfg(profile="emulator", takeoff=False), name="e")
+    status.update(m.MAVLink_heartbeat_message(2, 3, 1, 4, 3, 3), 0.0)  # GUIDED already
+    machine.poll(0.0, 2.0)
+    machine.poll(0.1, 2.0)
+    assert machine.state == "ARM"
+    machine.on_ack(CMD_MODE, FAILED)  # a late answer to an earlier DO_SET_MODE
+    machine.poll(0.2, 2.0)
+    assert machine.state == "ARM" and link.sent(CMD_ARM) == [0.0]
