@@ -4,8 +4,8 @@ the bridge as its own process (tests/sitl/sitl_bridge.py) at the same moment, an
 vehicle on its second serial port (SERIAL1, no heartbeat of its own: the GCS failsafe only
 counts the bridge's). Wall-clock, speedup 1: the EKF alone takes ≈ 41 s.
 
-The default run keeps the fresh start (≈ 50 s); the late setpoints and the two kills are
-``slow`` too.
+The default run keeps the fresh start (≈ 50 s); the late setpoints, the two kills and the
+dead follower are ``slow`` too.
 """
 
 from __future__ import annotations
@@ -137,7 +137,7 @@ def _stop(proc: subprocess.Popen) -> None:
 
 @contextmanager
 def rig(tmp_path: Path, params: dict[str, float] | None = None,
-        start_after_s: float = 0.0) -> Iterator[Rig]:
+        start_after_s: float = 0.0, sets: tuple[str, ...] = ()) -> Iterator[Rig]:
     """A fresh SITL and the bridge started at the same moment; both stopped by PID."""
     binary = _binary()
     instance = free_instances(1, first=30)[0]
@@ -149,7 +149,8 @@ def rig(tmp_path: Path, params: dict[str, float] | None = None,
         with log.open("wb") as err:
             bridge = subprocess.Popen(
                 [sys.executable, str(HELPER), sitl.url, "--target",
-                 *map(str, TARGET_ENU), "--start-after", str(start_after_s)],
+                 *map(str, TARGET_ENU), "--start-after", str(start_after_s),
+                 *(a for kv in sets for a in ("--set", kv))],
                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err)
         started = time.time()
         watch = _monitor(sitl)
@@ -188,6 +189,33 @@ def test_late_setpoints_wait_unarmed_then_fly(tmp_path: Path) -> None:
         print(f"late setpoints: ARM {arm:.1f} s, STREAMING {t_stream:.1f} s, {seen}")
         assert arm >= late
         assert not any(a for t, _, a in r.watch.beats if t - r.started < late - 1.0)
+
+
+def _wait_mode(r: Rig, modes: tuple[int, ...], since: float, timeout_s: float) -> float:
+    """Wall time of the first heartbeat after ``since`` in one of ``modes`` (bounded)."""
+    for _ in range(int(timeout_s / 0.1) + 1):
+        hit = [t for t, mode, _ in r.watch.beats if t >= since and mode in modes]
+        if hit:
+            return hit[0]
+        if time.time() - since > timeout_s:
+            break
+        r.watch.poll(0.1)
+    raise AssertionError(f"no mode {modes} in {timeout_s} s: {r.watch.beats[-5:]}")
+
+
+@pytest.mark.slow
+def test_a_dead_follower_brakes_then_lands(tmp_path: Path) -> None:
+    with rig(tmp_path, sets=("bridge.stale_land_s=5",)) as r:
+        r.wait_state("STREAMING", 90.0)
+        r.wait_alt(0.9 * TARGET_ENU[2], 20.0)
+        r.bridge.send_signal(signal.SIGUSR1)  # the follower's setpoints stop
+        silent = time.time()
+        brake = _wait_mode(r, (BRAKE,), silent, 5.0)
+        land = _wait_mode(r, (LAND,), brake, 10.0)
+        print(f"dead follower: BRAKE {brake - silent:.2f} s after it was silenced, LAND "
+              f"{land - brake:.2f} s after BRAKE")
+        assert brake - silent <= 0.5 + 0.2 + 1.0  # stale_s, a poll, one heartbeat
+        assert 4.0 <= land - brake <= 5.0 + 1.5
 
 
 def _kill_and_time_failsafe(r: Rig) -> float:
