@@ -223,14 +223,15 @@ class VehicleStatus:
         return None if self.pos_ned is None else -self.pos_ned[2]
 
     def position_ready(self, now: float, max_age_s: float) -> tuple[bool, str]:
-        """Has the vehicle a position estimate to arm on? (yes/no, and why not)."""
+        """Has the vehicle a position estimate to arm on, and do its prearm checks pass
+        (not asked of a vehicle already armed)? (yes/no, and why not)."""
         if self.pos_at is None or now - self.pos_at > max_age_s:
             return False, "no LOCAL_POSITION_NED"
         if self.ekf_flags is not None:
             f = self.ekf_flags
             if not f & EKF_NEED_HORIZ or not f & EKF_NEED_VERT or f & EKF_NOT_YET:
                 return False, f"EKF flags 0x{f:04x} (no position yet)"
-        if self.prearm_ok is False:
+        if self.prearm_ok is False and not self.armed:  # armed: nothing left to refuse
             return False, "prearm checks failing" + (f" ({self.refusal})" if self.refusal
                                                      else "")
         return True, ""

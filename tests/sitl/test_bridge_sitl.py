@@ -92,11 +92,12 @@ class Rig:
         return [(float(m.group(1)) - self.started, m.group(3))
                 for m in map(_TRANSITION.match, text.splitlines()) if m]
 
-    def wait_state(self, state: str, timeout_s: float) -> float:
-        """Seconds after start at which the bridge entered ``state`` (fails on FAILED)."""
+    def wait_state(self, state: str, timeout_s: float, skip: int = 0) -> float:
+        """Seconds after start at which the bridge entered ``state`` (fails on FAILED), the
+        first ``skip`` transitions left out."""
         end = time.time() + timeout_s
         for _ in range(10_000):
-            seen = self.transitions()
+            seen = self.transitions()[skip:]
             assert "FAILED" not in [s for _, s in seen], seen
             hit = [t for t, s in seen if s == state]
             if hit:
@@ -153,11 +154,12 @@ def rig(tmp_path: Path, params: dict[str, float] | None = None,
                  *(a for kv in sets for a in ("--set", kv))],
                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err)
         started = time.time()
-        watch = _monitor(sitl)
+        r = Rig(sitl, bridge, log, started, _monitor(sitl))
         try:
-            yield Rig(sitl, bridge, log, started, watch)
+            yield r
         finally:
-            watch.conn.close()
+            r.watch.conn.close()
+            bridge = r.bridge  # a test may have started another
     finally:
         if bridge is not None:
             _stop(bridge)
@@ -216,6 +218,25 @@ def test_a_dead_follower_brakes_then_lands(tmp_path: Path) -> None:
               f"{land - brake:.2f} s after BRAKE")
         assert brake - silent <= 0.5 + 0.2 + 1.0  # stale_s, a poll, one heartbeat
         assert 4.0 <= land - brake <= 5.0 + 1.5
+
+
+@pytest.mark.slow
+def test_a_bridge_restarted_over_a_hovering_vehicle_streams_at_once(tmp_path: Path) -> None:
+    with rig(tmp_path) as r:  # no GCS failsafe: the vehicle hovers in GUIDED meanwhile
+        r.wait_state("STREAMING", 90.0)
+        r.wait_alt(0.9 * TARGET_ENU[2], 20.0)
+        r.bridge.send_signal(signal.SIGKILL)
+        r.bridge.wait(timeout=5.0)
+        before = len(r.transitions())
+        with r.log.open("ab") as err:
+            r.bridge = subprocess.Popen(
+                [sys.executable, str(HELPER), r.sitl.url, "--target", *map(str, TARGET_ENU)],
+                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err)
+        restarted = time.time() - r.started
+        t_stream = r.wait_state("STREAMING", 30.0, skip=before)
+        again = [s for _, s in r.transitions()[before:]]
+        print(f"restarted bridge: STREAMING {t_stream - restarted:.2f} s after, {again}")
+        assert "ARM" not in again and "TAKEOFF" not in again
 
 
 def _kill_and_time_failsafe(r: Rig) -> float:

@@ -302,3 +302,12 @@ def test_a_late_refusal_of_another_command_does_not_back_off() -> None:
     machine.on_ack(CMD_MODE, FAILED)  # a late answer to an earlier DO_SET_MODE
     machine.poll(0.2, 2.0)
     assert machine.state == "ARM" and link.sent(CMD_ARM) == [0.0]
+
+
+def test_an_armed_vehicle_is_not_held_back_by_its_prearm_bit() -> None:
+    status = VehicleStatus("ardupilot")
+    status.update(m.MAVLink_local_position_ned_message(0, 0, 0, -3, 0, 0, 0), 1.0)
+    status.update(m.MAVLink_sys_status_message(PREARM, PREARM, 0, *[0] * 10), 1.0)
+    assert not status.position_ready(1.0, 2.0)[0]
+    status.update(m.MAVLink_heartbeat_message(2, 3, m.MAV_MODE_FLAG_SAFETY_ARMED, 4, 4, 3), 1.0)
+    assert status.position_ready(1.0, 2.0) == (True, "")
