@@ -1,6 +1,8 @@
 """The per-profile start-up state machines that bring an autopilot to the point where it obeys
-SET_POSITION_TARGET_LOCAL_NED, then watch for re-entry. Driven by the bridge's vehicle worker
-(one thread owns a :class:`Startup`); no I/O of its own but the link's commands.
+SET_POSITION_TARGET_LOCAL_NED when the vehicle, not a clock, says it can (a position estimate,
+prearm checks, fresh setpoints), then follow it (a disarm, a silent link, a mode lost while the
+setpoints were stale). Driven by the bridge's vehicle worker (one thread owns a
+:class:`Startup`); pure but for the link's commands, time passed in.
 """
 
 from __future__ import annotations
