@@ -1,9 +1,11 @@
-"""SET_POSITION_TARGET_LOCAL_NED (id 84): its coordinate frames, the IGNORE bits of its type
-mask, and its fields as the bridge sends them. Pure.
+"""SET_POSITION_TARGET_LOCAL_NED (id 84) and SET_POSITION_TARGET_GLOBAL_INT (id 86): their
+coordinate frames, the IGNORE bits of their type mask, and the local target's fields as the
+bridge sends them. Pure.
 
 A type mask's bits say which fields to *ignore* (REFERENCE §5): position, velocity and
 acceleration are used or ignored as whole groups, force-for-acceleration is never supported,
-yaw and yaw rate each have a bit.
+yaw and yaw rate each have a bit. :func:`mask_use` is the strict reading the bridge's own masks
+satisfy; :func:`arducopter_mask_use` is how ArduCopter 4.5 reads any mask it is sent.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from bridge.mavlink.frames import NonFiniteError
 __all__ = [
     "CONTENT_MASKS",
     "FRAME_NAMES",
+    "GLOBAL_FRAMES",
     "IGN_ACC",
     "IGN_FORCE",
     "IGN_POS",
@@ -29,19 +32,27 @@ __all__ = [
     "MASK_POS_VEL_ACC",
     "MASK_YAW_IGNORE",
     "MASK_YAW_RATE_IGNORE",
+    "MAV_FRAME_BODY_NED",
+    "MAV_FRAME_BODY_OFFSET_NED",
     "MAV_FRAME_LOCAL_NED",
     "MAV_FRAME_LOCAL_OFFSET_NED",
     "SET_POSITION_TARGET_LOCAL_NED",
     "MaskUse",
     "PositionTargetNED",
+    "arducopter_mask_use",
     "mask_use",
 ]
 
 SET_POSITION_TARGET_LOCAL_NED = 84  # message id
 MAV_FRAME_LOCAL_NED = 1
 MAV_FRAME_LOCAL_OFFSET_NED = 7
-FRAME_NAMES = {1: "LOCAL_NED", 7: "LOCAL_OFFSET_NED", 8: "BODY_NED", 9: "BODY_OFFSET_NED",
-               0: "GLOBAL", 6: "GLOBAL_RELATIVE_ALT"}
+MAV_FRAME_BODY_NED = 8  # ArduCopter: an offset from the vehicle, rotated by its heading
+MAV_FRAME_BODY_OFFSET_NED = 9  # the same in ArduCopter
+FRAME_NAMES = {0: "GLOBAL", 1: "LOCAL_NED", 3: "GLOBAL_RELATIVE_ALT", 5: "GLOBAL_INT",
+               6: "GLOBAL_RELATIVE_ALT_INT", 7: "LOCAL_OFFSET_NED", 8: "BODY_NED",
+               9: "BODY_OFFSET_NED", 10: "GLOBAL_TERRAIN_ALT", 11: "GLOBAL_TERRAIN_ALT_INT"}
+#: global frames and what their altitude is above: mean sea level, home, or the terrain
+GLOBAL_FRAMES = {0: "amsl", 5: "amsl", 3: "home", 6: "home", 10: "terrain", 11: "terrain"}
 
 # the IGNORE bits, by group
 IGN_POS, IGN_VEL, IGN_ACC = 0x0007, 0x0038, 0x01C0
@@ -80,6 +91,18 @@ def mask_use(mask: int) -> MaskUse | None:
     if partial or mask & IGN_FORCE or not any(use):
         return None
     return MaskUse(use[0], use[1], use[2], not mask & IGN_YAW, not mask & IGN_YAW_RATE)
+
+
+def arducopter_mask_use(mask: int) -> MaskUse | None:
+    """The groups ArduCopter 4.5 uses from a received type mask, or None where it stops the
+    vehicle instead: a group counts as ignored when any of its bits is set; position alone,
+    position + velocity (+ acceleration), velocity (+ acceleration) and acceleration alone are
+    followed; the force bit with acceleration used, position + acceleration without velocity and
+    nothing at all are not."""
+    pos, vel, acc = not mask & IGN_POS, not mask & IGN_VEL, not mask & IGN_ACC
+    if (mask & IGN_FORCE and acc) or (pos and acc and not vel) or not (pos or vel or acc):
+        return None
+    return MaskUse(pos, vel, acc, not mask & IGN_YAW, not mask & IGN_YAW_RATE)
 
 
 @dataclass(frozen=True)
