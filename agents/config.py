@@ -253,10 +253,18 @@ class AutopilotCfg(Checked):
     max_target_accel_mps2: float = _f(20.0, lo=0.1, hi=100.0,
                                       doc="an acceleration target above this is invalid, m/s^2")
     signing: bool = _f(False, doc="MAVLink 2 signing on every bridge-autopilot link")
+    gcs_out: str = _f("", doc="HOST:PORT of a ground station every vehicle sends its stream to "
+                              "from the start, as SITL's --out (a GCS listening on udp 14550 "
+                              "finds them); empty: only to whoever sent to it")
     state_from: str = _f("telemetry", choices=("telemetry", "truth"),
                          doc="a follower's own state: its autopilot's telemetry, or the sim")
 
     def check(self) -> None:
+        if self.gcs_out:
+            host, _, port = self.gcs_out.rpartition(":")
+            if not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+                raise ConfigError(f"autopilot.gcs_out: {self.gcs_out!r} must be HOST:PORT "
+                                  f"(port 1-65535) or empty")
         if self.rate_hz / self.control_decimation < 100.0:
             raise ConfigError(f"autopilot.control_decimation: {self.control_decimation} leaves "
                               f"the controller below 100 Hz at autopilot.rate_hz "

@@ -1,15 +1,18 @@
 """Run a fleet of emulated autopilots at wall-clock pace for external MAVLink clients.
 
-    python -m sim.runtime.autopilotd --vehicles 3 --base-port 14550
+    python -m sim.runtime.autopilotd --vehicles 3 --base-port 14560 --out 127.0.0.1:14550
 
-Vehicle i listens on udpin:127.0.0.1:<base_port + 10 i> with system id i + 1. Stops cleanly
-(sockets closed) on SIGINT or SIGTERM.
+Vehicle i listens on udpin:127.0.0.1:<base_port + 10 i> with system id i + 1, facing north
+(``--heading``) as an ArduCopter SITL starts; with ``--out`` every vehicle also sends its
+stream to a ground station listening there from the start. Stops cleanly (sockets closed) on
+SIGINT or SIGTERM.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import math
 import signal
 import threading
 import time
@@ -37,6 +40,7 @@ class MainConfig:
     origin: Home
     signing_key: bytes | None = None
     start_enu: tuple[tuple[float, float, float], ...] | None = None
+    heading_deg: float = 0.0  # compass heading at start (0: north, as SITL's --home)
     deck: tuple[float, float, float, float, float, float] | None = None  # h, vx, vy, cx, cy, r
     max_step_s: float = 0.05
 
@@ -70,6 +74,11 @@ def parse_args(argv: Sequence[str] | None = None) -> MainConfig:
     ap.add_argument("--gcs-timeout", type=float, default=None, help="autopilot.gcs_timeout_s")
     ap.add_argument("--fence-radius", type=float, default=None, help="autopilot.fence_radius_m")
     ap.add_argument("--fence-alt", type=float, default=None, help="autopilot.fence_alt_max_m")
+    ap.add_argument("--heading", type=float, default=0.0, metavar="DEG",
+                    help="every vehicle's compass heading at start (0: north, as SITL)")
+    ap.add_argument("--out", default=None, metavar="HOST:PORT",
+                    help="autopilot.gcs_out: also send every vehicle's stream there from the "
+                         "start, for a listening ground station (as SITL's --out)")
     ap.add_argument("--signing-key", default=None, help="64 hex digits (32-byte key)")
     ap.add_argument("--log-level", default="INFO")
     a = ap.parse_args(argv)
@@ -84,7 +93,8 @@ def parse_args(argv: Sequence[str] | None = None) -> MainConfig:
             raise ValueError("--signing-key must be 64 hex digits (32 bytes)")
         given = {"rate_hz": a.rate_hz, "telemetry_hz": a.telemetry_hz,
                  "setpoint_timeout_s": a.setpoint_timeout, "gcs_timeout_s": a.gcs_timeout,
-                 "fence_radius_m": a.fence_radius, "fence_alt_max_m": a.fence_alt}
+                 "fence_radius_m": a.fence_radius, "fence_alt_max_m": a.fence_alt,
+                 "gcs_out": a.out}
         settings = AutopilotCfg(**{k: v for k, v in given.items() if v is not None})
         lat, lon, alt = _floats(a.origin, 3, "--origin")
         origin = Home(lat, lon, alt)
@@ -95,15 +105,19 @@ def parse_args(argv: Sequence[str] | None = None) -> MainConfig:
                                  " vehicles")
             start = tuple(_floats(s, 3, "--home-enu") for s in a.home_enu)
         deck = _floats(a.deck, 6, "--deck") if a.deck else None
+        if not math.isfinite(a.heading):
+            raise ValueError(f"--heading {a.heading} must be finite")
     except ValueError as e:
         ap.error(str(e))
     return MainConfig(a.vehicles, a.base_port, settings, origin, key, start,  # type: ignore[arg-type]
-                      deck)
+                      a.heading, deck)
 
 
 def run(cfg: MainConfig, should_stop: Callable[[], bool]) -> int:
     """Drive the fleet at real time until `should_stop()`; returns an exit status."""
-    start = [np.array(p) for p in cfg.start_enu] if cfg.start_enu else None
+    psi = math.pi / 2.0 - math.radians(cfg.heading_deg)  # ENU yaw of that compass heading
+    points = cfg.start_enu or tuple((3.0 * i, 0.0, 0.0) for i in range(cfg.vehicles))
+    start = [np.array([*p, 0.0, 0.0, 0.0, 0.0, 0.0, psi]) for p in points]
     with AutopilotFleet(cfg.vehicles, cfg.base_port, cfg.settings, cfg.origin, start,
                         signing_key=cfg.signing_key) as fleet:
         log.info("serving %d vehicle(s) on udp ports %s", cfg.vehicles, fleet.ports)

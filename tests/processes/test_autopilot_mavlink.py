@@ -206,12 +206,21 @@ def test_malformed_requests_never_stop_the_vehicle_lockstep() -> None:
                                     mav.MAVLINK_MSG_ID_ATTITUDE, nan, 0, 0, 0, 0, 0)
             c.mav.command_long_send(1, 1, mav.MAV_CMD_REQUEST_MESSAGE, 0, nan, 0, 0, 0, 0, 0, 0)
             c.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, nan, nan, 0, 0, 0, 0, 0)
+            acks = [m for m in _lockstep(fleet, c, 0.1) if m.get_type() == "COMMAND_ACK"]
+            assert len(acks) == 3
             c.mav.param_set_send(1, 1, b"FS_GCS_TIMEOUT", nan, mav.MAV_PARAM_TYPE_REAL32)
-            for _ in range(20):
+            for _ in range(20):  # not in GUIDED: dropped unread, as ArduCopter
+                target_ned(c, 0.0, 0.0, -5.0, frame=mav.MAV_FRAME_GLOBAL)
+            _lockstep(fleet, c, 0.1)
+            assert ap.counters.setpoints_ignored_mode == 20
+            c.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0,
+                                    mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED, 0, 0, 0, 0, 0)
+            for _ in range(20):  # a frame it does not follow: refused (it stops), said once
                 target_ned(c, 0.0, 0.0, -5.0, frame=mav.MAV_FRAME_GLOBAL)
             msgs = _lockstep(fleet, c, 1.0)
-            assert len([m for m in msgs if m.get_type() == "COMMAND_ACK"]) == 3
-            assert ap.settings.gcs_timeout_s == 5.0
+            assert len([m for m in msgs if m.get_type() == "COMMAND_ACK"]) == 1
+            assert ap.params.gcs_timeout_s == 5.0
+            assert ap.counters.params_refused == 1
             assert ap.counters.setpoints_refused == 20
             texts = [m.text for m in msgs if m.get_type() == "STATUSTEXT" and "frame" in m.text]
             assert len(texts) == 1  # refusals are announced at most once a second

@@ -141,9 +141,10 @@ def test_pymavlink_guided_flight_refusal_and_setpoint_loss_failsafe() -> None:
             ap = fleet.vehicles[1]
             np.testing.assert_allclose(ap.state_enu()[0:3], [goal[1], goal[0], -goal[2]],
                                        atol=0.2)
-            # Not a number and an unsupported frame: both dropped, neither moves the vehicle.
+            # Not a number: dropped; a frame ArduCopter does not take in this message: the
+            # vehicle stops where it is (and says why). Neither moves it away.
             target_ned(c, math.nan, 0.0, -6.0, sysid=2)
-            target_ned(c, 0.0, 0.0, -6.0, frame=mav.MAV_FRAME_BODY_NED, sysid=2)
+            target_ned(c, 0.0, 0.0, -6.0, frame=mav.MAV_FRAME_GLOBAL, sysid=2)
             p.until(lambda p: any("frame" in t for _, t in p.texts), 3.0, "refusal STATUSTEXT")
             assert ap.counters.setpoints_refused >= 1
             assert ap.counters.setpoints_invalid >= 1
