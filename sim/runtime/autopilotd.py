@@ -41,6 +41,7 @@ class MainConfig:
     signing_key: bytes | None = None
     start_enu: tuple[tuple[float, float, float], ...] | None = None
     heading_deg: float = 0.0  # compass heading at start (0: north, as SITL's --home)
+    speedup: float = 1.0  # simulated seconds per wall-clock second (as SITL's --speedup)
     deck: tuple[float, float, float, float, float, float] | None = None  # h, vx, vy, cx, cy, r
     max_step_s: float = 0.05
 
@@ -79,6 +80,8 @@ def parse_args(argv: Sequence[str] | None = None) -> MainConfig:
     ap.add_argument("--out", default=None, metavar="HOST:PORT",
                     help="autopilot.gcs_out: also send every vehicle's stream there from the "
                          "start, for a listening ground station (as SITL's --out)")
+    ap.add_argument("--speedup", type=float, default=1.0,
+                    help="simulated seconds per wall-clock second, 0.1-10 (as SITL's)")
     ap.add_argument("--signing-key", default=None, help="64 hex digits (32-byte key)")
     ap.add_argument("--log-level", default="INFO")
     a = ap.parse_args(argv)
@@ -107,10 +110,12 @@ def parse_args(argv: Sequence[str] | None = None) -> MainConfig:
         deck = _floats(a.deck, 6, "--deck") if a.deck else None
         if not math.isfinite(a.heading):
             raise ValueError(f"--heading {a.heading} must be finite")
+        if not 0.1 <= a.speedup <= 10.0:
+            raise ValueError(f"--speedup {a.speedup} must be in [0.1, 10]")
     except ValueError as e:
         ap.error(str(e))
     return MainConfig(a.vehicles, a.base_port, settings, origin, key, start,  # type: ignore[arg-type]
-                      a.heading, deck)
+                      a.heading, a.speedup, deck)
 
 
 def run(cfg: MainConfig, should_stop: Callable[[], bool]) -> int:
@@ -126,7 +131,7 @@ def run(cfg: MainConfig, should_stop: Callable[[], bool]) -> int:
         late_warned = False
         while not should_stop():
             fleet.poll()
-            now = time.monotonic() - t0
+            now = (time.monotonic() - t0) * cfg.speedup
             if now - sim_t > 1.0 and not late_warned:
                 log.warning("falling behind real time by %.2f s", now - sim_t)
                 late_warned = True

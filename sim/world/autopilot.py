@@ -58,7 +58,13 @@ from bridge.mavlink.targets import arducopter_mask_use
 from sim.world.autopilot_auto import AutoMission
 from sim.world.autopilot_mission import CMD_TAKEOFF, CMD_WAYPOINT, MissionProtocol, Reply
 from sim.world.autopilot_params import FENCE_LAND, FENCE_REPORT, ParamTable
-from sim.world.autopilot_protocol import COMMANDS, MESSAGES, STREAM_GROUPS, STREAMED
+from sim.world.autopilot_protocol import (
+    COMMANDS,
+    MESSAGES,
+    ON_REQUEST,
+    STREAM_GROUPS,
+    STREAMED,
+)
 from sim.world.autopilot_rtl import LAND as RTL_LAND
 from sim.world.autopilot_rtl import LOITER as RTL_LOITER
 from sim.world.autopilot_rtl import Rtl
@@ -97,6 +103,9 @@ _CAPABILITIES = (mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2
                  | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
                  | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
                  | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT)
+_EKF_FLAGS = (mav.EKF_ATTITUDE | mav.EKF_VELOCITY_HORIZ | mav.EKF_VELOCITY_VERT
+              | mav.EKF_POS_HORIZ_REL | mav.EKF_POS_HORIZ_ABS | mav.EKF_POS_VERT_ABS
+              | mav.EKF_PRED_POS_HORIZ_REL | mav.EKF_PRED_POS_HORIZ_ABS)
 # the ArduCopter release whose answers it gives (tools branch on it): "4.5.6 official"
 _FW_VERSION = (4 << 24) | (5 << 16) | (6 << 8) | 255
 
@@ -264,6 +273,8 @@ class EmulatedAutopilot:
         self._intervals[mav.MAVLINK_MSG_ID_GPS_RAW_INT] = 0.2
         self._intervals[mav.MAVLINK_MSG_ID_HOME_POSITION] = 1.0
         self._intervals[mav.MAVLINK_MSG_ID_MISSION_CURRENT] = 1.0
+        for mid in ON_REQUEST:
+            self._intervals[mid] = math.inf
         self._next = {mid: 0.0 for mid in self._intervals}
         self._next_hb = 0.0
         self._due_t = 0.0  # earliest of _next_hb and the finite streams' _next: before it,
@@ -616,6 +627,9 @@ class EmulatedAutopilot:
             self.statustext(reason)
 
     def _start_auto(self) -> None:
+        if self.mission.count <= 1:  # nothing to fly (AUTO disarmed, unchecked): complete
+            self._mission_done, self._mission_seq = True, 0
+            return
         if self._mission_done or not 1 <= self._mission_seq < self.mission.count:
             self._mission_seq = 1
         self._mission_done = False
@@ -718,10 +732,9 @@ class EmulatedAutopilot:
         self._send_heartbeat()
         if self.mode == AUTO and self._auto is not None:
             self._auto.update(self._t)  # a landing or RTL item ends with the disarm
-            if self._auto.complete and not self._mission_done:
-                self._mission_done = True
-                self._mission_seq = 0
-                self._send_mission_current()
+            self._mission_seq = self._auto.seq
+            self._mission_done = self._mission_done or self._auto.complete
+            self._send_mission_current()
 
     # ------------------------------------------------------------------ receiving
     def _check_signature(self, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
@@ -755,29 +768,28 @@ class EmulatedAutopilot:
 
     def _handle(self, msg: Any) -> None:
         kind = msg.get_type()
-        if kind == "HEARTBEAT":
-            if msg.type == mav.MAV_TYPE_GCS:
-                self._gcs_t = self._t
-                self._gcs_lost = False
-            return
-        if not self._for_me(msg) or kind not in MESSAGES:
-            return
-        getattr(self, f"_on_{kind.lower()}")(msg)
+        if kind in MESSAGES and self._for_me(msg):
+            getattr(self, f"_on_{kind.lower()}")(msg)
+
+    def _on_heartbeat(self, msg: Any) -> None:
+        if msg.type == mav.MAV_TYPE_GCS:
+            self._gcs_t = self._t
+            self._gcs_lost = False
 
     def _on_set_mode(self, msg: Any) -> None:
         result = mav.MAV_RESULT_UNSUPPORTED
         if msg.base_mode & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             result = self._request_mode(int(msg.custom_mode))
-        # ArduPilot answers SET_MODE with DO_SET_MODE's COMMAND_ACK
-        self._send(self.conn.mav.command_ack_send, mav.MAV_CMD_DO_SET_MODE, result, 0, 0,
+        # ArduPilot answers SET_MODE with a COMMAND_ACK whose command is the message's id
+        self._send(self.conn.mav.command_ack_send, mav.MAVLINK_MSG_ID_SET_MODE, result, 0, 0,
                    msg.get_srcSystem(), msg.get_srcComponent())
 
     def _request_mode(self, mode: int) -> int:
         if mode not in SUPPORTED_MODES:
             self.statustext(f"Mode {mode} not supported", mav.MAV_SEVERITY_WARNING)
             return mav.MAV_RESULT_FAILED
-        if mode == AUTO and self.mode != AUTO:
-            why = self._auto_refusal()
+        if mode == AUTO and self.mode != AUTO and self.armed:  # disarmed: no checks (as
+            why = self._auto_refusal()                         # ArduCopter)
             if why:
                 self.statustext(f"Mode change to AUTO failed: {why}", mav.MAV_SEVERITY_WARNING)
                 return mav.MAV_RESULT_FAILED
@@ -987,7 +999,7 @@ class EmulatedAutopilot:
         if not math.isfinite(us):
             return mav.MAV_RESULT_DENIED
         if mid not in self._intervals:
-            return mav.MAV_RESULT_FAILED
+            return mav.MAV_RESULT_DENIED
         self._set_interval(mid, us)
         return mav.MAV_RESULT_ACCEPTED
 
@@ -1167,8 +1179,9 @@ class EmulatedAutopilot:
                            z=float(alt))
 
     def _mission_changed(self, items: list[MissionItem]) -> None:
-        self._mission_seq = 1 if len(items) > 1 else 0
-        self._mission_done = False
+        """A new mission: not started (seq 0) until AUTO runs it; a completed one stays
+        reported complete, as ArduCopter does."""
+        self._mission_seq = 0
         self._send_mission_current()
 
     def _set_mission_seq(self, seq: int) -> None:
@@ -1392,6 +1405,12 @@ class EmulatedAutopilot:
             self._send_home()
         elif mid == mav.MAVLINK_MSG_ID_MISSION_CURRENT:
             self._send_mission_current()
+        elif mid == mav.MAVLINK_MSG_ID_EKF_STATUS_REPORT:  # a healthy EKF using GPS
+            self._send(m.ekf_status_report_send, _EKF_FLAGS, 0.01, 0.01, 0.01, 0.01, 0.0, 0.0)
+        elif mid == mav.MAVLINK_MSG_ID_BATTERY_STATUS:  # the constant 16 V of SYS_STATUS
+            self._send(m.battery_status_send, 0, mav.MAV_BATTERY_FUNCTION_ALL,
+                       mav.MAV_BATTERY_TYPE_LIPO, 32767, [16000] + [65535] * 9, -1, -1, -1,
+                       90, 0, mav.MAV_BATTERY_CHARGE_STATE_OK, [0, 0, 0, 0], 0, 0)
         elif mid == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             self._send(m.autopilot_version_send, _CAPABILITIES, _FW_VERSION, 0, 0, 0,
                        [0] * 8, [0] * 8, [0] * 8, 0, 0, self.sysid)

@@ -6,7 +6,8 @@ Items (sim/world/autopilot_mission.py refuses the others at upload):
 - NAV_WAYPOINT: fly there (latitude/longitude 0: where it is; altitude 0: its height now),
   then wait param1 s; reached within WPNAV_RADIUS of it once the reference is there;
 - NAV_LOITER_TIME: fly there, hold param1 s; NAV_LOITER_UNLIM: fly there, hold for good;
-- NAV_LAND: fly there at its height (0, 0: where it is), land, done when disarmed;
+- NAV_LAND: fly there at its height (0, 0: where it is), land; the disarm on touchdown resets
+  the mission to item 1, still active and not reported reached (as ArduCopter);
 - NAV_RETURN_TO_LAUNCH: the RTL procedure, done when disarmed;
 - DO_CHANGE_SPEED: param2 m/s (> 0) becomes the horizontal speed, at once.
 Each item is announced ("Mission: <seq> <name>"); a reached one is reported by
@@ -141,4 +142,7 @@ class AutoMission:
         elif ph == "wait" and now - self._since >= max(0.0, float(it.param1)):
             self._done(now, text=True)
         elif ph == "disarm" and not nav.armed():
-            self._done(now, text=False)
+            if it.command == CMD_LAND:  # ArduCopter resets the mission on a landing's disarm:
+                self.seq, self._phase = 1, "landed"  # not reached, not complete, from item 1
+            else:
+                self._done(now, text=False)

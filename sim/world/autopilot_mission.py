@@ -6,7 +6,8 @@ download and clear as ArduCopter answers them. Pure: each handler returns the re
   MISSION_REQUEST; MISSION_ITEM and MISSION_ITEM_INT are both taken) -> MISSION_ACK. An item
   the emulator cannot fly is refused by its MISSION_ACK result (MAV_MISSION_UNSUPPORTED for
   its command, MAV_MISSION_UNSUPPORTED_FRAME for a local frame) and the stored mission is kept
-  (ArduCopter keeps the items that came before the bad one). A request not answered is sent
+  (ArduCopter resizes its stored mission when the upload starts, so a failed upload leaves a
+  mix of old and new items there). A request not answered is sent
   again after `RETRY_S`; after `RETRIES` the upload is cancelled (MISSION_ACK
   OPERATION_CANCELLED).
 - Download: MISSION_REQUEST_LIST -> MISSION_COUNT; MISSION_REQUEST_INT (or MISSION_REQUEST)
@@ -17,8 +18,9 @@ download and clear as ArduCopter answers them. Pure: each handler returns the re
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from bridge.mavlink.mission import (
     MAV_MISSION_ACCEPTED,
@@ -34,7 +36,7 @@ from bridge.mavlink.mission import (
 )
 
 __all__ = ["FLOWN_COMMANDS", "MAX_ITEMS", "RETRIES", "RETRY_S", "MissionProtocol", "Reply",
-           "item_result"]
+           "item_result", "stored"]
 
 CMD_WAYPOINT, CMD_LOITER_UNLIM, CMD_LOITER_TIME, CMD_RTL, CMD_LAND, CMD_TAKEOFF = (
     16, 17, 19, 20, 21, 22)
@@ -44,6 +46,9 @@ FLOWN_COMMANDS = (CMD_WAYPOINT, CMD_LOITER_UNLIM, CMD_LOITER_TIME, CMD_RTL, CMD_
                   CMD_TAKEOFF, CMD_DO_CHANGE_SPEED)
 _LOCATED = (CMD_WAYPOINT, CMD_LOITER_UNLIM, CMD_LOITER_TIME, CMD_LAND, CMD_TAKEOFF)
 _FRAMES = (0, 2, 3, 5, 6, 10, 11)  # global frames and MAV_FRAME_MISSION (ArduPilot takes it)
+_FRAME_STORED = {5: 0, 6: 3, 11: 10}
+_YAW_NAN = (CMD_WAYPOINT, CMD_LAND, CMD_TAKEOFF)  # their param4 (yaw) may be NaN: "unused"
+MAV_MISSION_INVALID_PARAM1 = 6
 MAX_ITEMS = 500
 RETRY_S = 1.0
 RETRIES = 5
@@ -59,14 +64,28 @@ class Reply:
 
 def item_result(item: MissionItem) -> int:
     """MAV_MISSION_ACCEPTED if AUTO can fly ``item`` (seq 0, home, always), else the result
-    that refuses it."""
+    that refuses it: a NaN parameter other than param4 of a waypoint, takeoff or land is
+    MAV_MISSION_INVALID_PARAM<n>, as ArduPilot's sanity check answers."""
     if item.seq == 0:
         return MAV_MISSION_ACCEPTED
+    may_be_nan = (4,) if item.command in _YAW_NAN else ()
+    for n, v in enumerate((item.param1, item.param2, item.param3, item.param4), start=1):
+        if math.isnan(v) and n not in may_be_nan:
+            return MAV_MISSION_INVALID_PARAM1 + n - 1
     if item.command not in FLOWN_COMMANDS:
         return MAV_MISSION_UNSUPPORTED
     if item.command in _LOCATED and item.frame not in _FRAMES:
         return MAV_MISSION_UNSUPPORTED_FRAME
     return MAV_MISSION_ACCEPTED
+
+
+def stored(item: MissionItem) -> MissionItem:
+    """The item as ArduCopter keeps it, and so gives it back: a command without a location in
+    MAV_FRAME_GLOBAL, the _INT global frames as their float twins (ArduPilot stores the
+    altitude's reference, not the frame)."""
+    if item.command not in _LOCATED:
+        return replace(item, frame=0)
+    return replace(item, frame=_FRAME_STORED.get(item.frame, item.frame))
 
 
 def _ack(result: int, mission_type: int = MISSION_TYPE_MISSION) -> Reply:
@@ -99,7 +118,7 @@ class MissionProtocol:
         return len(self.items)
 
     def _store(self, items: list[MissionItem]) -> None:
-        self.items = [it.renumbered(i) for i, it in enumerate(items)]
+        self.items = [stored(it).renumbered(i) for i, it in enumerate(items)]
         self._on_change(self.items)
 
     def _request(self, now: float) -> Reply:

@@ -10,13 +10,14 @@ from __future__ import annotations
 
 from pymavlink.dialects.v20 import ardupilotmega as _m
 
-__all__ = ["COMMANDS", "MESSAGES", "STREAMED", "STREAM_GROUPS", "reference_markdown"]
+__all__ = ["COMMANDS", "MESSAGES", "ON_REQUEST", "STREAMED", "STREAM_GROUPS",
+           "reference_markdown"]
 
 #: received message -> what the vehicle does and answers (as ArduCopter 4.5, unless stated)
 MESSAGES: dict[str, str] = {
     "HEARTBEAT": "from a MAV_TYPE_GCS: feeds the GCS failsafe (FS_GCS_*); no answer",
-    "SET_MODE": "custom mode (ArduCopter numbers); COMMAND_ACK for MAV_CMD_DO_SET_MODE, as "
-                "ArduPilot answers it",
+    "SET_MODE": "custom mode (ArduCopter numbers); a COMMAND_ACK whose command is SET_MODE's "
+                "message id (11), as ArduPilot answers it",
     "COMMAND_LONG": "the commands below; COMMAND_ACK always (UNSUPPORTED for any other)",
     "COMMAND_INT": "the commands below (DO_REPOSITION only this way); COMMAND_ACK always",
     "SET_POSITION_TARGET_LOCAL_NED": "GUIDED only (else dropped, as ArduCopter): frames 1, 7, "
@@ -53,9 +54,10 @@ COMMANDS: dict[int, tuple[str, str]] = {
     _m.MAV_CMD_COMPONENT_ARM_DISARM: (
         "COMPONENT_ARM_DISARM", "arm in STABILIZE, GUIDED, LOITER, BRAKE (21196 forces), else "
         "FAILED; disarm in flight only with 21196 (DENIED)"),
-    _m.MAV_CMD_DO_SET_MODE: ("DO_SET_MODE", "custom mode; unknown FAILED; AUTO FAILED without "
-                                            "a mission, or armed on the ground without a "
-                                            "takeoff item first"),
+    _m.MAV_CMD_DO_SET_MODE: ("DO_SET_MODE", "custom mode; unknown FAILED; armed, AUTO FAILED "
+                                            "without a mission or, on the ground, without a "
+                                            "takeoff item first (disarmed: any mode, as "
+                                            "ArduCopter)"),
     _m.MAV_CMD_NAV_TAKEOFF: ("NAV_TAKEOFF", "param7 m above the surface; GUIDED, armed, landed "
                                             "(else FAILED); climbs at WPNAV_SPEED_UP"),
     _m.MAV_CMD_NAV_LAND: ("NAV_LAND", "LAND"),
@@ -81,12 +83,12 @@ COMMANDS: dict[int, tuple[str, str]] = {
     _m.MAV_CMD_GET_HOME_POSITION: ("GET_HOME_POSITION", "HOME_POSITION"),
     _m.MAV_CMD_SET_MESSAGE_INTERVAL: ("SET_MESSAGE_INTERVAL", "a streamed message's interval "
                                                               "(>= 20 ms; -1 stops, 0 "
-                                                              "default); FAILED for another"),
+                                                              "default); DENIED for another"),
     _m.MAV_CMD_GET_MESSAGE_INTERVAL: ("GET_MESSAGE_INTERVAL", "MESSAGE_INTERVAL"),
 }
 
 #: streamed messages (default: `autopilot.telemetry_hz`; GPS_RAW_INT 5 Hz, HOME_POSITION and
-#: MISSION_CURRENT 1 Hz), by name
+#: MISSION_CURRENT 1 Hz; EKF_STATUS_REPORT and BATTERY_STATUS only when asked), by name
 STREAMED: dict[str, int] = {
     "SYS_STATUS": _m.MAVLINK_MSG_ID_SYS_STATUS,
     "ATTITUDE": _m.MAVLINK_MSG_ID_ATTITUDE,
@@ -96,7 +98,11 @@ STREAMED: dict[str, int] = {
     "GPS_RAW_INT": _m.MAVLINK_MSG_ID_GPS_RAW_INT,
     "HOME_POSITION": _m.MAVLINK_MSG_ID_HOME_POSITION,
     "MISSION_CURRENT": _m.MAVLINK_MSG_ID_MISSION_CURRENT,
+    "EKF_STATUS_REPORT": _m.MAVLINK_MSG_ID_EKF_STATUS_REPORT,
+    "BATTERY_STATUS": _m.MAVLINK_MSG_ID_BATTERY_STATUS,
 }
+#: streamed only once a ground station asks (MAVSDK's health and battery do)
+ON_REQUEST = (_m.MAVLINK_MSG_ID_EKF_STATUS_REPORT, _m.MAVLINK_MSG_ID_BATTERY_STATUS)
 
 #: REQUEST_DATA_STREAM's groups -> the streamed messages ArduCopter puts in them
 STREAM_GROUPS: dict[int, tuple[int, ...]] = {
@@ -109,7 +115,9 @@ STREAM_GROUPS: dict[int, tuple[int, ...]] = {
                                   _m.MAVLINK_MSG_ID_LOCAL_POSITION_NED),
     _m.MAV_DATA_STREAM_EXTRA1: (_m.MAVLINK_MSG_ID_ATTITUDE,),
     _m.MAV_DATA_STREAM_EXTRA2: (),
-    _m.MAV_DATA_STREAM_EXTRA3: (_m.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,),
+    _m.MAV_DATA_STREAM_EXTRA3: (_m.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+                                _m.MAVLINK_MSG_ID_EKF_STATUS_REPORT,
+                                _m.MAVLINK_MSG_ID_BATTERY_STATUS),
 }
 
 
@@ -126,7 +134,8 @@ def reference_markdown() -> str:
     out += ["", "| command | id | what it does, COMMAND_ACK |", "|---|---|---|"]
     out += [f"| MAV_CMD_{name} | {cid} | {text} |" for cid, (name, text) in COMMANDS.items()]
     out += ["", "Streamed: " + ", ".join(STREAMED) + " (each at `autopilot.telemetry_hz`, but "
-            "GPS_RAW_INT 5 Hz, HOME_POSITION and MISSION_CURRENT 1 Hz), HEARTBEAT at "
+            "GPS_RAW_INT 5 Hz, HOME_POSITION and MISSION_CURRENT 1 Hz, EKF_STATUS_REPORT and "
+            "BATTERY_STATUS only once asked for), HEARTBEAT at "
             "`autopilot.heartbeat_hz`; sent when due: COMMAND_ACK, PARAM_VALUE, PARAM_ERROR, "
             "MISSION_REQUEST, MISSION_COUNT, MISSION_ITEM(_INT), MISSION_ACK, "
             "MISSION_ITEM_REACHED, MISSION_CURRENT, STATUSTEXT (long texts in MAVLink 2 "

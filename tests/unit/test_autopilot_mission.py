@@ -58,12 +58,16 @@ def test_upload_download_and_clear() -> None:
 def test_items_it_cannot_fly_are_refused_and_the_stored_mission_kept() -> None:
     proto = MissionProtocol(lambda: HOME)
     _upload(proto, _mission())
+    nan = float("nan")
     for bad, result in ((MissionItem(1, 3, 12345, z=5.0), MAV_MISSION_UNSUPPORTED),
-                        (MissionItem(1, 1, 16, z=-5.0), MAV_MISSION_UNSUPPORTED_FRAME)):
+                        (MissionItem(1, 1, 16, z=-5.0), MAV_MISSION_UNSUPPORTED_FRAME),
+                        (MissionItem(1, 3, 19, param4=nan, z=5.0), 9),  # INVALID_PARAM4
+                        (MissionItem(1, 3, 16, param1=nan, z=5.0), 6)):  # INVALID_PARAM1
         assert item_result(bad) == result
         replies = _upload(proto, [HOME, bad])
         assert replies[-1].msg == "MISSION_ACK" and replies[-1].fields["type"] == result
         assert proto.count == 5 and not proto.uploading
+    assert item_result(MissionItem(1, 3, 16, param4=nan, z=5.0)) == MAV_MISSION_ACCEPTED
     # an item outside an upload, as ArduCopter answers it
     assert proto.on_item(MissionItem(3, 3, 16), 0.0)[0].fields["type"] == MAV_MISSION_ERROR
     # a fence upload: refused, an empty one accepted
@@ -156,7 +160,7 @@ def test_auto_flies_takeoff_waypoint_loiter_and_rtl_in_order() -> None:
     assert "Reached command #2" in said and "Mission: 5 RTL" in said
 
 
-def test_auto_lands_at_a_land_item_and_ends_when_disarmed() -> None:
+def test_auto_lands_at_a_land_item_and_starts_over_when_disarmed() -> None:
     nav, reached = FakeNav(), []
     items = [HOME, MissionItem(1, 3, 21, x=430000000, y=100000000)]
     auto = AutoMission(items, 1, nav, lambda _t: None, reached.append)
@@ -166,5 +170,5 @@ def test_auto_lands_at_a_land_item_and_ends_when_disarmed() -> None:
     auto.update(1.0)
     assert nav.log[-1] == "land" and not reached
     nav.is_armed = False
-    auto.update(20.0)
-    assert reached == [1] and auto.complete
+    auto.update(20.0)  # ArduCopter resets the mission on that disarm: not reached, not done
+    assert reached == [] and not auto.complete and auto.seq == 1
