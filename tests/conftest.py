@@ -1,7 +1,8 @@
 """Shared fixtures of the tests, and each test's marker from its folder: unit (one process, no
 sockets), processes (real processes, Zenoh and MAVLink on loopback, lockstep), realtime (the
 wall clock: rates, deadlines, a SITL-paced autopilot), runs (whole scenarios, in one process
-and through processes). `slow` marks the long campaigns; the default run leaves them out."""
+and through processes), conformance (ground-station sessions against the emulated autopilot and
+ArduCopter). `slow` marks the long campaigns; the default run leaves them out."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import pytest
 from agents.config import Config, load_config
 
 PAPER = Path(__file__).resolve().parents[1] / "config" / "paper.toml"
-FOLDERS = ("unit", "processes", "realtime", "runs")  # each is a marker too
+FOLDERS = ("unit", "processes", "realtime", "runs", "conformance")  # each is a marker too
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

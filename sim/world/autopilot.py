@@ -70,7 +70,7 @@ from sim.world.autopilot_rtl import LOITER as RTL_LOITER
 from sim.world.autopilot_rtl import Rtl
 from sim.world.autopilot_targets import STOP, GuidedTarget, Where, global_position, local_target
 from sim.world.flightcontrol import ControlGains, FlightController, FlightTarget
-from sim.world.motion import Limits, Shaper, YawSlew
+from sim.world.motion import MoveLimits, ShapedMove, YawSlew
 from sim.world.quadrotor import AirframeParams, Deck, Home, JSBSimQuad
 
 log = logging.getLogger(__name__)
@@ -246,7 +246,7 @@ class EmulatedAutopilot:
         self._stream = False  # two targets within setpoint_timeout_s: a stream has started
         self._vel_t: float | None = None  # last velocity/acceleration target (GUID_TIMEOUT)
         self._shaped = False
-        self._shaper = Shaper()
+        self._shaper = ShapedMove()
         self._yaw = YawSlew(float(x0[Q_PSI]))
         self._yaw_cmd: float | None = None  # a target's yaw for shaped flight (None: auto)
         self._yaw_rate_cmd = 0.0
@@ -480,11 +480,11 @@ class EmulatedAutopilot:
                         yaw_rad=sp.yaw_rad, yaw_rate_rad_s=sp.yaw_rate_rad_s)
 
     # --- the shaped reference (ground-station moves, takeoff, AUTO, RTL)
-    def _limits(self) -> Limits:
+    def _limits(self) -> MoveLimits:
         p = self.params
         speed = self._speed_xy if self._speed_xy is not None else (
             p.rtl_speed_mps if self._rtl is not None else p.wp_speed_mps)
-        return Limits(speed, p.wp_speed_up_mps, p.wp_speed_down_mps, p.wp_accel_mps2,
+        return MoveLimits(speed, p.wp_speed_up_mps, p.wp_speed_down_mps, p.wp_accel_mps2,
                       p.wp_accel_z_mps2)
 
     def _begin_shaped(self) -> None:

@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-__all__ = ["APPROACH_GAIN", "YAW_SLEW_RAD_S", "Limits", "Shaper", "YawSlew",
+__all__ = ["APPROACH_GAIN", "YAW_SLEW_RAD_S", "MoveLimits", "ShapedMove", "YawSlew",
            "approach_speed"]
 
 APPROACH_GAIN = 3.0  # 1/s: the linear part of the square-root approach
@@ -26,7 +26,7 @@ _FACE_MIN_FRAC = 0.05  # ArduCopter turns to the path once faster than 5 % of WP
 
 
 @dataclass(frozen=True)
-class Limits:
+class MoveLimits:
     """Speed (m/s) and acceleration (m/s^2) limits of one shaped move."""
 
     speed_xy: float
@@ -50,7 +50,7 @@ def _toward(v: float, target: float, step: float) -> float:
     return target if abs(target - v) <= step else v + math.copysign(step, target - v)
 
 
-class Shaper:
+class ShapedMove:
     """A reference point (ENU, m and m/s) moving towards a position target or at a velocity
     target. :meth:`start` sets it on the vehicle; :meth:`step` advances it by dt and returns
     (position, velocity, acceleration) for the flight controller."""
@@ -60,7 +60,7 @@ class Shaper:
         self.v = [0.0, 0.0, 0.0]
         self.goal: tuple[float, float, float] | None = None  # position target
         self.vel_goal: tuple[float, float, float] = (0.0, 0.0, 0.0)  # when goal is None
-        self.limits = Limits(5.0, 2.5, 1.5, 2.5, 1.0)
+        self.limits = MoveLimits(5.0, 2.5, 1.5, 2.5, 1.0)
 
     def start(self, pos: tuple[float, ...] | list[float],
               vel: tuple[float, ...] | list[float]) -> None:
@@ -68,17 +68,17 @@ class Shaper:
         self.p = [float(pos[0]), float(pos[1]), float(pos[2])]
         self.v = [float(vel[0]), float(vel[1]), float(vel[2])]
 
-    def go_to(self, goal: tuple[float, ...] | list[float], limits: Limits) -> None:
+    def go_to(self, goal: tuple[float, ...] | list[float], limits: MoveLimits) -> None:
         self.goal = (float(goal[0]), float(goal[1]), float(goal[2]))
         self.limits = limits
 
-    def fly(self, vel: tuple[float, ...] | list[float], limits: Limits) -> None:
+    def fly(self, vel: tuple[float, ...] | list[float], limits: MoveLimits) -> None:
         """Move at ``vel`` (clipped to the limits) until told otherwise."""
         self.goal = None
         self.vel_goal = (float(vel[0]), float(vel[1]), float(vel[2]))
         self.limits = limits
 
-    def stop(self, limits: Limits | None = None) -> None:
+    def stop(self, limits: MoveLimits | None = None) -> None:
         """Decelerate to a standstill and hold where that is."""
         self.fly((0.0, 0.0, 0.0), limits or self.limits)
 

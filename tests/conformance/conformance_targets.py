@@ -7,7 +7,9 @@
 
 Every client (pymavlink, MAVSDK, MAVProxy) connects to the relay (:class:`Tap`) with
 ``udpout:127.0.0.1:<tap.port>``; the relay forwards to the vehicle and records every message
-both ways, so a session measures positions and answers the same way on either autopilot.
+both ways, so a session measures positions and answers the same way on either autopilot. Each
+target also sends to a ground station that only listens (``Target.listener``, bound before the
+vehicle starts): the emulator's ``--out``, the SITL's SERIAL1 as a UDP client.
 Every process is started here and stopped by its PID; every loop is bounded.
 """
 
@@ -30,7 +32,7 @@ from typing import Any
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from bridge.mavlink.connection import open_mavlink2
-from sim.bench.runtime import stop_process
+from sim.runtime.launch import stop_group
 
 HOME = (43.0, 10.0, 0.0)  # both autopilots' home: lat, lon (deg), alt (m)
 TAP_SYSID, TAP_COMPID = 254, 191  # the relay's own requests (stream rates for the record)
@@ -210,7 +212,7 @@ class Target:
 
     def close(self) -> None:
         self.tap.close()
-        stop_process(self.proc)
+        stop_group(self.proc, 10.0)
         if self.listener is not None:
             self.listener.close()
 
@@ -231,7 +233,7 @@ def start_emulator(workdir: Path, out_port: int, speedup: float = 1.0) -> Target
         target = Target("emulator", tap, proc, workdir, speedup=speedup)
         wait_heartbeat(target, 20.0)
     except BaseException:
-        stop_process(proc)
+        stop_group(proc, 10.0)
         raise
     return target
 
@@ -267,7 +269,7 @@ def start_arducopter(binary: str, workdir: Path, out_port: int) -> Target:
         tap.wait(lambda: any(r.msg.get_type() == "STATUSTEXT" and "using GPS" in r.msg.text
                              for r in tap.since(0)), 150.0, "the SITL's EKF to use GPS")
     except BaseException:
-        stop_process(proc)
+        stop_group(proc, 10.0)
         raise
     return target
 

@@ -11,13 +11,13 @@ import pytest
 from bridge.mavlink.targets import arducopter_mask_use
 from sim.world.autopilot_rtl import CLIMB, LAND, LOITER, RETURN, Rtl, return_height
 from sim.world.autopilot_targets import STOP, Where, global_position, local_target
-from sim.world.motion import Limits, Shaper, YawSlew, approach_speed
+from sim.world.motion import MoveLimits, ShapedMove, YawSlew, approach_speed
 from sim.world.quadrotor import Home
 
-LIM = Limits(speed_xy=5.0, speed_up=2.5, speed_down=1.5, accel_xy=2.5, accel_z=1.0)
+LIM = MoveLimits(speed_xy=5.0, speed_up=2.5, speed_down=1.5, accel_xy=2.5, accel_z=1.0)
 
 
-def _fly(sh: Shaper, seconds: float, dt: float = 0.005) -> list[tuple]:
+def _fly(sh: ShapedMove, seconds: float, dt: float = 0.005) -> list[tuple]:
     out = []
     for _ in range(round(seconds / dt)):
         out.append(sh.step(dt))
@@ -25,7 +25,7 @@ def _fly(sh: Shaper, seconds: float, dt: float = 0.005) -> list[tuple]:
 
 
 def test_a_position_move_keeps_its_limits_and_ends_on_the_goal() -> None:
-    sh = Shaper()
+    sh = ShapedMove()
     sh.start((0.0, 0.0, 5.0), (0.0, 0.0, 0.0))
     sh.go_to((30.0, 0.0, 8.0), LIM)
     steps = _fly(sh, 20.0)
@@ -42,7 +42,7 @@ def test_a_position_move_keeps_its_limits_and_ends_on_the_goal() -> None:
 
 
 def test_a_velocity_target_then_stop_covers_speed_times_time() -> None:
-    sh = Shaper()
+    sh = ShapedMove()
     sh.start((0.0, 0.0, 5.0), (0.0, 0.0, 0.0))
     sh.fly((1.0, 0.0, 0.0), LIM)
     _fly(sh, 3.0)
