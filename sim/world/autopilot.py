@@ -224,8 +224,33 @@ class EmulatedAutopilot:
         self.ctrl = FlightController(self.quad.params, self.gains, gravity=self.quad.gravity)
         self.params = ParamTable(s, self.sysid, self.gains)
         self.counters = Counters()
+        self._open_link(host, port, signing_key)
+        self._t = 0.0
+        self._step = 0
+        self._accum = 0.0
+        self.armed = False
+        self.mode = STABILIZE
+        self.home_enu = x0[QPOS].copy()
+        self._init_flight(x0)
+        self.mission = MissionProtocol(self._home_item, self._mission_changed)
+        self._peer = (255, 190)  # the ground station of the last mission message
+        self._mission_seq = 0  # MISSION_CURRENT.seq
+        self._mission_done = False
+        self._init_streams()
+        self._refusal = ("", -math.inf)
+        self._text_id = 0
+        self._closed = False
+        self.last_target_ms: int | None = None  # time_boot_ms of the last accepted target
+        self._sp_due: float | None = None  # timed_targets: when the target is due (s)
+        self.mode_log: list[tuple[float, str]] = [(0.0, self.mode_name)]
+        if airborne and not self.quad.landed:
+            self._start_airborne()
+
+    def _open_link(self, host: str, port: int, signing_key: bytes | None) -> None:
+        """The vehicle's MAVLink socket; a listening ground station (`gcs_out`) among its
+        clients from the start; signing when keyed."""
         self.conn = open_mavlink2(f"udpin:{host}:{port}", self.sysid, 1)
-        self._out = _parse_out(s.gcs_out)
+        self._out = _parse_out(self.settings.gcs_out)
         if self._out is not None:  # heard by a listening ground station from the start
             self.conn.clients.add(self._out)
             self.conn.clients_last_alive[self._out] = math.inf
@@ -233,12 +258,9 @@ class EmulatedAutopilot:
         if signing_key is not None:
             install_signing(self.conn, signing_key, self._verifier.clock,
                             self._check_signature, self._allow_unsigned)
-        self._t = 0.0
-        self._step = 0
-        self._accum = 0.0
-        self.armed = False
-        self.mode = STABILIZE
-        self.home_enu = x0[QPOS].copy()
+
+    def _init_flight(self, x0: np.ndarray) -> None:
+        """The modes' and failsafes' state of a vehicle standing at ``x0`` (ENU state)."""
         self._armed_yaw = float(x0[Q_PSI])
         # GUIDED: a target flown as given (`_sp`, the MPC's), or the shaped reference
         self._sp: FlightTarget | None = None
@@ -265,10 +287,10 @@ class EmulatedAutopilot:
         self._fence_breached = False
         self._gcs_lost = False
         self._fs_active = False
-        self.mission = MissionProtocol(self._home_item, self._mission_changed)
-        self._peer = (255, 190)  # the ground station of the last mission message
-        self._mission_seq = 0  # MISSION_CURRENT.seq
-        self._mission_done = False
+
+    def _init_streams(self) -> None:
+        """Each streamed message's interval (s; inf: off until asked) and next due time."""
+        s = self.settings
         self._intervals = {mid: 1.0 / s.telemetry_hz for mid in STREAMED.values()}
         self._intervals[mav.MAVLINK_MSG_ID_GPS_RAW_INT] = 0.2
         self._intervals[mav.MAVLINK_MSG_ID_HOME_POSITION] = 1.0
@@ -279,14 +301,6 @@ class EmulatedAutopilot:
         self._next_hb = 0.0
         self._due_t = 0.0  # earliest of _next_hb and the finite streams' _next: before it,
         # _emit_due has nothing to do (it runs at the control rate, the streams at <= 50 Hz)
-        self._refusal = ("", -math.inf)
-        self._text_id = 0
-        self._closed = False
-        self.last_target_ms: int | None = None  # time_boot_ms of the last accepted target
-        self._sp_due: float | None = None  # timed_targets: when the target is due (s)
-        self.mode_log: list[tuple[float, str]] = [(0.0, self.mode_name)]
-        if airborne and not self.quad.landed:
-            self._start_airborne()
 
     # ------------------------------------------------------------------ public API
     @property

@@ -73,6 +73,13 @@ def compare(got: dict[str, Any], ref: dict[str, Any]) -> list[str]:
     return out
 
 
+def known_differences(got: dict[str, Any], ref: dict[str, Any]) -> list[str]:
+    """The observations that differ as `KNOWN_DIFFERENCES` says they do."""
+    return sorted(k for k in set(got) & set(ref)
+                  if not k.startswith("answered.") and not _close(k, got[k], ref[k])
+                  and known(k) is not None)
+
+
 def gaps(got: dict[str, Any], ref: dict[str, Any]) -> dict[str, float]:
     """How far apart each position, move or height (m) and heading (deg) observed on both
     is: the measured numbers docs/AUTOPILOT.md quotes."""

@@ -396,23 +396,30 @@ def guided_session(target: Target) -> dict[str, Any]:
         g.c.mav.param_set_send(g.sysid, 1, b"RTL_ALT", 600, mav.MAV_PARAM_TYPE_INT32)
         _target(g, 1, 0x0DF8, (start[0] + 8, start[1] - 6, start[2] - 4))
         g.settle(2.0, 25.0)
-        obs["ack.rtl"] = g.command(mav.MAV_CMD_NAV_RETURN_TO_LAUNCH)
-        top, modes_low = 0.0, set()
-        t0 = time.monotonic()
-        while g.armed() and time.monotonic() - t0 < 90.0:
-            g.pump(0.1)
-            h = -(g.ned()[2] - start[2])
-            top = max(top, h)
-            if h < 2.0 and g.armed():
-                modes_low.add(g.mode())
-        obs["height.rtl_top"] = round(top, 2)
-        obs["rtl.modes_below_2m"] = sorted(modes_low)
-        obs["rtl.disarmed"] = not g.armed()
-        obs["pos.rtl_landed"] = rel(start, g.ned())
-        g.c.mav.param_set_send(g.sysid, 1, b"RTL_ALT", 1500, mav.MAV_PARAM_TYPE_INT32)
-        g.pump(0.5)
+        obs.update(_rtl(g, start))
     finally:
         g.close()
+    return obs
+
+
+def _rtl(g: Gcs, start: tuple[float, float, float]) -> dict[str, Any]:
+    """RTL from where the vehicle is, RTL_ALT already 6 m: how high it went, the modes it
+    reported low down, where it landed; RTL_ALT back to its default."""
+    obs: dict[str, Any] = {"ack.rtl": g.command(mav.MAV_CMD_NAV_RETURN_TO_LAUNCH)}
+    top, modes_low = 0.0, set()
+    t0 = time.monotonic()
+    while g.armed() and time.monotonic() - t0 < 90.0:
+        g.pump(0.1)
+        h = -(g.ned()[2] - start[2])
+        top = max(top, h)
+        if h < 2.0 and g.armed():
+            modes_low.add(g.mode())
+    obs["height.rtl_top"] = round(top, 2)
+    obs["rtl.modes_below_2m"] = sorted(modes_low)
+    obs["rtl.disarmed"] = not g.armed()
+    obs["pos.rtl_landed"] = rel(start, g.ned())
+    g.c.mav.param_set_send(g.sysid, 1, b"RTL_ALT", 1500, mav.MAV_PARAM_TYPE_INT32)
+    g.pump(0.5)
     return obs
 
 

@@ -27,6 +27,7 @@ from conformance_compare import (
     answered,
     compare,
     gaps,
+    known_differences,
     load_reference,
     save_reference,
 )
@@ -92,6 +93,7 @@ def test_session_answers_as_arducopter(session: str, arducopter: Target | None,
             f.write(json.dumps({"session": session, "live": arducopter is not None,
                                 "compared": len(set(got) | set(reference)),
                                 "differences": differences,
+                                "known": known_differences(got, reference),
                                 "gaps": gaps(got, reference)}) + "\n")
     assert not differences, "\n".join(differences)
 
