@@ -59,7 +59,8 @@ def _close(key: str, a: Any, b: Any) -> bool:
 
 def compare(got: dict[str, Any], ref: dict[str, Any]) -> list[str]:
     """Every difference between the emulator's observations and ArduCopter's that is not a
-    known one, as text."""
+    known one, as text. Both are compared as the recording stores them (tuples as lists)."""
+    got, ref = json.loads(json.dumps(got)), json.loads(json.dumps(ref))
     out = []
     for key in sorted(set(ref) | set(got)):
         if key.startswith("answered."):  # only what ArduCopter answers must be answered

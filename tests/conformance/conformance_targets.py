@@ -287,19 +287,20 @@ def rel(start: tuple[float, ...], p: tuple[float, ...]) -> list[float]:
 
 def settle(target: Target, min_s: float, max_s: float,
            wait: Callable[[float], None] = time.sleep) -> None:
-    """Wait ``min_s``, then until the vehicle is slower than 5 cm/s for a second (``max_s`` at
-    most); ``wait(seconds)`` lets a client keep reading meanwhile."""
+    """Wait ``min_s``, then until the vehicle is slower than 5 cm/s for a second of its own
+    time (its time_boot_ms: a vehicle held up by a loaded machine does not look still);
+    ``max_s`` at most; ``wait(seconds)`` lets a client keep reading meanwhile."""
     wait(min_s)
-    t0, still = time.monotonic(), None
+    t0, still_ms = time.monotonic(), None
     while time.monotonic() - t0 < max_s:
         wait(0.1)
         m = target.tap.last("LOCAL_POSITION_NED")
         if math.sqrt(m.vx ** 2 + m.vy ** 2 + m.vz ** 2) < 0.05:
-            still = still or time.monotonic()
-            if time.monotonic() - still >= 1.0:
+            still_ms = m.time_boot_ms if still_ms is None else still_ms
+            if m.time_boot_ms - still_ms >= 1000:
                 return
         else:
-            still = None
+            still_ms = None
     raise AssertionError(f"{target.name} still moving after {min_s + max_s} s")
 
 
