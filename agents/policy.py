@@ -20,6 +20,8 @@ from agents.models import QuadParams, quad_rhs_np
 
 log = logging.getLogger(__name__)
 
+STAMP_TOL_S = 1e-6  # a sample stamped at the step's own time belongs to it (float sums)
+
 
 __all__ = ["Decision", "FollowerPolicy", "MeasurementFeed", "setpoint_of"]
 
@@ -48,8 +50,26 @@ class MeasurementFeed:
     def __init__(self) -> None:
         self.fused: dict[str, float] = {}  # target -> stamp of the newest sample fused
         self.duplicates = 0
+        self.held: list[Group] = []  # samples newer than the step being planned, for later
+        self.deferred = 0  # samples that arrived before their step and were held back
 
-    def feed(self, agent: FollowerAgent, groups: Iterable[Group]) -> None:
+    def feed(self, agent: FollowerAgent, groups: Iterable[Group],
+             until: float = float("inf")) -> None:
+        """Fuse the samples stamped no later than ``until`` (the time of the step about to be
+        planned; on a wall clock a late step may find the next steps' samples already in, and
+        a filter cannot predict back from them); later ones are held for the next call."""
+        ready: list[Group] = []
+        held, self.held = self.held, []
+        for k, (target, zs, stamps) in enumerate([*held, *groups]):
+            now = stamps <= until + STAMP_TOL_S
+            if now.any():
+                ready.append((target, zs[now], stamps[now]))
+            if not now.all():
+                self.held.append((target, zs[~now], stamps[~now]))
+                self.deferred += int((~now).sum()) if k >= len(held) else 0
+        self._fuse(agent, ready)
+
+    def _fuse(self, agent: FollowerAgent, groups: list[Group]) -> None:
         for target, zs, stamps in sorted(groups, key=lambda g: g[2][0]):
             before = np.maximum.accumulate(np.concatenate(
                 ([self.fused.get(target, -np.inf)], stamps[:-1])))
@@ -93,8 +113,9 @@ class FollowerPolicy:
         self.in_fallback = 0  # fallbacks in a row
         self.withheld = 0  # steps whose setpoint was withheld
 
-    def fuse(self, groups: Iterable[Group]) -> None:
-        self.measurements.feed(self.agent, groups)
+    def fuse(self, groups: Iterable[Group], until: float = float("inf")) -> None:
+        """The measurements up to ``until`` (s) into the filters (MeasurementFeed.feed)."""
+        self.measurements.feed(self.agent, groups, until)
 
     def state(self, x: np.ndarray) -> np.ndarray:
         """The state step t starts from, given the measured (or true) one."""

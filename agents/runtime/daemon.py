@@ -208,7 +208,10 @@ class AgentDaemon:
         policy = self.policy
         x = policy.state(x)
         busy0 = time.perf_counter()
-        policy.fuse(g for m in self.gate.take_measurements() for g in m.groups())
+        # only what was measured up to this step's time: a late step on a wall clock may
+        # find the next steps' samples in already, and they are fused with those steps
+        policy.fuse((g for m in self.gate.take_measurements() for g in m.groups()),
+                    until=t * self.dt)
         self.live.mark_gone(self.agent, t, self.gate.heard)
         for p in self.gate.usable_plans(t):
             self.agent.receive(wire.trajectory_to_plan(p))
