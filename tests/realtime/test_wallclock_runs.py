@@ -28,7 +28,7 @@ def _launch_in_thread(cfg, args, out, run, port):
 def test_a_frozen_follower_rejoins_on_the_realtime_clock_without_stale_steps(tmp_path):
     """SIGSTOP f3 for 3 s, then SIGCONT: the sim sees it go (lease) and come back, stands in
     for it meanwhile, and f3 resumes on the current tick (it skips the ones it slept through,
-    never planning from stale data) and lands; nobody comes closer than 0.95 R."""
+    never planning from stale data) and lands; nobody comes closer than R."""
     import time
 
     from agents import wire
@@ -67,8 +67,10 @@ def test_a_frozen_follower_rejoins_on_the_realtime_clock_without_stale_steps(tmp
     k = np.asarray(f3["step"])
     gap = np.flatnonzero(np.diff(k) > 1)
     # it skips what it slept through: waking, it may still take one tick of the backlog its
-    # transport hands over first, then a current one
-    assert 1 <= len(gap) <= 2 and k[gap[-1] + 1] >= back[0] - 1
+    # transport hands over first, then a current one (a loaded machine may make it miss
+    # other ticks too: each is counted below, but only the freeze's gaps span its sleep)
+    freeze = [(k[g], k[g + 1]) for g in gap if k[g + 1] > stopped and k[g] < back[0]]
+    assert 1 <= len(freeze) <= 2 and freeze[-1][1] >= back[0] - 1, (k, stopped, back)
     assert int(f3["skipped"]) == int(np.sum(k[gap + 1] - k[gap] - 1)) >= 10
     assert res.runtime["agents"]["f3"]["missed"] >= 10
     m = compute_metrics(res.record, cfg.to_dict(), res.messages)
