@@ -54,7 +54,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     cp.add_argument("--sweep", default=None, metavar="KEY=V1,V2,...",
                     help="sweep one config value instead of running the fault rows")
     cp.add_argument("--random", type=int, default=None, metavar="N",
-                    help="N scenarios drawn at random (the distribution of docs/RELIABILITY.md) "
+                    help="N scenarios drawn at random (the distribution of sim/campaigns/draws.py) "
                          "from --seed, judged by the safety acceptance")
     cp.add_argument("--jobs", type=int, default=0, help="parallel runs (default: cores)")
     cp.add_argument("--out", default="runs/campaign")
