@@ -1,7 +1,8 @@
 """Random scenarios for the safety campaign: a documented distribution, drawn from one seed.
 
 Each draw is the paper's scenario file plus `--set` overrides, so any draw is replayed with
-one `rdv run` command (`Draw.command`). The distribution (also in the README, "Scenarios nobody tuned for"):
+one `rdv run` command (`Draw.command`). The distribution (also in the README, "Scenarios
+nobody tuned for"):
 
 | parameter | distribution |
 |---|---|
