@@ -6,6 +6,7 @@ key and what was allowed. Values marked [choice] in the docs are ours, not the p
 
 from __future__ import annotations
 
+import codecs
 import dataclasses
 import hashlib
 import json
@@ -22,7 +23,7 @@ __all__ = ["BRIDGE_PROFILES", "DEFAULT_SCENARIO", "MAVLINK_SCHEMES", "SETPOINT_C
            "AutopilotCfg", "BridgeCfg", "CommCfg", "Config", "DisturbanceCfg",
            "FollowerCfg", "LeaderCfg", "PlantCfg", "PlatformCfg", "PredictorCfg", "RuntimeCfg",
            "SafetyCfg", "ScenarioCfg", "SolverCfg", "iter_fields", "load_config",
-           "parse_override", "validate"]
+           "parse_override", "read_scenario_text", "validate"]
 
 _f = setting  # every section's field helper: default, rule and meaning together
 
@@ -420,6 +421,29 @@ def _apply(data: dict[str, Any], path: list[str], value: Any) -> None:
     node[path[-1]] = value
 
 
+def read_scenario_text(p: Path) -> str:
+    """A scenario file's text; ConfigError naming the path and what is wrong with it (a
+    directory, unreadable, binary, UTF-16, not UTF-8) rather than a traceback."""
+    try:
+        raw = p.read_bytes()
+    except FileNotFoundError as exc:
+        raise ConfigError(f"config file {p} does not exist") from exc
+    except IsADirectoryError as exc:
+        raise ConfigError(f"config file {p} is a directory, not a scenario TOML file") from exc
+    except OSError as exc:  # permission, a FIFO's error, an I/O error
+        raise ConfigError(f"config file {p} cannot be read: {exc.strerror or exc}") from exc
+    if raw.startswith((codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE)):
+        raise ConfigError(f"config file {p} is UTF-16 encoded; a scenario is UTF-8 TOML")
+    if b"\x00" in raw:
+        raise ConfigError(f"config file {p} is binary (or UTF-16 without a byte-order "
+                          "mark), not a UTF-8 TOML text file")
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"config file {p} is not UTF-8 text (byte {exc.start} of "
+                          f"{len(raw)})") from exc
+
+
 def load_config(path: str | Path | None = None, overrides: typing.Sequence[str] = (),
                 seed: int | None = None) -> Config:
     """Load a scenario: TOML file (or defaults), then `dotted.key=value` overrides, then seed."""
@@ -427,9 +451,7 @@ def load_config(path: str | Path | None = None, overrides: typing.Sequence[str] 
     if path is not None:
         p = Path(path)
         try:
-            data = tomllib.loads(p.read_text())
-        except FileNotFoundError as exc:
-            raise ConfigError(f"config file {p} does not exist") from exc
+            data = tomllib.loads(read_scenario_text(p))
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"config file {p}: {exc}") from exc
     for item in overrides:

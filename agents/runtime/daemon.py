@@ -25,7 +25,7 @@ from agents.leader import LeaderAgent
 from agents.policy import Decision, FollowerPolicy
 from agents.rendezvous import follower_names, landing_spots
 from agents.runtime.gate import WAIT_REPORT_S, StepGate
-from agents.runtime.inbox import STARTUP_S, AgentTimeoutError, Inbox
+from agents.runtime.inbox import STARTUP_S, AgentTimeoutError, Inbox, run_window
 from agents.runtime.liveness import Liveness
 from agents.runtime.publisher import Publisher, figure
 from agents.runtime.recorder import AgentRecord
@@ -59,8 +59,9 @@ class AgentDaemon:
         self.use_telemetry = autopilot and cfg.autopilot.state_from == "telemetry"
         self.inbox = Inbox(sc.dt, cfg.predictor.warmup,
                            {wire.WORLD: len(names) + 1, wire.SHAPER: len(names)},
-                           targets={a for a in [LEADER, *names] if a != name})
-        self.live = Liveness(name, self.inbox.seq)
+                           targets={a for a in [LEADER, *names] if a != name},
+                           window=run_window(cfg))
+        self.live = Liveness(name, self.inbox.ledger)
         self.gate = StepGate(cfg, name, self.live, self.use_telemetry)
         self.record = AgentRecord(name, out_dir, log_steps=not self.is_leader)
         self.pub = Publisher(bus, name)
@@ -124,7 +125,9 @@ class AgentDaemon:
     # ------------------------------------------------------------------ the loop
 
     def run(self) -> int:
-        """Serve until the sim says stop; write the record to out_dir/agent_<name>.npz."""
+        """Serve until the sim says stop; write the record to out_dir/agent_<name>.npz on
+        every exit path (a signal, a step that never completes), so the steps it flew are
+        the run's."""
         try:
             self._start()
             self._loop()
@@ -133,7 +136,8 @@ class AgentDaemon:
                 s.undeclare()
             if self.token is not None:
                 self.token.undeclare()
-        return self._finish()
+            self._finish()
+        return 0
 
     def _loop(self) -> None:
         last_msg = waiting_since = time.monotonic()  # when the inbox last handed over anything
@@ -198,6 +202,7 @@ class AgentDaemon:
     # ------------------------------------------------------------------ a step
 
     def _step(self, t: int, x: np.ndarray, x_tel: np.ndarray | None) -> None:
+        self.inbox.ledger.advance(t)
         if self.use_telemetry:
             self.record.state_src.append("truth" if x_tel is None else "telemetry")
             if x_tel is not None:
@@ -276,7 +281,7 @@ class AgentDaemon:
 
     # ------------------------------------------------------------------ the end
 
-    def _finish(self) -> int:
+    def _finish(self) -> None:
         policy = self.policy
         self.record.write(self.inbox.rejects, self.gate.skipped,
                           policy.withheld if policy else 0, self.live.gone_seen)
@@ -285,7 +290,6 @@ class AgentDaemon:
                      policy.measurements.duplicates)
         log.info("%s done: %d steps (%d skipped), rejected %s", self.name, self.record.steps,
                  self.gate.skipped, {k: v for k, v in self.inbox.rejects.as_dict().items() if v})
-        return 0
 
 
 def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,

@@ -19,8 +19,8 @@ __all__ = ["Liveness"]
 class Liveness:
     """Tokens of the run's processes as one agent (``me``) sees them."""
 
-    def __init__(self, me: str, seq: wire.SeqGuard) -> None:
-        self.me, self._seq = me, seq
+    def __init__(self, me: str, ledger: wire.Ledger) -> None:
+        self.me, self._ledger = me, ledger
         self.alive: set[str] = set()
         self.ever_alive: set[str] = set()
         self.gone_seen: list[tuple[str, float]] = []  # (process, CLOCK_MONOTONIC s) seen lost
@@ -38,12 +38,13 @@ class Liveness:
         who = wire.process_of(key)
         (self.alive.add if up else self.alive.discard)(who)
         if up and who in self.ever_alive:  # restarted: a new life numbers anew, and it is
-            self._seq.forget(who)          # not waited for before it is heard again
+            self._ledger.forget(who)       # not waited for before it is heard again
             self.back_pending.add(who)
             if who in (wire.SHAPER, wire.WORLD):
                 self.lives_changed += 1
             if who == wire.SHAPER:
                 self.shaper_restarted = True
+                self._ledger.forget_section("link")  # it delivers and counts them anew
             if who == wire.WORLD:
                 self.sim_restarted = True
         if up:

@@ -13,12 +13,22 @@ import numpy as np
 from agents import wire
 from agents.steplog import StepLog
 
-__all__ = ["STEP_KEYS", "AgentRecord"]
+__all__ = ["STEP_KEYS", "AgentRecord", "save_npz"]
 
 #: the per-step columns of an agent's record, in order (the follower's; the leader's are
 #: step, plan, u and solve_ms)
 STEP_KEYS = ("step", "plan", "u", "mode", "solve_ms", "solve_cpu_ms", "iterations",
              "max_slack", "lam_P", "lam_P0", "landing_error_est", "sources", "busy_ms")
+
+
+def save_npz(path: Path, **arrays: Any) -> None:
+    """``np.savez`` replacing ``path`` whole: a write cut short (the launcher's SIGTERM at the
+    end of a failed run) leaves no truncated record, only none (the step logs, the sim's
+    checkpoint stand in)."""
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    with tmp.open("wb") as f:
+        np.savez(f, **arrays)
+    os.replace(tmp, path)
 
 
 class AgentRecord:
@@ -52,14 +62,16 @@ class AgentRecord:
         """``agent_<name>.npz``: the rows, the rejections by reason, steps skipped, setpoints
         withheld and the processes seen gone (name, CLOCK_MONOTONIC s)."""
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        arrays = {k: np.asarray(v) for k, v in self.rows.items() if v}
+        # a signal can stop a step between its columns: only whole rows are the record
+        whole = min((len(v) for v in self.rows.values() if v), default=0)
+        arrays = {k: np.asarray(v[:whole]) for k, v in self.rows.items() if v}
         if self.state_src:
             arrays["state_src"] = np.array(self.state_src)
         if gone_seen:
             arrays["gone_names"] = np.array([n for n, _ in gone_seen])
             arrays["gone_mono_s"] = np.array([s for _, s in gone_seen])
         path = self.out_dir / f"agent_{self.name}.npz"
-        np.savez(path, rejects=np.array(rejects.as_array()), skipped=np.array(skipped),
+        save_npz(path, rejects=np.array(rejects.as_array()), skipped=np.array(skipped),
                  setpoints_withheld=np.array(withheld), **arrays)
         if self.steplog is not None:
             self.steplog.close(remove=True)

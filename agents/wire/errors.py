@@ -24,6 +24,11 @@ REASONS: tuple[str, ...] = (
     "replay",      # seq <= last seen for (sender, kind)
     "stale",       # message step too old
     "future",      # message step more than one step ahead
+    "duplicate",   # Ledger: a copy of a message already held (ignored)
+    "conflict",    # Ledger: another content for a message already held (the first stays)
+    "seq_jump",    # Ledger: seq beyond what its sender can have numbered since its last
+    "step_jump",   # Ledger: step outside the run (past its last step, or ahead of the clock)
+    "stamp",       # Ledger: stamp (s of run time) outside its own step
 )
 
 #: an agent or process name (a key segment, a message's sender, a mode name)

@@ -20,8 +20,14 @@ from agents.config import Config
 from agents.layout import B_NU, B_NX, Q_NU, Q_NX
 from agents.rendezvous import follower_names, landing_spots, theorem2
 
-__all__ = ["RUN_FILES", "Run", "RunDirError", "RunResult", "agents_table", "empty_record",
-           "finish_record", "load_run", "steps_table", "write_results"]
+__all__ = ["OUTCOMES", "RUN_FILES", "Run", "RunDirError", "RunResult", "agents_table",
+           "empty_record", "ending_reason", "finish_record", "load_run", "steps_table",
+           "write_ending", "write_results"]
+
+#: every outcome metrics.json can carry: the three of a run that ran to its end (the metrics'
+#: own), and those of a run that was ended (a step that could not complete, a process that
+#: died, the run's time out; a signal)
+OUTCOMES: tuple[str, ...] = ("landed", "safe_hold", "in_flight", "aborted", "interrupted")
 
 #: The files every run directory holds, in the order they are checked.
 RUN_FILES: tuple[str, ...] = ("metrics.json", "config.json", "record.npz")
@@ -44,6 +50,9 @@ class RunResult:
     rejects: dict[str, dict[str, int]] = field(default_factory=dict)
     dead: dict[str, int] = field(default_factory=dict)
     runtime: dict[str, Any] = field(default_factory=lambda: {"clock": "inproc"})
+    # how a run that did not end by itself ended: {"outcome": "aborted" | "interrupted",
+    # "reason": ...}; empty when it ran to its end (all landed, or its last step)
+    ending: dict[str, str] = field(default_factory=dict)
 
 
 def empty_record(cfg: Config, steps: int) -> dict[str, np.ndarray]:
@@ -108,6 +117,8 @@ def write_results(result: RunResult, out: Path, wall_s: float, plots: bool = Tru
     metrics["runtime"] = result.runtime
     metrics["wall_s"] = wall_s
     metrics["realtime_factor"] = metrics["steps"] * metrics["dt"] / max(wall_s, 1e-9)
+    metrics["outcome"] = result.ending.get("outcome", metrics["outcome"])
+    metrics["reason"] = result.ending.get("reason") or ending_reason(metrics)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     (out / "config.json").write_text(json.dumps(
         {"digest": cfg.digest(), "config": cfg.to_dict()}, indent=2))
@@ -116,6 +127,27 @@ def write_results(result: RunResult, out: Path, wall_s: float, plots: bool = Tru
         from sim.analysis.plots import plot_all
 
         plot_all(result.record, out)
+    return metrics
+
+
+def ending_reason(metrics: dict) -> str:
+    """Why a run that ran to its end ended, in words, from its metrics."""
+    agents = metrics.get("agents", {})
+    flying = [n for n, a in agents.items() if not a.get("landed")]
+    if metrics["outcome"] == "landed":
+        return f"every follower landed by step {metrics['steps']}"
+    what = ("holding safely" if metrics["outcome"] == "safe_hold" else "still flying")
+    return (f"the run's last step ({metrics['steps']}) came with {', '.join(flying)} not "
+            f"landed ({what})")
+
+
+def write_ending(out: Path, ending: dict[str, str], wall_s: float) -> dict:
+    """metrics.json of a run that ended before anything of it could be recorded (no step
+    flown): its outcome and reason only."""
+    out.mkdir(parents=True, exist_ok=True)
+    metrics = {"outcome": ending["outcome"], "reason": ending["reason"], "steps": 0,
+               "all_landed": False, "wall_s": wall_s}
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
 
 

@@ -4,10 +4,17 @@ the configuration loaded, and the arguments that make another process load the s
 from __future__ import annotations
 
 import argparse
+import os
+import tempfile
+from pathlib import Path
 
 from agents.config import DEFAULT_SCENARIO, Config, load_config
 
-__all__ = ["add_config_args", "config_argv", "load"]
+__all__ = ["UsageError", "add_config_args", "check_out_dir", "config_argv", "load"]
+
+
+class UsageError(Exception):
+    """A path or an option the command cannot use: reported in one line, exit code 2."""
 
 
 def add_config_args(p: argparse.ArgumentParser) -> None:
@@ -33,3 +40,23 @@ def config_argv(args: argparse.Namespace) -> list[str]:
     for item in args.overrides:
         argv += ["--set", item]
     return argv
+
+
+def check_out_dir(out: Path, what: str = "--out") -> Path:
+    """``out`` made and written to once, before a run starts: UsageError naming the path and
+    what is wrong (a file, below a file, not writable) instead of a traceback at the end."""
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"{what} {out}: is a file, not a directory")
+    for parent in out.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise UsageError(f"{what} {out}: {parent} is a file, not a directory")
+            break
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".rdv-probe-", dir=out)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise UsageError(f"{what} {out}: cannot write there ({exc.strerror or exc})") from exc
+    return out

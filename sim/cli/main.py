@@ -12,6 +12,7 @@ from pathlib import Path
 
 from agents.config import ConfigError
 from sim.cli import bench, campaigns, inspect, roles, run
+from sim.cli.args import UsageError
 
 __all__ = ["build_parser", "main"]
 
@@ -68,6 +69,9 @@ def main(argv: list[str] | None = None) -> int:
         return _call(args, daemon)
     except ConfigError as exc:
         print(f"rdv: config error: {exc}", file=sys.stderr)
+        return 2
+    except UsageError as exc:
+        print(f"rdv: {exc}", file=sys.stderr)
         return 2
 
 

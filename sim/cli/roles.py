@@ -73,6 +73,7 @@ def _serve(args: argparse.Namespace, cfg: Config, bus) -> int:
 def cmd_role(args: argparse.Namespace) -> int:
     """A daemon: open the bus, serve the role, close the bus on every exit path."""
     from agents.bus import ZenohBus, open_retrying
+    from agents.runtime.inbox import EXIT_ABORTED, AgentTimeoutError
 
     cfg = load(args)
 
@@ -95,6 +96,9 @@ def cmd_role(args: argparse.Namespace) -> int:
         except KeyboardInterrupt:
             log.warning("%s stopped by a signal", args.cmd)
             return 130
+        except AgentTimeoutError as exc:  # what it waited for, in one line; its record is out
+            log.error("%s aborted: %s", _me(args), exc)
+            return EXIT_ABORTED
 
 
 def cmd_router(args: argparse.Namespace) -> int:
@@ -136,7 +140,11 @@ def cmd_pki(args: argparse.Namespace) -> int:
 
 
 def _add_role(sub: argparse._SubParsersAction, role: str, helptext: str) -> None:
-    r = sub.add_parser(role, help=helptext)
+    r = sub.add_parser(role, help=helptext, epilog=(
+        "Exit codes: 0 the run ended; 2 a bad config, option or path; 4 aborted: a step's "
+        "data did not come within --step-timeout (one log line says what it waited for, "
+        "from whom; the record is written); 130 stopped by a signal (the record is "
+        "written)."))
     if role == "agent":
         r.add_argument("name", help="leader, f1, f2, ...")
     add_config_args(r)

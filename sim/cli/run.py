@@ -7,16 +7,18 @@ import sys
 import time
 from pathlib import Path
 
-from sim.analysis.records import write_results
-from sim.cli.args import add_config_args, config_argv, load
+from sim.analysis.records import write_ending, write_results
+from sim.cli.args import add_config_args, check_out_dir, config_argv, load
 
-__all__ = ["add_commands", "summary"]
+__all__ = ["EXIT_FAILED", "EXIT_INTERRUPTED", "EXIT_LANDED", "EXIT_NOT_LANDED", "EXIT_USAGE",
+           "add_commands", "summary"]
 
 
 def summary(m: dict) -> str:
     """A few lines a reader checks first."""
     lines = [f"scenario {m['scenario']} seed {m['seed']}: {m['followers']} followers, "
-             f"{m['steps']} steps of {m['dt']} s"]
+             f"{m['steps']} steps of {m['dt']} s",
+             f"  outcome: {m['outcome']} ({m['reason']})"]
     for n, a in m["agents"].items():
         state = (f"landed at step {a['landing_step']:>3} (error {a['landing_error_m']:.3f} m)"
                  if a["landed"] else "NOT landed")
@@ -51,11 +53,12 @@ def _solve_lines(m: dict) -> list[str]:
     return lines
 
 
-def cmd_run(args: argparse.Namespace) -> int:
-    cfg = load(args)
-    out = Path(args.out)
-    t0 = time.perf_counter()
+#: `rdv run`'s exit codes (README, docs/CLI.md)
+EXIT_LANDED, EXIT_FAILED, EXIT_USAGE, EXIT_NOT_LANDED, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 
+
+def _fly(args: argparse.Namespace, cfg, out: Path):
+    """The run's result and, when it was ended before its end, how (launcher or runner)."""
     def progress(k: int, total: int) -> None:
         if not args.quiet:
             print(f"\r  step {k}/{total}", end="", file=sys.stderr, flush=True)
@@ -64,28 +67,58 @@ def cmd_run(args: argparse.Namespace) -> int:
         from sim.runtime.runner import run_inproc
 
         result = run_inproc(cfg, progress)
-    else:
-        from sim.runtime.launch import LaunchError, launch
+        return result, result.ending
+    from sim.runtime.launch import LaunchError, launch
 
-        try:
-            result = launch(cfg, config_argv(args), out, announce=not args.quiet)
-        except LaunchError as exc:
-            print(f"rdv: run failed: {exc}", file=sys.stderr)
-            return 1
+    try:
+        result = launch(cfg, config_argv(args), out, step_timeout_s=args.step_timeout,
+                        announce=not args.quiet)
+        return result, result.ending
+    except LaunchError as exc:  # aborted or interrupted: the steps flown, if any
+        return exc.result, exc.ending
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    cfg = load(args)
+    out = check_out_dir(Path(args.out))  # before anything runs: a bad --out is refused now
+    t0 = time.perf_counter()
+    result, ending = _fly(args, cfg, out)
     if not args.quiet:
         print(file=sys.stderr)
-    metrics = write_results(result, out, time.perf_counter() - t0, plots=not args.no_plots)
-    print(summary(metrics))
-    print(f"results in {out}/ (metrics.json, record.npz, plots)")
-    return 0 if metrics["all_landed"] else 3
+    wall = time.perf_counter() - t0
+    if result is not None and result.record["x"].shape[0] <= 1:
+        result = None  # ended before its first step: there is nothing to measure
+    if result is None:  # nothing was flown: the outcome and the reason only
+        write_ending(out, ending, wall)
+        metrics = {"outcome": ending["outcome"], "reason": ending["reason"]}
+    else:
+        metrics = write_results(result, out, wall, plots=not args.no_plots)
+        print(summary(metrics))
+    print(f"results in {out}/ (metrics.json{', record.npz, plots' if result else ''})")
+    if ending:
+        what = "interrupted" if ending["outcome"] == "interrupted" else "failed"
+        print(f"rdv: run {what}: {ending['reason']}", file=sys.stderr)
+        return EXIT_INTERRUPTED if ending["outcome"] == "interrupted" else EXIT_FAILED
+    return EXIT_LANDED if metrics["all_landed"] else EXIT_NOT_LANDED
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("run", help="run a scenario and write its results")
+    p = sub.add_parser("run", help="run a scenario and write its results", epilog=(
+        "Every ending writes metrics.json (its outcome and reason) and the record of the "
+        "steps flown. Exit codes: 0 every follower landed (outcome landed); 1 the run failed "
+        "(aborted: a process it cannot lose died, a step's data did not all come within "
+        "--step-timeout, or its time ran out); 2 a bad config, option or path (a directory "
+        "or a binary, UTF-16 or non-UTF-8 config file, an --out that is a file, below a file "
+        "or not writable), refused before anything runs; 3 the last step came with a "
+        "follower not landed (safe_hold or in_flight); 130 stopped by Ctrl-C "
+        "(interrupted)."))
     add_config_args(p)
     p.add_argument("--out", default="runs/latest", help="results directory")
     p.add_argument("--inproc", action="store_true",
                    help="all agents in this process (default: one process per role)")
     p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--step-timeout", type=float, default=60.0, metavar="S",
+                   help="through processes: a step whose data has not all come within S "
+                        "seconds ends the run as aborted, naming what it lacked")
     p.add_argument("-q", "--quiet", action="store_true")
     p.set_defaults(func=cmd_run)

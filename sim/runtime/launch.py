@@ -28,15 +28,26 @@ from sim.runtime.sim_record import CHECKPOINT
 
 log = logging.getLogger(__name__)
 
-__all__ = ["END_GRACE_S", "LaunchError", "Supervisor", "free_udp_base", "launch",
-           "launch_in_thread", "stop_group"]
+__all__ = ["END_GRACE_S", "LaunchError", "RunInterruptedError", "Supervisor", "exits",
+           "free_udp_base", "launch", "launch_in_thread", "stop_group"]
 
 
 END_GRACE_S = 15.0  # after the sim has ended the run, how long the others have to stop
 
 
 class LaunchError(RuntimeError):
-    """A process of the run failed or did not finish in time."""
+    """A process of the run failed or did not finish in time. ``result``: the record of the
+    steps flown, None when none was left; ``ending``: the run's outcome and reason."""
+
+    def __init__(self, msg: str, result: RunResult | None = None,
+                 ending: dict[str, str] | None = None) -> None:
+        super().__init__(msg)
+        self.result = result
+        self.ending = ending or {"outcome": "aborted", "reason": msg}
+
+
+class RunInterruptedError(LaunchError):
+    """The run was stopped by Ctrl-C (SIGINT to the launcher); ``result`` as for LaunchError."""
 
 
 def _cmd(role: list[str], config_args: list[str], run: str, port: int, out: Path) -> list[str]:
@@ -100,6 +111,19 @@ def _precompile() -> None:
     root = Path(__file__).resolve().parents[2]
     for pkg in _PACKAGES:  # failures (an unwritable tree) are reported by the return value
         compileall.compile_dir(root / pkg, quiet=2)
+
+
+def exits(failed: dict[str, int]) -> str:
+    """Who exited how, in words: "leader killed by SIGKILL, sim exited with 4"."""
+    def how(rc: int) -> str:
+        if rc < 0:
+            try:
+                return f"killed by {signal.Signals(-rc).name}"
+            except ValueError:
+                return f"killed by signal {-rc}"
+        return f"exited with {rc}"
+
+    return ", ".join(f"{k} {how(rc)}" for k, rc in failed.items())
 
 
 def stop_group(p: subprocess.Popen, timeout_s: float, signal_first: bool = True) -> bool:
@@ -176,9 +200,8 @@ class Supervisor:
         late = [k for k, p in self.procs.items() if p.poll() is None and k != wire.BRIDGE]
         log.warning("still running %.0f s after the sim ended: %s; stopping them",
                     END_GRACE_S, ", ".join(late))
-        for k in late:
-            os.killpg(self.procs[k].pid, signal.SIGTERM)
-            self.procs[k].wait(timeout=5)
+        for k in late:  # SIGKILL for one that does not end on SIGTERM (a frozen one)
+            stop_group(self.procs[k], 5.0)
             if k in self.lives:  # a restart that came too late: not a failure
                 self.procs[k].returncode = 0
 
@@ -192,7 +215,7 @@ class Supervisor:
             failed = self._failed()
             self._restart_failed(failed)
             if set(failed) - self.tolerated:
-                raise LaunchError(f"process failed: {failed}; logs in {self.work}")
+                raise LaunchError(f"process failed: {exits(failed)}; logs in {self.work}")
             if time.monotonic() > end:
                 raise LaunchError(f"run did not finish within {timeout_s} s; logs in "
                                   f"{self.work}")
@@ -216,7 +239,7 @@ class Supervisor:
         followers (and the bridge) that died and of the restarts."""
         failed = {k: p.returncode for k, p in self.procs.items() if p.returncode != 0}
         if set(failed) - self.tolerated:
-            raise LaunchError(f"process failed: {failed}; logs in {self.work}")
+            raise LaunchError(f"process failed: {exits(failed)}; logs in {self.work}")
         for k, rc in failed.items():
             what = "the bridge" if k == wire.BRIDGE else f"follower {k}"
             log.warning("%s exited with %s during the run", what, rc)
@@ -278,6 +301,7 @@ def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 60
     if bridge is not None:
         cmds[wire.BRIDGE] = bridge
     sup = Supervisor(cfg, work, cmds)
+    failure: LaunchError | None = None
     try:
         sup.start()
         if announce:
@@ -286,9 +310,33 @@ def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 60
         sup.watch(timeout_s, notice)
         sup.stop_bridge()
         sup.report()
+    except LaunchError as exc:
+        failure = exc
+    except KeyboardInterrupt:
+        failure = RunInterruptedError("stopped by Ctrl-C")
     finally:
-        sup.close()
-    return merge_run(cfg, work)
+        sup.close()  # every process stopped by PID; each writes its record as it goes
+    if failure is None:
+        return merge_run(cfg, work)
+    raise _ended(cfg, work, failure) from failure
+
+
+def _ended(cfg: Config, work: Path, failure: LaunchError) -> LaunchError:
+    """The failure with the record of the steps flown and why the run ended: the sim's own
+    account when it has one (it names what a step lacked, from whom), else the launcher's."""
+    try:
+        result = merge_run(cfg, work)
+    except Exception as exc:  # what a failed run left is merged if it can be, else none
+        log.warning("no record of the run to merge: %s: %s", type(exc).__name__, exc)
+        result = None
+    interrupted = isinstance(failure, RunInterruptedError)
+    reason = str(failure)
+    if result is not None and result.ending.get("reason") and not interrupted:
+        reason = f"{result.ending['reason']} ({failure})"
+    ending = {"outcome": "interrupted" if interrupted else "aborted", "reason": reason}
+    if result is not None:
+        result.ending = ending
+    return type(failure)(reason, result, ending)
 
 
 class _CompileNotice:
@@ -333,7 +381,7 @@ class _CompileNotice:
 
 
 def launch_in_thread(cfg: Config, config_args: list[str], out: Path, run: str, port: int,
-                     timeout_s: float = 300.0):
+                     timeout_s: float = 300.0, step_timeout_s: float = 60.0):
     """`launch` on a thread, for a caller that watches or disturbs the run while it goes
     (tests, campaigns): (the thread, a dict that gets "res" the result or "err" the
     exception)."""
@@ -343,7 +391,8 @@ def launch_in_thread(cfg: Config, config_args: list[str], out: Path, run: str, p
 
     def target() -> None:
         try:
-            box["res"] = launch(cfg, config_args, out, run=run, port=port, timeout_s=timeout_s)
+            box["res"] = launch(cfg, config_args, out, run=run, port=port, timeout_s=timeout_s,
+                                step_timeout_s=step_timeout_s)
         except Exception as exc:  # the caller reports it
             box["err"] = exc
 

@@ -18,6 +18,7 @@ from agents.runtime.recorder import STEP_KEYS
 from agents.steplog import read_steps
 from sim.analysis.records import RunResult, empty_record, finish_record
 from sim.runtime.shaperd import merge_accounts
+from sim.runtime.sim_record import CHECKPOINT, SimRecord, load_checkpoint
 
 __all__ = ["merge_run"]
 
@@ -60,7 +61,7 @@ def _followers(rec: dict[str, np.ndarray], cfg: Config, work: Path, steps: int,
         for lo, hi in gone_at.get(n, []):  # no decision while its process was gone
             rec["modes"][lo:hi, i] = "dead"
         a = _agent_record(work, n)
-        if a is None:  # the process died before it decided anything
+        if a is None or "mode" not in a:  # the process died before it decided anything
             rec["modes"][:, i] = "dead"
             continue
         rejects[n] = _rejects(a["rejects"])
@@ -99,9 +100,33 @@ def _shaper_account(work: Path) -> tuple[dict, bool]:
     return merge_accounts(accounts), True
 
 
+def _sim_record(cfg: Config, work: Path) -> dict[str, np.ndarray] | None:
+    """The sim's record: its own sim.npz (written on every exit path it lives through), or,
+    for a sim that was killed, what its last checkpoint holds (the direct plant writes one
+    after every step); None when there is neither."""
+    f = work / "sim.npz"
+    if f.exists():
+        return dict(np.load(f))
+    ckpt = load_checkpoint(work / CHECKPOINT, None)
+    if ckpt is None:
+        return None
+    rec = SimRecord(ckpt["xs"][0], ckpt["xls"][0], ckpt["fpls"][0])
+    rec.restore(ckpt, int(ckpt["t_next"]))
+    agents = [LEADER, *follower_names(cfg.scenario.followers)]
+    late = ckpt.get("late", {})
+    rec.write(f, len(agents), cfg.plant.substeps, cfg.runtime.clock, ckpt.get("dead", {}),
+              list(ckpt.get("events", [])), [late.get(a, 0) for a in agents],
+              wire.RejectCounter(), "sim: killed (its record is its last checkpoint's)")
+    return dict(np.load(f))
+
+
 def merge_run(cfg: Config, work: Path) -> RunResult:
-    """The one-process runner's record, assembled from the processes' own records."""
-    sim = dict(np.load(work / "sim.npz"))
+    """The one-process runner's record, assembled from the processes' own records; of the
+    steps flown when the run was ended (its ``ending`` says how). FileNotFoundError when the
+    sim left no record at all (it never flew a step)."""
+    sim = _sim_record(cfg, work)
+    if sim is None:
+        raise FileNotFoundError(f"no record of the sim in {work}")
     steps = int(sim["steps"])
     rec = empty_record(cfg, steps)
     for key in ("x", "xl", "fine_p", "fine_pl", "landed"):
@@ -109,16 +134,20 @@ def merge_run(cfg: Config, work: Path) -> RunResult:
     rejects = {"sim": _rejects(sim["rejects"])}
     dead = {s.split(":")[0]: int(s.split(":")[1]) for s in sim["dead"]}
     rejects.update(_followers(rec, cfg, work, steps, _gone_intervals(sim["events"], steps)))
-    lead = dict(np.load(work / f"agent_{LEADER}.npz"))
-    k = lead["step"] < steps
-    rec["leader_plans"], rec["ul"] = lead["plan"][k], lead["u"][k]
-    rec["leader_solve_ms"] = lead["solve_ms"][k]
-    rejects[LEADER] = _rejects(lead["rejects"])
+    lead_f = work / f"agent_{LEADER}.npz"
+    if lead_f.exists():  # a leader killed before it wrote its record leaves its rows NaN
+        lead = dict(np.load(lead_f))
+        k = lead["step"][lead["step"] < steps]
+        rec["leader_plans"][k], rec["ul"][k] = (lead["plan"][: len(k)], lead["u"][: len(k)])
+        rec["leader_solve_ms"][k] = lead["solve_ms"][: len(k)]
+        rejects[LEADER] = _rejects(lead["rejects"])
     shaper, any_life = _shaper_account(work)
     if any_life:
         rejects["shaper"] = shaper["rejects"]
+    ended = str(sim.get("ended", ""))
+    ending = {"outcome": "aborted", "reason": ended} if ended else {}
     return RunResult(finish_record(rec, cfg, steps), cfg, shaper["totals"], shaper["links"],
-                     rejects, dead, _runtime_report(cfg, sim, work, shaper))
+                     rejects, dead, _runtime_report(cfg, sim, work, shaper), ending)
 
 
 def _runtime_report(cfg: Config, sim: dict, work: Path, shaper: dict) -> dict:

@@ -31,18 +31,27 @@ __all__ = ["Deliveries", "LockstepRelay", "ModelSteps", "RealtimeRelay"]
 
 
 class Deliveries:
-    """What the shaper puts: a copy on its directed link's key, and its manifests."""
+    """What the shaper puts: a copy on its directed link's key, and its manifests.
+
+    A manifest counts the distinct plans delivered to each follower, not the copies: a
+    receiver holds a plan once (a second copy, the link model's duplicate or anyone's, is
+    ignored there), so only what it holds can be counted against it."""
 
     def __init__(self, bus: Bus, run: str, names: list[str], dt: float) -> None:
         self.bus, self.run, self.names, self.dt = bus, run, names, dt
         self.seq = first_seq()
-        self.sent = np.zeros(len(names))  # plan copies sent to each follower so far
+        self.sent = np.zeros(len(names))  # distinct plans sent to each follower so far
+        self.copies = 0  # every copy put, duplicates included
+        self._delivered: set[tuple[str, str, int]] = set()  # (dst, src, step)
         bus.prepare([wire.key_link(run, d, s) for s in [LEADER, *names] for d in names
                      if d != s] + [wire.key_manifest(run, wire.SHAPER)])
 
-    def copy(self, dst: str, src: str, data: bytes) -> None:
+    def copy(self, dst: str, src: str, step: int, data: bytes) -> None:
         self.bus.put(wire.key_link(self.run, dst, src), data)
-        self.sent[self.names.index(dst)] += 1
+        self.copies += 1
+        if (dst, src, step) not in self._delivered:
+            self._delivered.add((dst, src, step))
+            self.sent[self.names.index(dst)] += 1
 
     def manifest(self, step: int, handshake: int) -> None:
         """Everything due at ``step`` is sent (``handshake`` -1), or follower ``handshake``'s
@@ -78,7 +87,7 @@ class LockstepRelay:
         self.comm, self.steps, self.out, self.alive = comm, steps, out, alive
         self.names, self.agents = names, [LEADER, *names]
         self.sequential_first = sequential_first
-        self.inflight: dict[int, list[tuple[str, str, bytes]]] = {}  # arrival step -> copies
+        self.inflight: dict[int, list[tuple[str, str, int, bytes]]] = {}  # arrival -> copies
         self.got: dict[int, set[str]] = {}  # step -> whose plans of it are in
         self.gone: set[str] = set()  # dead followers send no more plans
         self.first_tick: int | None = None
@@ -111,9 +120,9 @@ class LockstepRelay:
         if t not in self.got or not self.got[t] | self.gone >= set(self.agents):
             return
         for at in sorted(k for k in self.inflight if k <= t + 1):
-            for dst, s, d in self.inflight.pop(at):
+            for dst, s, step, d in self.inflight.pop(at):
                 if dst in self.alive:  # a restarted follower is delivered to again at once
-                    self.out.copy(dst, s, d)
+                    self.out.copy(dst, s, step, d)
         self.out.manifest(t + 1, -1)
         del self.got[t]
 
@@ -130,11 +139,11 @@ class LockstepRelay:
                 continue
             if handshake:
                 if self.comm.handshake(src, dst, t):
-                    self.out.copy(dst, src, data)
+                    self.out.copy(dst, src, t, data)
                 continue
             for delay in self.comm.delays(src, dst, t):
                 at = arrival_step(t, delay, self.comm.dt, same_step=False)
-                self.inflight.setdefault(at, []).append((dst, src, data))
+                self.inflight.setdefault(at, []).append((dst, src, t, data))
         if handshake:
             self.out.manifest(0, self.names.index(src))
         self.got.setdefault(t, set()).add(src)
@@ -151,8 +160,8 @@ class RealtimeRelay:
 
     def send_due(self, now: float) -> float:
         """Put every copy due by ``now``; how long until the next one (at most 0.05 s)."""
-        for dst, src, data in self.due.pop_due(now):
-            self.out.copy(dst, src, data)
+        for dst, src, step, data in self.due.pop_due(now):
+            self.out.copy(dst, src, step, data)
         nxt = self.due.next_due()
         return 0.05 if nxt is None else min(0.05, max(0.0, nxt - now))
 
@@ -164,4 +173,4 @@ class RealtimeRelay:
         for dst in self.names:
             if dst != src:
                 for delay in self.comm.delays(src, dst, t):
-                    self.due.push(sent_at + delay, (dst, src, data))
+                    self.due.push(sent_at + delay, (dst, src, t, data))

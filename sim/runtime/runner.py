@@ -96,15 +96,22 @@ class InprocRun:
         rec["x"][0], rec["xl"][0] = world.x, world.xl
         rec["fine_p"][0], rec["fine_pl"][0] = world.x[:, QPOS], world.platform_centre()
         S, steps = self.sc.max_steps, 0
-        for t in range(S):
-            landed = self._step(t)
-            steps = t + 1
-            if progress is not None:
-                progress(t + 1, S)
-            if landed.all() and self.cfg.runtime.stop_when_landed:
-                break
+        ending: dict[str, str] = {}
+        try:
+            for t in range(S):
+                landed = self._step(t)
+                steps = t + 1
+                if progress is not None:
+                    progress(t + 1, S)
+                if landed.all() and self.cfg.runtime.stop_when_landed:
+                    break
+        except KeyboardInterrupt:  # Ctrl-C: the steps flown are the run's record
+            ending = {"outcome": "interrupted",
+                      "reason": f"stopped by Ctrl-C during step {steps}"}
+            log.warning("run interrupted during step %d: its %d steps are recorded", steps,
+                        steps)
         return RunResult(finish_record(rec, self.cfg, steps), self.cfg, self.comm.totals(),
-                         self.comm.link_report())
+                         self.comm.link_report(), ending=ending)
 
     def _step(self, t: int) -> np.ndarray:
         """Step t of every agent and of the world; who has landed."""

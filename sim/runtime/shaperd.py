@@ -24,7 +24,14 @@ from agents.config import Config
 from agents.follower import LEADER
 from agents.links import CommModel
 from agents.rendezvous import follower_names
-from agents.runtime.inbox import STARTUP_S, AgentTimeoutError, Inbox, wait_for, watch_alive
+from agents.runtime.inbox import (
+    STARTUP_S,
+    AgentTimeoutError,
+    Inbox,
+    run_window,
+    wait_for,
+    watch_alive,
+)
 from sim.runtime.relay import Deliveries, LockstepRelay, ModelSteps, RealtimeRelay
 from sim.runtime.seeds import comm_stream
 
@@ -103,7 +110,7 @@ class ShaperDaemon:
         self.agents = [LEADER, *self.names]
         self.comm = CommModel(cfg.comm, comm_stream(sc.seed), sc.dt)
         self.control = Control(self.comm)
-        self.inbox = Inbox(targets=set(self.agents))
+        self.inbox = Inbox(targets=set(self.agents), window=run_window(cfg))
         self.subs: list[Any] = [
             bus.subscribe(wire.any_traj(run), self.inbox),
             bus.subscribe(wire.key_ack(run, wire.WORLD), self.inbox),
@@ -137,12 +144,12 @@ class ShaperDaemon:
                 self._serve_realtime()
             else:
                 self._serve_lockstep(partial)
-        finally:
+        finally:  # the account on every exit path (it replaces this life's running one)
             for s in self.subs:
                 s.undeclare()
             self.token.undeclare()
-        self._write()
-        partial.unlink(missing_ok=True)
+            self._write()
+            partial.unlink(missing_ok=True)
         return 0
 
     def _next(self, timeout_s: float, last_heard: float) -> tuple[Any, float]:
@@ -182,7 +189,9 @@ class ShaperDaemon:
         while True:
             wait = relay.send_due(time.monotonic())
             msg, last_heard = self._next(wait, last_heard)
-            if msg is None or isinstance(msg, wire.Manifest):  # a tick: nothing to relay
+            if isinstance(msg, wire.Manifest):  # a tick: nothing to relay
+                self.inbox.ledger.advance(msg.header.step)
+            if msg is None or isinstance(msg, wire.Manifest):
                 continue
             if isinstance(msg, wire.StepAck):
                 return

@@ -13,6 +13,7 @@ import numpy as np
 
 from agents import wire
 from agents.layout import QPOS
+from agents.runtime.recorder import save_npz
 
 __all__ = ["CHECKPOINT", "SimRecord", "load_checkpoint", "save_checkpoint"]
 
@@ -55,19 +56,22 @@ class SimRecord:
         self.steps = steps
 
     def write(self, path: Path, n_agents: int, substeps: int, clock: str, dead: dict[str, int],
-              events: list[str], late: list[int], rejects: wire.RejectCounter) -> None:
-        """``sim.npz`` (docs/RECORDS.md)."""
+              events: list[str], late: list[int], rejects: wire.RejectCounter,
+              ended: str = "") -> None:
+        """``sim.npz`` (docs/RECORDS.md); ``ended``: why the run was ended before its end
+        ("" when it ran to it)."""
         landed = [*self.landed_rec, self.landed_rec[-1] if self.landed_rec
                   else np.zeros(self.xs[0].shape[0], bool)]
         path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(path, x=np.array(self.xs), xl=np.array(self.xls), fine_p=np.array(self.fps),
+        save_npz(path, x=np.array(self.xs), xl=np.array(self.xls), fine_p=np.array(self.fps),
                  fine_pl=np.array(self.fpls), landed=np.array(landed),
                  steps=np.array(self.steps), substeps=np.array(substeps),
                  dead=np.array([f"{k}:{v}" for k, v in sorted(dead.items())], dtype=str),
                  events=np.array(events, dtype=str), clock=np.array(clock),
                  latency_s=np.array(self.latency).reshape(-1, n_agents),
                  tick_late_s=np.array(self.tick_late), step_s=np.array(self.step_s),
-                 late=np.array(late), rejects=np.array(rejects.as_array()))
+                 late=np.array(late), rejects=np.array(rejects.as_array()),
+                 ended=np.array(ended))
 
 
 def save_checkpoint(path: Path, state: dict) -> None:
@@ -78,12 +82,12 @@ def save_checkpoint(path: Path, state: dict) -> None:
     tmp.replace(path)
 
 
-def load_checkpoint(path: Path, run: str) -> dict | None:
-    """The checkpoint a killed sim of this run left (the run's own file: pickle is trusted
-    here as the process's own memory is), or None."""
+def load_checkpoint(path: Path, run: str | None) -> dict | None:
+    """The checkpoint a killed sim of this run (None: of any) left (the run's own file:
+    pickle is trusted here as the process's own memory is), or None."""
     if not path.exists():
         return None
     state = pickle.loads(path.read_bytes())
-    if not (isinstance(state, dict) and state.get("run") == run):
+    if not (isinstance(state, dict) and (run is None or state.get("run") == run)):
         return None
     return {k: list(v) if k in _STACKED else v for k, v in state.items()}

@@ -26,7 +26,15 @@ from agents.config import Config
 from agents.follower import LEADER
 from agents.layout import Group
 from agents.rendezvous import follower_names
-from agents.runtime.inbox import STARTUP_S, AgentTimeoutError, Inbox, wait_for, watch_alive
+from agents.runtime.inbox import (
+    EXIT_ABORTED,
+    STARTUP_S,
+    AgentTimeoutError,
+    Inbox,
+    run_window,
+    wait_for,
+    watch_alive,
+)
 from agents.wallclock import first_seq
 from sim.runtime.attendance import Attendance
 from sim.runtime.seeds import world_stream
@@ -135,7 +143,8 @@ class SimDaemon:
         self.autopilot = cfg.plant.kind == "autopilot"
         self.realtime = rt.clock == "realtime"
         self.world = _make_world(cfg, out_dir)
-        self.inbox = Inbox()
+        # the sim is the clock: no genuine input is of a step past the one it collects
+        self.inbox = Inbox(window=run_window(cfg), ahead=0)
         self.subs: list[Any] = [bus.subscribe(wire.any_input(run), self.inbox)]
         self.alive, watch = watch_alive(bus, run, self.inbox)
         self.subs.append(watch)
@@ -148,13 +157,22 @@ class SimDaemon:
         self.ckpt = out_dir / CHECKPOINT
 
     def run(self) -> int:
-        """Serve the run to its end; write the record to out_dir/sim.npz."""
+        """Serve the run to its end; write the record to out_dir/sim.npz on every exit path
+        (a step that cannot complete ends the run as aborted, naming what it lacked: 0, or
+        EXIT_ABORTED)."""
+        ended, rc = "", 0
         try:
             self._wait_up()
             meas, landed, t_start = self._begin()
             self._loop(meas, landed, t_start)
             if not self.autopilot:
                 self.ckpt.unlink(missing_ok=True)  # the run is over: nothing to resume
+        except AgentTimeoutError as exc:
+            ended, rc = str(exc), EXIT_ABORTED
+            log.error("sim: the run is aborted after %d steps: %s", self.rec.steps, exc)
+        except KeyboardInterrupt:  # whoever stopped it (the launcher) knows why: not said here
+            log.warning("sim: stopped by a signal after %d steps", self.rec.steps)
+            raise
         finally:
             try:
                 self.pub.end(self.rec.steps)
@@ -166,11 +184,14 @@ class SimDaemon:
                     self.out_dir.mkdir(parents=True, exist_ok=True)
                     self.world.write(self.out_dir / "autopilot.json")
                     self.world.close()
+                self._write(ended)
+        return rc
+
+    def _write(self, ended: str) -> None:
         att = self.att
         self.rec.write(self.out_dir / "sim.npz", len(self.agents), self.cfg.plant.substeps,
                        self.cfg.runtime.clock, att.dead, att.events,
-                       [att.late[a] for a in self.agents], self.inbox.rejects)
-        return 0
+                       [att.late[a] for a in self.agents], self.inbox.rejects, ended)
 
     def _wait_up(self) -> None:
         """Until every process of the run is up; the bridge is once its links stream, so
@@ -197,6 +218,7 @@ class SimDaemon:
             return meas, np.zeros(len(self.names), bool), 0
         self.world = resume["world"]
         t_start = resume["t_next"]
+        self.inbox.ledger.advance(t_start)
         self.rec.restore(resume, t_start)
         self.att.restore(resume)
         self.pub.sent[:] = resume["sent"]
@@ -231,6 +253,7 @@ class SimDaemon:
               landed: np.ndarray) -> Measurements:
         """Step t: tick, the agents' inputs, the world advanced; the step's measurements."""
         world, att, names = self.world, self.att, self.names
+        self.inbox.ledger.advance(t)  # before its tick: the inputs of t may come from now on
         if self.autopilot:
             world.report()  # the vehicles' telemetry of this step boundary
             att.bridge_check(t, self.alive)

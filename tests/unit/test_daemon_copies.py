@@ -99,7 +99,7 @@ def world(tmp_path):
     while wire.key_alive(RUN, "f1") not in hub.alive_keys() and time.monotonic() < end:
         time.sleep(0.01)
     yield w
-    w._put(wire.key_ack(RUN, wire.WORLD), wire.StepAck(w._h(wire.WORLD, 99), 99))
+    w._put(wire.key_ack(RUN, wire.WORLD), wire.StepAck(w._h(wire.WORLD, 2), 2))
     th.join(30.0)
     assert not th.is_alive(), "the agent did not stop"
 

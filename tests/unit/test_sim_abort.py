@@ -1,0 +1,57 @@
+"""The sim on the in-memory bus, the agents played by the test: a step whose input never comes
+ends the run as aborted within the step deadline, naming who it waited for, with the record of
+the steps flown written (never a traceback, never a run without results)."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from agents import wire
+from agents.bus import MemoryBus, MemoryHub
+from agents.config import load_config
+from agents.follower import LEADER
+from agents.rendezvous import follower_names
+from agents.runtime.inbox import EXIT_ABORTED
+from sim.runtime.simd import SimDaemon
+
+RUN = "abort"
+
+
+def test_a_missing_input_aborts_the_run_naming_it_and_keeps_the_steps_flown(tmp_path):
+    cfg = load_config(overrides=["scenario.followers=2", "scenario.max_steps=10",
+                                 "runtime.shaper=false"])
+    hub = MemoryHub()
+    agents = [LEADER, *follower_names(2)]
+    bus = MemoryBus(hub)
+    tokens = [bus.declare_token(wire.key_alive(RUN, a)) for a in agents]
+    seq = {a: 1000 for a in agents}
+    dt = cfg.scenario.dt
+
+    def on_tick(_key: str, payload: bytes) -> None:  # every agent answers, f2 only twice
+        t = wire.decode(payload).header.step
+        for a in agents:
+            if a == "f2" and t >= 2:
+                continue
+            seq[a] += 1
+            kind, u = ("leader", np.zeros(2)) if a == LEADER else ("follower",
+                                                                   np.array([9.81, 0, 0, 0]))
+            bus.put(wire.key_input(RUN, a), wire.encode(wire.Input(
+                wire.Header(a, seq[a], t, t * dt), kind, u, 0, u[None, :])))
+
+    bus.subscribe(wire.key_manifest(RUN, wire.WORLD), on_tick)
+    sim = SimDaemon(cfg, MemoryBus(hub), RUN, tmp_path, timeout_s=1.0)
+    box: dict = {}
+    th = threading.Thread(target=lambda: box.setdefault("rc", sim.run()), daemon=True)
+    t0 = time.monotonic()
+    th.start()
+    th.join(30.0)
+    for tok in tokens:
+        tok.undeclare()
+    assert not th.is_alive() and box["rc"] == EXIT_ABORTED
+    assert time.monotonic() - t0 < 10.0
+    rec = np.load(tmp_path / "sim.npz")
+    assert int(rec["steps"]) == 2
+    assert str(rec["ended"]) == "sim: step 2: no input from f2 within 1.0 s"
