@@ -24,7 +24,7 @@ from agents.follower import LEADER, FollowerAgent
 from agents.leader import LeaderAgent
 from agents.policy import Decision, FollowerPolicy
 from agents.rendezvous import follower_names, landing_spots
-from agents.runtime.gate import WAIT_REPORT_S, StepGate
+from agents.runtime.gate import StepGate, report_after
 from agents.runtime.inbox import STARTUP_S, AgentTimeoutError, Inbox, run_window
 from agents.runtime.liveness import Liveness
 from agents.runtime.publisher import Publisher, figure
@@ -156,7 +156,7 @@ class AgentDaemon:
             now = time.monotonic()
             gate.settle(now, last_msg)
             if not gate.ready_now(now):
-                if gate.tick is not None and now - waiting_since > WAIT_REPORT_S:
+                if gate.tick is not None and now - waiting_since > report_after(self.timeout_s):
                     waiting_since = now  # what a stalled step is waiting for
                     log.warning("%s: step %d still waiting: %s", self.name, gate.tick,
                                 gate.lacking())
@@ -284,7 +284,8 @@ class AgentDaemon:
     def _finish(self) -> None:
         policy = self.policy
         self.record.write(self.inbox.rejects, self.gate.skipped,
-                          policy.withheld if policy else 0, self.live.gone_seen)
+                          policy.withheld if policy else 0, self.live.gone_seen,
+                          self.inbox.refused())
         if policy is not None and policy.measurements.duplicates:
             log.info("%s: %d measurements seen twice were not fused again", self.name,
                      policy.measurements.duplicates)

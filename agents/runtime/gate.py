@@ -33,7 +33,7 @@ from agents.runtime.liveness import Liveness
 log = logging.getLogger(__name__)
 
 __all__ = ["COPIES_STALL_S", "SEQUENTIAL_WAIT_S", "TELEMETRY_WAIT_RT_FRAC", "TELEMETRY_WAIT_S",
-           "WAIT_REPORT_S", "StepGate"]
+           "WAIT_REPORT_S", "StepGate", "report_after"]
 
 # realtime: at the untimed step 0 a follower waits at most this long for the plans of the
 # followers before it (the sequential first iteration; a lost one is not waited for)
@@ -48,6 +48,12 @@ WAIT_REPORT_S = 10.0  # a step waited for this long is logged with what it lacks
 # lockstep, after the shaper's or the router's (the sim's) life changed: a step that lacks
 # only plan copies the shaper counted, with nothing heard for this long, goes on without them
 COPIES_STALL_S = 2.0
+
+
+def report_after(timeout_s: float) -> float:
+    """How long a step waits before it logs what it lacks: before a third of the step
+    timeout, so that the line is there when the sim's deadline ends the run."""
+    return min(WAIT_REPORT_S, timeout_s / 3)
 
 
 class StepGate:
@@ -209,11 +215,24 @@ class StepGate:
             self.copies_before -= short  # something else is missing: wait for it
 
     def lacking(self) -> str:
-        """What a stalled step is waiting for, in words."""
+        """What a stalled step is waiting for, from whom, in words (then the counts)."""
         t = self.tick
-        return (f"truth {t in self.truth}, measurements {self._meas()}/{self.tick_meas}, "
-                f"copies {self._copies()}/{self.ready.get(t)}, rejoin t0 {self.rejoin_t0}, "
-                f"meas before {self.meas_before}, copies before {self.copies_before}")
+        missing = []
+        if t not in self.truth:
+            missing.append(f"its truth of step {t} from {wire.WORLD}")
+        if self._meas() < self.tick_meas:
+            missing.append(f"{self.tick_meas - self._meas()} measurement message(s) from "
+                           f"{wire.WORLD}")
+        if self.shaper and not self.is_leader and not self.realtime:
+            if t not in self.ready:
+                missing.append(f"the manifest of step {t} from {wire.SHAPER}")
+            elif self._copies() < self.ready[t]:
+                missing.append(f"{self.ready[t] - self._copies()} plan copies "
+                               f"from {wire.SHAPER}")
+        return (f"{'; '.join(missing) or 'nothing counted'} (truth {t in self.truth}, "
+                f"measurements {self._meas()}/{self.tick_meas}, copies "
+                f"{self._copies()}/{self.ready.get(t)}, rejoin t0 {self.rejoin_t0}, meas before "
+                f"{self.meas_before}, copies before {self.copies_before})")
 
     # ------------------------------------------------------------------ the step
 
@@ -269,7 +288,8 @@ class StepGate:
             return 0.01
         if self.use_telemetry:
             return 0.05
-        return min(timeout_s, COPIES_STALL_S if self.live.lives_changed else WAIT_REPORT_S)
+        return min(report_after(timeout_s),
+                   COPIES_STALL_S if self.live.lives_changed else WAIT_REPORT_S)
 
     def keeps_waiting(self, now: float, last_msg: float, timeout_s: float) -> bool:
         """Whether nothing heard for a while is still worth waiting out (a tick is pending,

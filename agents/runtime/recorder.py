@@ -4,6 +4,7 @@ it, and written whole as ``agent_<name>.npz`` on a clean exit (docs/RECORDS.md).
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 from typing import Any
@@ -58,7 +59,8 @@ class AgentRecord:
         return len(self.rows["step"])
 
     def write(self, rejects: wire.RejectCounter, skipped: int, withheld: int,
-              gone_seen: list[tuple[str, float]]) -> Path:
+              gone_seen: list[tuple[str, float]],
+              refused: dict[str, dict[str, int]] | None = None) -> Path:
         """``agent_<name>.npz``: the rows, the rejections by reason, steps skipped, setpoints
         withheld and the processes seen gone (name, CLOCK_MONOTONIC s)."""
         self.out_dir.mkdir(parents=True, exist_ok=True)
@@ -72,7 +74,8 @@ class AgentRecord:
             arrays["gone_mono_s"] = np.array([s for _, s in gone_seen])
         path = self.out_dir / f"agent_{self.name}.npz"
         save_npz(path, rejects=np.array(rejects.as_array()), skipped=np.array(skipped),
-                 setpoints_withheld=np.array(withheld), **arrays)
+                 setpoints_withheld=np.array(withheld),
+                 refused=np.array(json.dumps(refused or {})), **arrays)
         if self.steplog is not None:
             self.steplog.close(remove=True)
         return path

@@ -9,6 +9,7 @@ import compileall
 import json
 import logging
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -29,7 +30,8 @@ from sim.runtime.sim_record import CHECKPOINT
 log = logging.getLogger(__name__)
 
 __all__ = ["END_GRACE_S", "LaunchError", "RunInterruptedError", "Supervisor", "exits",
-           "free_udp_base", "launch", "launch_in_thread", "stop_group"]
+           "free_udp_base", "last_wait", "launch", "launch_in_thread", "stop_group",
+           "waited_for"]
 
 
 END_GRACE_S = 15.0  # after the sim has ended the run, how long the others have to stop
@@ -321,6 +323,34 @@ def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 60
     raise _ended(cfg, work, failure) from failure
 
 
+_WAITED_RE = re.compile(r"no input from ([A-Za-z0-9_, -]+?) within")
+_WAIT_LINE_RE = re.compile(r"WARNING (\S+: step \d+ still waiting: .*)$")
+
+
+def waited_for(reason: str) -> list[str]:
+    """The agents a sim's abort names as not having sent their input (pure)."""
+    m = _WAITED_RE.search(reason)
+    return [n.strip() for n in m.group(1).split(",")] if m else []
+
+
+def last_wait(log_text: str) -> str | None:
+    """An agent log's last line saying what its step still waits for, from whom (pure)."""
+    for line in reversed(log_text.splitlines()):
+        m = _WAIT_LINE_RE.search(line)
+        if m:
+            return m.group(1)
+    return None
+
+
+def _tail(path: Path, size: int = 65536) -> str:
+    try:
+        with path.open("rb") as f:
+            f.seek(max(0, path.stat().st_size - size))
+            return f.read().decode("utf-8", "replace")
+    except OSError:
+        return ""
+
+
 def _ended(cfg: Config, work: Path, failure: LaunchError) -> LaunchError:
     """The failure with the record of the steps flown and why the run ended: the sim's own
     account when it has one (it names what a step lacked, from whom), else the launcher's."""
@@ -332,7 +362,10 @@ def _ended(cfg: Config, work: Path, failure: LaunchError) -> LaunchError:
     interrupted = isinstance(failure, RunInterruptedError)
     reason = str(failure)
     if result is not None and result.ending.get("reason") and not interrupted:
-        reason = f"{result.ending['reason']} ({failure})"
+        said = result.ending["reason"]
+        logs = {n: _tail(work / f"{n}.log") for n in waited_for(said)}
+        reason = "; ".join([said, *filter(None, (last_wait(t) for t in logs.values()))]) \
+            + f" ({failure})"
     ending = {"outcome": "interrupted" if interrupted else "aborted", "reason": reason}
     if result is not None:
         result.ending = ending

@@ -182,6 +182,7 @@ def _runtime_report(cfg: Config, sim: dict, work: Path, shaper: dict) -> dict:
             "busy_ms_max": float(busy.max()) if busy.size else float("nan"),
         }
     out["changes"] = shaper.get("changes", [])
+    out["refused_by_family"] = _refused(work, agents, shaper)
     if cfg.plant.kind == "autopilot":
         out["autopilot"] = _autopilot_report(cfg, work)
     return out
@@ -220,6 +221,20 @@ def _autopilot_report(cfg: Config, work: Path) -> dict:
                 row["state_from_telemetry_steps"] = int((src == "telemetry").sum())
                 row["state_from_truth_steps"] = int((src == "truth").sum())
         out["vehicles"][n] = row
+    return out
+
+
+def _refused(work: Path, agents: list[str], shaper: dict) -> dict[str, dict]:
+    """What each process refused, by key family and reason (only those that refused any)."""
+    out: dict[str, dict] = {}
+    for who, f in [("sim", work / "sim.npz"), *((a, work / f"agent_{a}.npz") for a in agents)]:
+        if f.exists():
+            with np.load(f) as z:
+                got = json.loads(str(z["refused"])) if "refused" in z.files else {}
+            if got:
+                out[who] = got
+    if shaper.get("refused"):
+        out[wire.SHAPER] = shaper["refused"]
     return out
 
 

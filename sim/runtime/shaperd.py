@@ -206,7 +206,8 @@ class ShaperDaemon:
         comm = self.comm
         tmp.write_text(json.dumps({
             "totals": comm.totals(), "links": comm.link_report(),
-            "rejects": self.inbox.rejects.as_dict(), "changes": comm.applied,
+            "rejects": self.inbox.rejects.as_dict(), "refused": self.inbox.refused(),
+            "copies_put": self.out.copies, "changes": comm.applied,
             "control_refused": self.control.refused}))
         tmp.replace(path)
 
@@ -233,6 +234,11 @@ def merge_accounts(accounts: list[dict]) -> dict:
                 m[k] = max(m.get(k, v), v) if k.endswith("_max_s") else m.get(k, 0) + v
         for k, v in a.get("rejects", {}).items():
             out["rejects"][k] = out["rejects"].get(k, 0) + v
+        for fam, reasons in a.get("refused", {}).items():
+            mine = out.setdefault("refused", {}).setdefault(fam, {})
+            for k, v in reasons.items():
+                mine[k] = mine.get(k, 0) + v
+        out["copies_put"] = out.get("copies_put", 0) + int(a.get("copies_put", 0))
         out["changes"] += list(a.get("changes", []))
         out["control_refused"] += int(a.get("control_refused", 0))
     for m in out["links"].values():

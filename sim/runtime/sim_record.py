@@ -5,6 +5,7 @@ the direct plant)."""
 
 from __future__ import annotations
 
+import json
 import pickle
 from pathlib import Path
 from typing import Any
@@ -57,7 +58,7 @@ class SimRecord:
 
     def write(self, path: Path, n_agents: int, substeps: int, clock: str, dead: dict[str, int],
               events: list[str], late: list[int], rejects: wire.RejectCounter,
-              ended: str = "") -> None:
+              ended: str = "", refused: dict[str, dict[str, int]] | None = None) -> None:
         """``sim.npz`` (docs/RECORDS.md); ``ended``: why the run was ended before its end
         ("" when it ran to it)."""
         landed = [*self.landed_rec, self.landed_rec[-1] if self.landed_rec
@@ -71,7 +72,7 @@ class SimRecord:
                  latency_s=np.array(self.latency).reshape(-1, n_agents),
                  tick_late_s=np.array(self.tick_late), step_s=np.array(self.step_s),
                  late=np.array(late), rejects=np.array(rejects.as_array()),
-                 ended=np.array(ended))
+                 ended=np.array(ended), refused=np.array(json.dumps(refused or {})))
 
 
 def save_checkpoint(path: Path, state: dict) -> None:

@@ -191,7 +191,8 @@ class SimDaemon:
         att = self.att
         self.rec.write(self.out_dir / "sim.npz", len(self.agents), self.cfg.plant.substeps,
                        self.cfg.runtime.clock, att.dead, att.events,
-                       [att.late[a] for a in self.agents], self.inbox.rejects, ended)
+                       [att.late[a] for a in self.agents], self.inbox.rejects, ended,
+                       self.inbox.refused())
 
     def _wait_up(self) -> None:
         """Until every process of the run is up; the bridge is once its links stream, so

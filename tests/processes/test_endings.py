@@ -84,6 +84,28 @@ def test_a_dead_leader_aborts_the_run_with_the_steps_flown(tmp_path):
     assert np.isfinite(res.record["x"]).all()
 
 
+def test_a_step_that_cannot_complete_aborts_within_its_deadline_naming_what_is_missing(
+        tmp_path):
+    """The shaper frozen for good: no follower gets its plan copies, so none can step; the
+    sim ends the run within its 3 s deadline (not 60), naming the followers it waited for,
+    and each of them says what it lacks, from whom."""
+    _cfg, th, box, bus, _ticks = _launch_until(tmp_path, "frozen", 4, step_timeout_s=3.0)
+    pids = _pids(tmp_path / "run")
+    os.kill(pids["shaper"], signal.SIGSTOP)
+    stopped = time.monotonic()
+    th.join(timeout=120)
+    ended_s = time.monotonic() - stopped
+    bus.close()
+    assert not th.is_alive()
+    err = box.get("err")
+    assert isinstance(err, LaunchError), box
+    reason = err.ending["reason"]
+    assert err.ending["outcome"] == "aborted" and "no input from f" in reason, reason
+    assert "from shaper" in reason, reason  # the culprit, in the waiting follower's words
+    assert ended_s < 3.0 + 5.0 + 15.0, ended_s  # its deadline, the end, one SIGKILL
+    assert err.result is not None and err.result.record["x"].shape[0] - 1 >= 4
+
+
 def test_a_killed_sim_leaves_the_steps_of_its_last_checkpoint(tmp_path):
     _cfg, th, box, bus, _ticks = _launch_until(tmp_path, "simkill", 5, step_timeout_s=5.0)
     pids = _pids(tmp_path / "run")

@@ -95,9 +95,14 @@ def _run(tmp_path: Path, cases: list[tuple[str, str]]):
 
 def _check(cfg, res, forger: Forger, cases: list[tuple[str, str]]) -> None:
     assert {(f, m) for f, m, _ in forger.sent} == set(cases), forger.todo
-    ref = run_inproc(cfg).record
-    for name in ("x", "xl", "fine_p", "landed", "modes"):
+    clean = run_inproc(cfg)
+    ref = clean.record
+    for name in ("x", "xl", "fine_p", "plans", "landed", "modes"):
         np.testing.assert_array_equal(res.record[name], ref[name], err_msg=name)
+    assert res.messages == clean.messages  # the link counts: genuine plans only
+    by_family = res.runtime["refused_by_family"]
+    refused_families = {fam for who in by_family.values() for fam in who}
+    assert refused_families <= {family(k).split("/")[0] for _f, _m, k in forger.sent}
     assert res.record["landed"][-1].all(), "not every follower landed"
     rejected = {r: sum(c.get(r, 0) for c in res.rejects.values()) for r in wire.REASONS}
     print(f"sent {len(forger.sent)} moved copies; refused "
