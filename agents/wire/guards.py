@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import threading
 from collections import Counter
 from dataclasses import dataclass, fields
 
@@ -101,16 +102,20 @@ class Ledger:
     def __init__(self, window: Window | None = None, ahead: int | None = None) -> None:
         self.window, self.ahead = window, ahead
         self.now = 0
+        # the bus's callback threads check and hold, the main loop advances, the liveliness
+        # watch forgets: one at a time
+        self._lock = threading.Lock()
         self._high: dict[tuple[str, str], tuple[int, int]] = {}  # (sender, kind) -> seq, step
         self._held: dict[int, dict[tuple, tuple[str, bytes]]] = {}  # step -> id -> sender, digest
 
     def advance(self, now: int) -> None:
         """The receiver is at step ``now``; with a hold, what is older is let go."""
-        self.now = max(self.now, now)
         hold = self.window.hold_steps if self.window is not None else None
-        if hold is not None:
-            for s in [s for s in self._held if s < self.now - hold]:
-                del self._held[s]
+        with self._lock:
+            self.now = max(self.now, now)
+            if hold is not None:
+                for s in [s for s in self._held if s < self.now - hold]:
+                    del self._held[s]
 
     def _check_step_stamp(self, msg: Message) -> None:
         h, w = msg.header, self.window
@@ -138,8 +143,9 @@ class Ledger:
         """Raise WireError (step_jump, stamp, seq_jump) for a header no genuine sender of the
         run can put; holds nothing (the receiver's own checks come between)."""
         if not isinstance(msg, UNLEDGERED):
-            self._check_step_stamp(msg)
-            self._check_seq(msg)
+            with self._lock:
+                self._check_step_stamp(msg)
+                self._check_seq(msg)
 
     def hold(self, key: str, msg: Message) -> None:
         """Raise WireError (duplicate, conflict) for a message already held; else hold it."""
@@ -147,15 +153,16 @@ class Ledger:
             return
         ident = identity(key, msg)
         step, digest = ident[1], _digest(msg)
-        held = self._held.get(step, {}).get(ident)
-        if held is not None:
-            raise WireError("duplicate" if held[1] == digest else "conflict",
-                            f"{key} step {step} already held")
-        self._held.setdefault(step, {})[ident] = (msg.header.sender, digest)
         who = (msg.header.sender, KIND_TAGS[type(msg)])
-        high = self._high.get(who)
-        if high is None or msg.header.seq > high[0]:
-            self._high[who] = (msg.header.seq, step)
+        with self._lock:
+            held = self._held.get(step, {}).get(ident)
+            if held is not None:
+                raise WireError("duplicate" if held[1] == digest else "conflict",
+                                f"{key} step {step} already held")
+            self._held.setdefault(step, {})[ident] = (msg.header.sender, digest)
+            high = self._high.get(who)
+            if high is None or msg.header.seq > high[0]:
+                self._high[who] = (msg.header.seq, step)
 
     def check(self, key: str, msg: Message) -> None:
         """:meth:`screen`, then :meth:`hold`."""
@@ -165,22 +172,25 @@ class Ledger:
     def forget(self, sender: str) -> None:
         """Drop what is known of ``sender`` (restarted: a new life numbers anew and sends
         its step again)."""
-        for who in [w for w in self._high if w[0] == sender]:
-            del self._high[who]
-        for held in self._held.values():
-            for ident in [i for i, (s, _) in held.items() if s == sender]:
-                del held[ident]
+        with self._lock:
+            for who in [w for w in self._high if w[0] == sender]:
+                del self._high[who]
+            for held in self._held.values():
+                for ident in [i for i, (s, _) in held.items() if s == sender]:
+                    del held[ident]
 
     def forget_section(self, section: str) -> None:
         """Drop the messages held from keys of ``section`` (a restarted shaper delivers the
         plans it relays again, and counts them anew)."""
         mark = f"/{section}/"
-        for held in self._held.values():
-            for ident in [i for i in held if mark in i[0]]:
-                del held[ident]
+        with self._lock:
+            for held in self._held.values():
+                for ident in [i for i in held if mark in i[0]]:
+                    del held[ident]
 
     def held(self) -> int:
-        return sum(len(h) for h in self._held.values())
+        with self._lock:
+            return sum(len(h) for h in self._held.values())
 
 
 class SeqGuard:

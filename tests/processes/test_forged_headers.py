@@ -24,9 +24,10 @@ PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
 # every family of the key space the processes of a run put on (docs/WIRE.md); the shaper's
 # manifests and the world's tick are one family each
 FAMILIES = ("truth", "meas", "manifest/sim", "manifest/shaper", "input", "traj", "link",
-            "clock", "status")
+            "clock", "status", "ack")
 MUTATIONS = {"seq": (2, 10**6), "step": (3, 10**6), "stamp": (4, 3600.0)}  # header index, +
-FROM_STEP = 3  # a genuine message of this step or later is the one re-sent (mid-run)
+FROM_STEP = 3  # a genuine message of this step or later is the one re-sent (mid-run; the
+# world's end, once: copies of it reach those still running; nobody reads a clock or a status)
 REFUSED = ("seq_jump", "step_jump", "stamp")
 
 
@@ -110,14 +111,15 @@ def _check(cfg, res, forger: Forger, cases: list[tuple[str, str]]) -> None:
     # nothing genuine was refused: only the moved copies (each reaches 0..n subscribers)
     for reason in set(wire.REASONS) - set(REFUSED):
         assert rejected[reason] == 0, (reason, res.rejects)
-    read = [f for f, _m, _k in forger.sent if f not in ("clock", "status")]  # nobody reads these
-    for mutation in {m for _f, m, _k in forger.sent if read}:
+    # every moved copy a process reads was refused for its header (the world's end may come
+    # to nobody still running; nobody reads a clock or a status)
+    for mutation in {m for f, m, _k in forger.sent if f not in ("clock", "status", "ack")}:
         reason = {"seq": "seq_jump", "step": "step_jump", "stamp": "stamp"}[mutation]
         assert rejected[reason] > 0, (mutation, res.rejects)
 
 
 def test_every_family_moved_three_ways_in_one_run(tmp_path):
-    """Every (family, mutation) pair in one run: 27 moved copies, the clean run's flight."""
+    """Every (family, mutation) pair in one run: 30 moved copies, the clean run's flight."""
     cases = [(f, m) for f in FAMILIES for m in MUTATIONS]
     cfg, res, forger = _run(tmp_path, cases)
     _check(cfg, res, forger, cases)
