@@ -106,10 +106,8 @@ class InprocRun:
                 if landed.all() and self.cfg.runtime.stop_when_landed:
                     break
         except KeyboardInterrupt:  # Ctrl-C: the steps flown are the run's record
-            ending = {"outcome": "interrupted",
-                      "reason": f"stopped by Ctrl-C during step {steps}"}
-            log.warning("run interrupted during step %d: its %d steps are recorded", steps,
-                        steps)
+            ending = {"outcome": "interrupted", "reason": f"stopped by Ctrl-C after {steps} steps"}
+            log.warning("run interrupted: its %d steps are recorded", steps)
         return RunResult(finish_record(rec, self.cfg, steps), self.cfg, self.comm.totals(),
                          self.comm.link_report(), ending=ending)
 

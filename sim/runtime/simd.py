@@ -26,6 +26,7 @@ from agents.config import Config
 from agents.follower import LEADER
 from agents.layout import Group
 from agents.rendezvous import follower_names
+from agents.runtime.gate import report_after
 from agents.runtime.inbox import (
     EXIT_ABORTED,
     STARTUP_S,
@@ -292,10 +293,15 @@ class SimDaemon:
         # clock starts once it is done, as a mission starts once planned
         end = tick_at + (rt.deadline_frac * sc.dt if self.realtime and t > 0
                          else self.timeout_s)
+        report_at = tick_at + report_after(self.timeout_s)
         while True:
             self.att.update(t, self.alive, inputs)
             if self.att.complete(inputs):
                 return inputs, arrived, end
+            if not self.realtime and time.monotonic() > report_at:  # who it waits for
+                report_at = time.monotonic() + report_after(self.timeout_s)
+                log.warning("sim: step %d still waiting for the input of %s", t,
+                            ", ".join(self.att.missing(inputs)))
             if LEADER not in self.alive:
                 raise AgentTimeoutError(f"sim: step {t}: the leader is gone")
             wait = min(0.05, end - time.monotonic())

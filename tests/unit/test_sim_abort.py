@@ -20,7 +20,8 @@ from sim.runtime.simd import SimDaemon
 RUN = "abort"
 
 
-def test_a_missing_input_aborts_the_run_naming_it_and_keeps_the_steps_flown(tmp_path):
+def test_a_missing_input_aborts_the_run_naming_it_and_keeps_the_steps_flown(tmp_path,
+                                                                          caplog):
     cfg = load_config(overrides=["scenario.followers=2", "scenario.max_steps=10",
                                  "runtime.shaper=false"])
     hub = MemoryHub()
@@ -55,3 +56,5 @@ def test_a_missing_input_aborts_the_run_naming_it_and_keeps_the_steps_flown(tmp_
     rec = np.load(tmp_path / "sim.npz")
     assert int(rec["steps"]) == 2
     assert str(rec["ended"]) == "sim: step 2: no input from f2 within 1.0 s"
+    # before its deadline, it said whom it waited for (a third of the step timeout in)
+    assert "sim: step 2 still waiting for the input of f2" in caplog.text
