@@ -43,8 +43,11 @@ def cases(seeds, marks: tuple = ()) -> list:
 def test_fault_row_through_processes(row: str, seed: int, tmp_path) -> None:
     m, res, _ = run_row(row, seed, tmp_path)
     assert not violations(m)
-    # a clean network carries no rejected message anywhere
-    assert sum(sum(c.values()) for c in res.rejects.values()) == 0
+    # a clean network carries no rejected message anywhere; the link model's duplicates are
+    # copies of a plan already held, ignored and counted where they arrive
+    assert sum(n for c in res.rejects.values() for r, n in c.items() if r != "duplicate") == 0
+    duplicates = sum(c.get("duplicate", 0) for c in res.rejects.values())
+    assert duplicates <= sum(link.get("duplicated", 0) for link in res.links.values())
 
 
 @pytest.mark.slow
