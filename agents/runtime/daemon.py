@@ -148,8 +148,11 @@ class AgentDaemon:
                 last_msg = time.monotonic()
             except queue.Empty as exc:
                 if not gate.keeps_waiting(time.monotonic(), last_msg, self.timeout_s):
-                    raise AgentTimeoutError(f"{self.name}: nothing heard for {self.timeout_s}"
-                                            f" s (waiting for step {gate.tick})") from exc
+                    what = (f"the world's tick after step {gate.last_step}" if gate.tick is None
+                            else f"step {gate.tick}: {gate.lacking()}")
+                    raise AgentTimeoutError(f"{self.name}: nothing heard for "
+                                            f"{time.monotonic() - last_msg:.1f} s, waiting for "
+                                            f"{what}") from exc
                 batch = []
             if self._take(batch):
                 return  # the world ended the run

@@ -32,8 +32,8 @@ from agents.runtime.liveness import Liveness
 
 log = logging.getLogger(__name__)
 
-__all__ = ["COPIES_STALL_S", "SEQUENTIAL_WAIT_S", "TELEMETRY_WAIT_RT_FRAC", "TELEMETRY_WAIT_S",
-           "WAIT_REPORT_S", "StepGate", "report_after"]
+__all__ = ["COPIES_STALL_S", "IDLE_TIMEOUTS", "SEQUENTIAL_WAIT_S", "TELEMETRY_WAIT_RT_FRAC",
+           "TELEMETRY_WAIT_S", "WAIT_REPORT_S", "StepGate", "report_after"]
 
 # realtime: at the untimed step 0 a follower waits at most this long for the plans of the
 # followers before it (the sequential first iteration; a lost one is not waited for)
@@ -45,6 +45,9 @@ TELEMETRY_WAIT_S = 5.0
 # tick and comes through the bridge within milliseconds; a lost one is not waited out)
 TELEMETRY_WAIT_RT_FRAC = 0.25
 WAIT_REPORT_S = 10.0  # a step waited for this long is logged with what it lacks
+# between steps an agent waits this many step timeouts for the world's next tick: the sim,
+# which waits one for the inputs, is the one to end a stalled run and name who stalled
+IDLE_TIMEOUTS = 2
 # lockstep, after the shaper's or the router's (the sim's) life changed: a step that lacks
 # only plan copies the shaper counted, with nothing heard for this long, goes on without them
 COPIES_STALL_S = 2.0
@@ -282,8 +285,9 @@ class StepGate:
     def wait_s(self, timeout_s: float, startup_s: float) -> float:
         """How long to wait for the next message: a pending tick wakes the loop now and then,
         so that a stalled step is reported with what it lacks before the timeout ends it."""
-        if self.tick is None:
-            return timeout_s if self.last_step >= 0 else max(timeout_s, startup_s)
+        if self.tick is None:  # the world's next tick: the sim ends a stalled run first
+            return (IDLE_TIMEOUTS * timeout_s if self.last_step >= 0
+                    else max(timeout_s, startup_s))
         if self.realtime:
             return 0.01
         if self.use_telemetry:
