@@ -68,6 +68,7 @@ class AgentDaemon:
         self.subs: list[Any] = []
         self.token: Any = None
         self.rejoined = False
+        self.resent = 0  # messages sent again while a step stalled
         self.agent: LeaderAgent | FollowerAgent
         self.policy: FollowerPolicy | None = None
         self._autopilot = autopilot
@@ -154,6 +155,8 @@ class AgentDaemon:
                                             f"{time.monotonic() - last_msg:.1f} s, waiting for "
                                             f"{what}") from exc
                 batch = []
+                if gate.idle():  # my step's input or plan may have been lost: both again
+                    self._again()
             if self._take(batch):
                 return  # the world ended the run
             now = time.monotonic()
@@ -163,9 +166,18 @@ class AgentDaemon:
                     waiting_since = now  # what a stalled step is waiting for
                     log.warning("%s: step %d still waiting: %s", self.name, gate.tick,
                                 gate.lacking())
+                    if not gate.realtime:  # what it waits for may wait for my last plan
+                        self._again()
                 continue
             waiting_since = time.monotonic()
             self._step(*gate.take())
+
+    def _again(self) -> None:
+        run, name = self.run_id, self.name
+        n = self.pub.again(wire.key_input(run, name)) + self.pub.again(wire.key_traj(run, name))
+        self.resent += n
+        log.warning("%s: after step %d, my last inputs and plans sent again (%d)", name,
+                    self.gate.last_step, n)
 
     def _take(self, batch: list[tuple[str, Any]]) -> bool:
         """Hand a batch to the gate; True when the world's StepAck ended the run."""
@@ -288,7 +300,7 @@ class AgentDaemon:
         policy = self.policy
         self.record.write(self.inbox.rejects, self.gate.skipped,
                           policy.withheld if policy else 0, self.live.gone_seen,
-                          self.inbox.refused())
+                          self.inbox.refused(), self.resent)
         if policy is not None and policy.measurements.duplicates:
             log.info("%s: %d measurements seen twice were not fused again", self.name,
                      policy.measurements.duplicates)

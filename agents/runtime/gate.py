@@ -285,9 +285,10 @@ class StepGate:
     def wait_s(self, timeout_s: float, startup_s: float) -> float:
         """How long to wait for the next message: a pending tick wakes the loop now and then,
         so that a stalled step is reported with what it lacks before the timeout ends it."""
-        if self.tick is None:  # the world's next tick: the sim ends a stalled run first
-            return (IDLE_TIMEOUTS * timeout_s if self.last_step >= 0
-                    else max(timeout_s, startup_s))
+        if self.tick is None:  # the world's next tick: the sim ends a stalled run first;
+            if self.last_step < 0:  # in lockstep, woken now and then to send its step again
+                return max(timeout_s, startup_s)
+            return IDLE_TIMEOUTS * timeout_s if self.realtime else report_after(timeout_s)
         if self.realtime:
             return 0.01
         if self.use_telemetry:
@@ -299,7 +300,12 @@ class StepGate:
         """Whether nothing heard for a while is still worth waiting out (a tick is pending,
         and the timeout has not passed since it, or since the last message)."""
         if self.tick is None:
-            return False
+            return (not self.realtime and self.last_step >= 0
+                    and now - last_msg < IDLE_TIMEOUTS * timeout_s)
         if self.realtime:
             return True
         return now - (self.tick_seen if self.use_telemetry else last_msg) < timeout_s
+
+    def idle(self) -> bool:
+        """Between two lockstep steps, the last one done: waiting for the world's tick."""
+        return self.tick is None and self.last_step >= 0 and not self.realtime

@@ -60,7 +60,7 @@ class AgentRecord:
 
     def write(self, rejects: wire.RejectCounter, skipped: int, withheld: int,
               gone_seen: list[tuple[str, float]],
-              refused: dict[str, dict[str, int]] | None = None) -> Path:
+              refused: dict[str, dict[str, int]] | None = None, resent: int = 0) -> Path:
         """``agent_<name>.npz``: the rows, the rejections by reason, steps skipped, setpoints
         withheld and the processes seen gone (name, CLOCK_MONOTONIC s)."""
         self.out_dir.mkdir(parents=True, exist_ok=True)
@@ -75,7 +75,8 @@ class AgentRecord:
         path = self.out_dir / f"agent_{self.name}.npz"
         save_npz(path, rejects=np.array(rejects.as_array()), skipped=np.array(skipped),
                  setpoints_withheld=np.array(withheld),
-                 refused=np.array(json.dumps(refused or {})), **arrays)
+                 refused=np.array(json.dumps(refused or {})), resent=np.array(resent),
+                 **arrays)
         if self.steplog is not None:
             self.steplog.close(remove=True)
         return path

@@ -56,7 +56,9 @@ def bus_config(args: argparse.Namespace, cfg: Config) -> BusConfig:
 
 
 def _serve(args: argparse.Namespace, cfg: Config, bus) -> int:
-    work = Path(args.work)
+    from sim.campaigns.drops import dropping
+
+    work, bus = Path(args.work), dropping(bus)  # a test may have a message left out once
     if args.cmd == "sim":
         from sim.runtime.simd import run_sim
 

@@ -183,6 +183,7 @@ def _runtime_report(cfg: Config, sim: dict, work: Path, shaper: dict) -> dict:
         }
     out["changes"] = shaper.get("changes", [])
     out["refused_by_family"] = _refused(work, agents, shaper)
+    out["resent"] = _resent(work, agents, sim, shaper)
     if cfg.plant.kind == "autopilot":
         out["autopilot"] = _autopilot_report(cfg, work)
     return out
@@ -236,6 +237,17 @@ def _refused(work: Path, agents: list[str], shaper: dict) -> dict[str, dict]:
     if shaper.get("refused"):
         out[wire.SHAPER] = shaper["refused"]
     return out
+
+
+def _resent(work: Path, agents: list[str], sim: dict, shaper: dict) -> dict[str, int]:
+    """The messages each process sent again while a step stalled (the recoveries)."""
+    out = {"sim": int(sim.get("resent", 0)), wire.SHAPER: int(shaper.get("resent", 0))}
+    for a in agents:
+        f = work / f"agent_{a}.npz"
+        if f.exists():
+            with np.load(f) as z:
+                out[a] = int(z["resent"]) if "resent" in z.files else 0
+    return {k: v for k, v in out.items() if v}
 
 
 def _rejects(counts: np.ndarray) -> dict[str, int]:

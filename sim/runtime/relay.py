@@ -42,12 +42,28 @@ class Deliveries:
         self.seq = first_seq()
         self.sent = np.zeros(len(names))  # distinct plans sent to each follower so far
         self.copies = 0  # every copy put, duplicates included
+        self.batch: list[tuple[str, bytes]] = []  # the step's puts, to send again
+        self.resent = 0
         self._delivered: set[tuple[str, str, int]] = set()  # (dst, src, step)
         bus.prepare([wire.key_link(run, d, s) for s in [LEADER, *names] for d in names
                      if d != s] + [wire.key_manifest(run, wire.SHAPER)])
 
+    def new_batch(self) -> None:
+        """What is put from now on is for the next step (what :meth:`again` puts)."""
+        self.batch = []
+
+    def again(self) -> int:
+        """Put the step's copies and manifests once more, byte for byte (a follower that lost
+        one takes it, the others ignore the copy); how many."""
+        for key, data in self.batch:
+            self.bus.put(key, data)
+        self.resent += len(self.batch)
+        return len(self.batch)
+
     def copy(self, dst: str, src: str, step: int, data: bytes) -> None:
-        self.bus.put(wire.key_link(self.run, dst, src), data)
+        key = wire.key_link(self.run, dst, src)
+        self.bus.put(key, data)
+        self.batch.append((key, data))
         self.copies += 1
         if (dst, src, step) not in self._delivered:
             self._delivered.add((dst, src, step))
@@ -56,9 +72,12 @@ class Deliveries:
     def manifest(self, step: int, handshake: int) -> None:
         """Everything due at ``step`` is sent (``handshake`` -1), or follower ``handshake``'s
         first-iteration plan is."""
-        self.bus.put(wire.key_manifest(self.run, wire.SHAPER), wire.encode(wire.Manifest(
-            wire.Header(wire.SHAPER, self.seq, step, step * self.dt), handshake,
-            self.sent.copy())))
+        key = wire.key_manifest(self.run, wire.SHAPER)
+        data = wire.encode(wire.Manifest(wire.Header(wire.SHAPER, self.seq, step,
+                                                     step * self.dt), handshake,
+                                         self.sent.copy()))
+        self.bus.put(key, data)
+        self.batch.append((key, data))
         self.seq += 1
 
 
@@ -119,6 +138,7 @@ class LockstepRelay:
         """Once every live agent's plan of step t is in, deliver what is due at t+1."""
         if t not in self.got or not self.got[t] | self.gone >= set(self.agents):
             return
+        self.out.new_batch()
         for at in sorted(k for k in self.inflight if k <= t + 1):
             for dst, s, step, d in self.inflight.pop(at):
                 if dst in self.alive:  # a restarted follower is delivered to again at once

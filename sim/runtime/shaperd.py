@@ -24,6 +24,7 @@ from agents.config import Config
 from agents.follower import LEADER
 from agents.links import CommModel
 from agents.rendezvous import follower_names
+from agents.runtime.gate import report_after
 from agents.runtime.inbox import (
     STARTUP_S,
     AgentTimeoutError,
@@ -167,10 +168,15 @@ class ShaperDaemon:
                               self.cfg.comm.sequential_first)
         relay.start()
         written = -float("inf")  # when the running account was last written (monotonic s)
-        last_heard = time.monotonic()
+        last_heard = again_at = time.monotonic()
         while True:
             msg, last_heard = self._next(0.05, last_heard)
             relay.note_gone()
+            now = time.monotonic()
+            if msg is None and now - max(last_heard, again_at) > report_after(self.timeout_s):
+                again_at = now  # the step stalls: a copy or a manifest may have been lost
+                log.warning("shaper: nothing heard for %.1f s; the step's copies and "
+                            "manifests sent again (%d)", now - last_heard, self.out.again())
             if isinstance(msg, wire.StepAck):
                 return  # the sim ended the run
             if isinstance(msg, wire.Manifest):  # the world's tick
@@ -207,7 +213,7 @@ class ShaperDaemon:
         tmp.write_text(json.dumps({
             "totals": comm.totals(), "links": comm.link_report(),
             "rejects": self.inbox.rejects.as_dict(), "refused": self.inbox.refused(),
-            "copies_put": self.out.copies, "changes": comm.applied,
+            "copies_put": self.out.copies, "resent": self.out.resent, "changes": comm.applied,
             "control_refused": self.control.refused}))
         tmp.replace(path)
 
@@ -239,6 +245,7 @@ def merge_accounts(accounts: list[dict]) -> dict:
             for k, v in reasons.items():
                 mine[k] = mine.get(k, 0) + v
         out["copies_put"] = out.get("copies_put", 0) + int(a.get("copies_put", 0))
+        out["resent"] = out.get("resent", 0) + int(a.get("resent", 0))
         out["changes"] += list(a.get("changes", []))
         out["control_refused"] += int(a.get("control_refused", 0))
     for m in out["links"].values():

@@ -79,6 +79,8 @@ class WorldPublisher:
         self.agents = [LEADER, *names]
         self.seq = first_seq()
         self.sent = np.zeros(len(self.agents))  # measurement messages sent to each agent
+        self.step_puts: list[tuple[str, bytes]] = []  # this tick's messages, to send again
+        self.resent = 0
         bus.prepare([wire.key_meas(run, o) for o in names]
                     + [wire.key_truth(run, a) for a in self.agents]
                     + [wire.key_clock(run), wire.key_ack(run, wire.WORLD),
@@ -86,12 +88,21 @@ class WorldPublisher:
 
     def put(self, key: str, make: Callable[[wire.Header], wire.Message], step: int,
             stamp: float) -> None:
-        self.bus.put(key, wire.encode(make(wire.Header(wire.WORLD, self.seq, step,
-                                                       float(stamp)))))
+        data = wire.encode(make(wire.Header(wire.WORLD, self.seq, step, float(stamp))))
+        self.bus.put(key, data)
+        self.step_puts.append((key, data))
         self.seq += 1
+
+    def again(self) -> int:
+        """Put the last tick's messages once more, byte for byte (a receiver that lost one
+        takes it, the others ignore the copy); how many."""
+        for key, data in self.step_puts:
+            self.bus.put(key, data)
+        return len(self.step_puts)
 
     def tick(self, t: int, meas: Measurements, world: World) -> None:
         run, stamp = self.run, t * self.dt
+        self.step_puts = []
         # one message per observer (more only past MEAS_BATCH samples: a long warm-up): the
         # step's samples grouped by target, the leader first, each group oldest first
         for obs, groups in meas.by_observer(LEADER).items():
@@ -193,7 +204,7 @@ class SimDaemon:
         self.rec.write(self.out_dir / "sim.npz", len(self.agents), self.cfg.plant.substeps,
                        self.cfg.runtime.clock, att.dead, att.events,
                        [att.late[a] for a in self.agents], self.inbox.rejects, ended,
-                       self.inbox.refused())
+                       self.inbox.refused(), self.pub.resent)
 
     def _wait_up(self) -> None:
         """Until every process of the run is up; the bridge is once its links stream, so
@@ -300,8 +311,10 @@ class SimDaemon:
                 return inputs, arrived, end
             if not self.realtime and time.monotonic() > report_at:  # who it waits for
                 report_at = time.monotonic() + report_after(self.timeout_s)
-                log.warning("sim: step %d still waiting for the input of %s", t,
-                            ", ".join(self.att.missing(inputs)))
+                n = self.pub.again()  # in case one of them was lost on its way
+                self.pub.resent += n
+                log.warning("sim: step %d still waiting for the input of %s; its tick sent "
+                            "again (%d messages)", t, ", ".join(self.att.missing(inputs)), n)
             if LEADER not in self.alive:
                 raise AgentTimeoutError(f"sim: step {t}: the leader is gone")
             wait = min(0.05, end - time.monotonic())
