@@ -9,11 +9,11 @@ those of the clean run.
 
 Classes: truncated, trailing bytes, oversized, random bytes, wrong types, wrong shapes,
 NaN/Inf, huge array headers, wrong version, unknown kind, spoofed sender (another agent's
-message on this key), replayed and out-of-order seq (an older genuine message again), and
-stamps far in the past or future (genuine content, stamp moved: the seq is then a replay).
-Valid plans are never replayed on plan keys: a receiver cannot tell them from the shaper's
-own reordered or duplicated copies. Only authentication can refuse them (the secure
-profile), which is not what a fuzzer tests.
+message on this key), replayed and out-of-order messages (an older genuine message again:
+the receivers' ledgers hold it already, `duplicate`), and stamps far in the past or future
+(genuine content, stamp moved: refused as `stamp`). Valid plans are not replayed on plan
+keys: the receivers ignore them as they ignore the shaper's own duplicated copies, which
+would make the class count nothing hostile.
 """
 
 from __future__ import annotations
