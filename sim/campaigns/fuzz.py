@@ -10,10 +10,10 @@ those of the clean run.
 Classes: truncated, trailing bytes, oversized, random bytes, wrong types, wrong shapes,
 NaN/Inf, huge array headers, wrong version, unknown kind, spoofed sender (another agent's
 message on this key), replayed and out-of-order messages (an older genuine message again:
-the receivers' ledgers hold it already, `duplicate`), and stamps far in the past or future
-(genuine content, stamp moved: refused as `stamp`). Valid plans are not replayed on plan
-keys: the receivers ignore them as they ignore the shaper's own duplicated copies, which
-would make the class count nothing hostile.
+the receivers' ledgers hold it already, `duplicate`), stamps far in the past or future
+(genuine content, stamp moved: refused as `stamp`), and seq or step jumps (genuine content,
+seq or step raised by at least 10^6: `seq_jump`, `step_jump`), on every key family the
+daemons read, the plans' too.
 """
 
 from __future__ import annotations
@@ -34,8 +34,11 @@ from sim.bench.common import rss_kb
 __all__ = ["CLASSES", "PLAN_KEYS", "Fuzzer", "campaign", "main", "mutate", "run_overrides"]
 
 CLASSES = ("truncated", "trailing", "oversized", "random", "wrong_type", "wrong_shape",
-           "nonfinite", "huge_header", "version", "kind", "spoofed", "replay", "stamp")
-PLAN_KEYS = ("traj", "link")  # no valid replays here (see the module docstring)
+           "nonfinite", "huge_header", "version", "kind", "spoofed", "replay", "stamp",
+           "seq_jump", "step_jump")
+PLAN_KEYS = ("traj", "link")  # the plans relayed and delivered
+# a header jump: far past any sender's numbering, or any run's last step (its ledger's window)
+JUMP = 10**6
 
 
 def _obj(data: bytes) -> dict:
@@ -53,9 +56,8 @@ def _arrays(obj: dict) -> list[str]:
 def mutate(rng: np.random.Generator, cls: str, key: str, genuine: bytes,
            older: bytes | None, other: bytes | None) -> bytes | None:
     """One hostile payload of class `cls` for `key`; None when the class does not apply
-    (e.g. no array field, or a replay on a plan key)."""
+    (e.g. no array field). ``key``: where it goes (every class applies to every key)."""
     obj = _obj(genuine)
-    kind = wire.section_of(key)
     if cls == "truncated":
         return genuine[: int(rng.integers(0, max(1, len(genuine) - 1)))]
     if cls == "trailing":
@@ -92,12 +94,13 @@ def mutate(rng: np.random.Generator, cls: str, key: str, genuine: bytes,
         return _pack(obj)
     if cls == "spoofed":
         return other
-    if cls == "replay":
-        return None if kind in PLAN_KEYS else older
+    if cls == "replay":  # held already by whoever took it: a duplicate
+        return older
     if cls == "stamp":
-        if kind in PLAN_KEYS:
-            return None
-        obj["h"][4] = float(rng.choice([-1e9, 1e9, 1e300]))
+        obj["h"][4] = float(rng.choice([-1e9, 1e9, 1e300, obj["h"][4] + 3600.0]))
+        return _pack(obj)
+    if cls in ("seq_jump", "step_jump"):  # genuine content, its seq or step moved far ahead
+        obj["h"][2 if cls == "seq_jump" else 3] += JUMP * int(rng.integers(1, 1000))
         return _pack(obj)
     raise ValueError(f"unknown class {cls!r}")
 

@@ -21,7 +21,7 @@ def test_five_thousand_hostile_messages_change_nothing(tmp_path):
     # every hostile message was refused and counted (one can reach several subscribers)
     assert rep["rejections_total"] >= rep["messages_sent"]
     for reason in ("malformed", "oversized", "version", "kind", "sender", "shape",
-                   "nonfinite", "duplicate", "stamp"):
+                   "nonfinite", "duplicate", "stamp", "seq_jump", "step_jump"):
         assert rep["rejections_by_reason"].get(reason, 0) > 0, reason
     # no process died or hung, and the outcome is the clean run's, bit for bit
     assert rep["dead_processes"] == {}
