@@ -141,11 +141,11 @@ def ending_reason(metrics: dict) -> str:
             f"landed ({what})")
 
 
-def write_ending(out: Path, ending: dict[str, str], wall_s: float) -> dict:
-    """metrics.json of a run that ended before anything of it could be recorded (no step
-    flown): its outcome and reason only."""
+def write_ending(out: Path, ending: dict[str, str], wall_s: float, steps: int = 0) -> dict:
+    """metrics.json of a run that ended before anything of it could be measured (no step
+    flown, or a record the metrics cannot read): its outcome, reason and steps only."""
     out.mkdir(parents=True, exist_ok=True)
-    metrics = {"outcome": ending["outcome"], "reason": ending["reason"], "steps": 0,
+    metrics = {"outcome": ending["outcome"], "reason": ending["reason"], "steps": steps,
                "all_landed": False, "wall_s": wall_s}
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics

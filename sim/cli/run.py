@@ -7,6 +7,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from sim.analysis.records import write_ending, write_results
 from sim.cli.args import add_config_args, check_out_dir, config_argv, load
 
@@ -78,6 +80,25 @@ def _fly(args: argparse.Namespace, cfg, out: Path):
         return exc.result, exc.ending
 
 
+def _write(result, ending: dict, out: Path, wall: float, plots: bool) -> dict:
+    """The run's results; of a run that was ended, at least its outcome, reason and record
+    even when its partial record cannot be measured."""
+    if result is not None:
+        try:
+            metrics = write_results(result, out, wall, plots=plots)
+            print(summary(metrics))
+            return metrics
+        except (ValueError, KeyError, IndexError) as exc:
+            if not ending:
+                raise
+            print(f"rdv: the record of the steps flown is written, but cannot be measured: "
+                  f"{exc}", file=sys.stderr)
+            np.savez_compressed(out / "record.npz", **result.record)
+    steps = 0 if result is None else result.record["x"].shape[0] - 1
+    write_ending(out, ending, wall, steps)  # nothing measurable: outcome, reason, steps
+    return {"outcome": ending["outcome"], "reason": ending["reason"]}
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     cfg = load(args)
     out = check_out_dir(Path(args.out))  # before anything runs: a bad --out is refused now
@@ -88,12 +109,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     wall = time.perf_counter() - t0
     if result is not None and result.record["x"].shape[0] <= 1:
         result = None  # ended before its first step: there is nothing to measure
-    if result is None:  # nothing was flown: the outcome and the reason only
-        write_ending(out, ending, wall)
-        metrics = {"outcome": ending["outcome"], "reason": ending["reason"]}
-    else:
-        metrics = write_results(result, out, wall, plots=not args.no_plots)
-        print(summary(metrics))
+    metrics = _write(result, ending, out, wall, plots=not args.no_plots)
     print(f"results in {out}/ (metrics.json{', record.npz, plots' if result else ''})")
     if ending:
         what = "interrupted" if ending["outcome"] == "interrupted" else "failed"
