@@ -44,6 +44,10 @@ class Attendance:
     def _planned_at(self, name: str) -> int:
         return self.last_plan.get(name, (-1, None))[0]
 
+    def heard_up_to(self, name: str) -> int:
+        """The step of ``name``'s newest input heard (-1: none yet)."""
+        return self._planned_at(name)
+
     def update(self, t: int, alive: set[str], inputs: dict) -> None:
         """Who is gone or back while step t's inputs are collected."""
         for n in self.names:

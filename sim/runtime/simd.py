@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import queue
 import time
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -74,12 +75,16 @@ class WorldPublisher:
     observer's measurements, the true states, the clock and the tick (a manifest counting
     the measurement messages sent to each agent, so no ordering across keys is assumed)."""
 
-    def __init__(self, bus: Bus, run: str, dt: float, names: list[str]) -> None:
+    def __init__(self, bus: Bus, run: str, dt: float, names: list[str],
+                 horizon: int = 20) -> None:
         self.bus, self.run, self.dt, self.names = bus, run, dt, names
         self.agents = [LEADER, *names]
         self.seq = first_seq()
         self.sent = np.zeros(len(self.agents))  # measurement messages sent to each agent
         self.step_puts: list[tuple[str, bytes]] = []  # this tick's messages, to send again
+        # the last ticks' messages (a horizon's worth): an agent whose session lost some in a
+        # gap (its lease ran out under load) is sent those after its last input again
+        self.history: deque[tuple[int, list[tuple[str, bytes]]]] = deque(maxlen=horizon + 1)
         self.resent = 0
         bus.prepare([wire.key_meas(run, o) for o in names]
                     + [wire.key_truth(run, a) for a in self.agents]
@@ -93,16 +98,22 @@ class WorldPublisher:
         self.step_puts.append((key, data))
         self.seq += 1
 
-    def again(self) -> int:
-        """Put the last tick's messages once more, byte for byte (a receiver that lost one
-        takes it, the others ignore the copy); how many."""
-        for key, data in self.step_puts:
-            self.bus.put(key, data)
-        return len(self.step_puts)
+    def again(self, since: int) -> int:
+        """Put the messages of the ticks from ``since`` on once more (those kept), byte for
+        byte, in order (a receiver that lost one takes it, the others ignore the copy); how
+        many."""
+        n = 0
+        for step, puts in self.history:
+            if step >= since:
+                for key, data in puts:
+                    self.bus.put(key, data)
+                n += len(puts)
+        return n
 
     def tick(self, t: int, meas: Measurements, world: World) -> None:
         run, stamp = self.run, t * self.dt
         self.step_puts = []
+        self.history.append((t, self.step_puts))
         # one message per observer (more only past MEAS_BATCH samples: a long warm-up): the
         # step's samples grouped by target, the leader first, each group oldest first
         for obs, groups in meas.by_observer(LEADER).items():
@@ -160,7 +171,7 @@ class SimDaemon:
         self.subs: list[Any] = [bus.subscribe(wire.any_input(run), self.inbox)]
         self.alive, watch = watch_alive(bus, run, self.inbox)
         self.subs.append(watch)
-        self.pub = WorldPublisher(bus, run, sc.dt, self.names)
+        self.pub = WorldPublisher(bus, run, sc.dt, self.names, sc.horizon)
         self.token = bus.declare_token(wire.key_alive(run, wire.WORLD))
         self.att = Attendance(self.names, self.realtime)
         self.rec = SimRecord(self.world.x, self.world.xl, self.world.platform_centre())
@@ -311,10 +322,15 @@ class SimDaemon:
                 return inputs, arrived, end
             if not self.realtime and time.monotonic() > report_at:  # who it waits for
                 report_at = time.monotonic() + report_after(self.timeout_s)
-                n = self.pub.again()  # in case one of them was lost on its way
+                # in case some were lost on their way: from the oldest step one of those it
+                # waits for, or of those back after their lease ran out, has not answered
+                missing = self.att.missing(inputs)
+                behind = set(missing) | (self.att.gone_now & self.alive)
+                since = min((self.att.heard_up_to(a) + 1 for a in behind), default=t)
+                n = self.pub.again(since)  # the ticks after their last inputs, again
                 self.pub.resent += n
-                log.warning("sim: step %d still waiting for the input of %s; its tick sent "
-                            "again (%d messages)", t, ", ".join(self.att.missing(inputs)), n)
+                log.warning("sim: step %d still waiting for the input of %s; ticks %d..%d "
+                            "sent again (%d messages)", t, ", ".join(missing), since, t, n)
             if LEADER not in self.alive:
                 raise AgentTimeoutError(f"sim: step {t}: the leader is gone")
             wait = min(0.05, end - time.monotonic())

@@ -58,3 +58,30 @@ def test_a_missing_input_aborts_the_run_naming_it_and_keeps_the_steps_flown(tmp_
     assert str(rec["ended"]) == "sim: step 2: no input from f2 within 1.0 s"
     # before its deadline, it said whom it waited for (a third of the step timeout in)
     assert "sim: step 2 still waiting for the input of f2" in caplog.text
+
+
+def test_the_world_sends_its_last_ticks_again_from_a_step_on():
+    """What a stalled step puts again: every message of the ticks kept from ``since`` on, in
+    order, byte for byte (a horizon's worth of ticks is kept)."""
+    from sim.runtime.seeds import world_stream
+    from sim.runtime.simd import WorldPublisher
+    from sim.world.plant import World
+
+    cfg = load_config(overrides=["scenario.followers=2", "scenario.horizon=2",
+                                 "predictor.max_age=2"])
+    names = follower_names(2)
+    hub = MemoryHub()
+    seen: list[tuple[str, bytes]] = []
+    MemoryBus(hub).subscribe(wire.run_keys(RUN), lambda k, p: seen.append((k, p)))
+    pub = WorldPublisher(MemoryBus(hub), RUN, cfg.scenario.dt, names, cfg.scenario.horizon)
+    world = World(cfg, world_stream(0))
+    per_tick = []
+    for t in range(5):
+        before = len(seen)
+        pub.tick(t, world.measure(names), world)
+        per_tick.append(seen[before:])
+    before = len(seen)
+    assert pub.again(3) == len(per_tick[3]) + len(per_tick[4])
+    assert seen[before:] == per_tick[3] + per_tick[4]
+    assert pub.again(0) == sum(len(p) for p in per_tick[2:])  # ticks 0 and 1 are let go
+    assert pub.again(9) == 0
