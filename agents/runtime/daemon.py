@@ -24,8 +24,8 @@ from agents.follower import LEADER, FollowerAgent
 from agents.leader import LeaderAgent
 from agents.policy import Decision, FollowerPolicy
 from agents.rendezvous import follower_names, landing_spots
-from agents.runtime.gate import WAIT_REPORT_S, StepGate
-from agents.runtime.inbox import STARTUP_S, AgentTimeoutError, Inbox
+from agents.runtime.gate import StepGate, report_after
+from agents.runtime.inbox import STARTUP_S, AgentTimeoutError, Inbox, run_window
 from agents.runtime.liveness import Liveness
 from agents.runtime.publisher import Publisher, figure
 from agents.runtime.recorder import AgentRecord
@@ -59,14 +59,16 @@ class AgentDaemon:
         self.use_telemetry = autopilot and cfg.autopilot.state_from == "telemetry"
         self.inbox = Inbox(sc.dt, cfg.predictor.warmup,
                            {wire.WORLD: len(names) + 1, wire.SHAPER: len(names)},
-                           targets={a for a in [LEADER, *names] if a != name})
-        self.live = Liveness(name, self.inbox.seq)
+                           targets={a for a in [LEADER, *names] if a != name},
+                           window=run_window(cfg))
+        self.live = Liveness(name, self.inbox.ledger)
         self.gate = StepGate(cfg, name, self.live, self.use_telemetry)
         self.record = AgentRecord(name, out_dir, log_steps=not self.is_leader)
         self.pub = Publisher(bus, name)
         self.subs: list[Any] = []
         self.token: Any = None
         self.rejoined = False
+        self.resent = 0  # messages sent again while a step stalled
         self.agent: LeaderAgent | FollowerAgent
         self.policy: FollowerPolicy | None = None
         self._autopilot = autopilot
@@ -124,7 +126,9 @@ class AgentDaemon:
     # ------------------------------------------------------------------ the loop
 
     def run(self) -> int:
-        """Serve until the sim says stop; write the record to out_dir/agent_<name>.npz."""
+        """Serve until the sim says stop; write the record to out_dir/agent_<name>.npz on
+        every exit path (a signal, a step that never completes), so the steps it flew are
+        the run's."""
         try:
             self._start()
             self._loop()
@@ -133,7 +137,8 @@ class AgentDaemon:
                 s.undeclare()
             if self.token is not None:
                 self.token.undeclare()
-        return self._finish()
+            self._finish()
+        return 0
 
     def _loop(self) -> None:
         last_msg = waiting_since = time.monotonic()  # when the inbox last handed over anything
@@ -144,21 +149,35 @@ class AgentDaemon:
                 last_msg = time.monotonic()
             except queue.Empty as exc:
                 if not gate.keeps_waiting(time.monotonic(), last_msg, self.timeout_s):
-                    raise AgentTimeoutError(f"{self.name}: nothing heard for {self.timeout_s}"
-                                            f" s (waiting for step {gate.tick})") from exc
+                    what = (f"the world's tick after step {gate.last_step}" if gate.tick is None
+                            else f"step {gate.tick}: {gate.lacking()}")
+                    raise AgentTimeoutError(f"{self.name}: nothing heard for "
+                                            f"{time.monotonic() - last_msg:.1f} s, waiting for "
+                                            f"{what}") from exc
                 batch = []
+                if gate.idle():  # my step's input or plan may have been lost: both again
+                    self._again()
             if self._take(batch):
                 return  # the world ended the run
             now = time.monotonic()
             gate.settle(now, last_msg)
             if not gate.ready_now(now):
-                if gate.tick is not None and now - waiting_since > WAIT_REPORT_S:
+                if gate.tick is not None and now - waiting_since > report_after(self.timeout_s):
                     waiting_since = now  # what a stalled step is waiting for
                     log.warning("%s: step %d still waiting: %s", self.name, gate.tick,
                                 gate.lacking())
+                    if not gate.realtime:  # what it waits for may wait for my last plan
+                        self._again()
                 continue
             waiting_since = time.monotonic()
             self._step(*gate.take())
+
+    def _again(self) -> None:
+        run, name = self.run_id, self.name
+        n = self.pub.again(wire.key_input(run, name)) + self.pub.again(wire.key_traj(run, name))
+        self.resent += n
+        log.warning("%s: after step %d, my last inputs and plans sent again (%d)", name,
+                    self.gate.last_step, n)
 
     def _take(self, batch: list[tuple[str, Any]]) -> bool:
         """Hand a batch to the gate; True when the world's StepAck ended the run."""
@@ -198,6 +217,7 @@ class AgentDaemon:
     # ------------------------------------------------------------------ a step
 
     def _step(self, t: int, x: np.ndarray, x_tel: np.ndarray | None) -> None:
+        self.inbox.ledger.advance(t)
         if self.use_telemetry:
             self.record.state_src.append("truth" if x_tel is None else "telemetry")
             if x_tel is not None:
@@ -279,16 +299,16 @@ class AgentDaemon:
 
     # ------------------------------------------------------------------ the end
 
-    def _finish(self) -> int:
+    def _finish(self) -> None:
         policy = self.policy
         self.record.write(self.inbox.rejects, self.gate.skipped,
-                          policy.withheld if policy else 0, self.live.gone_seen)
+                          policy.withheld if policy else 0, self.live.gone_seen,
+                          self.inbox.refused(), self.resent)
         if policy is not None and policy.measurements.duplicates:
             log.info("%s: %d measurements seen twice were not fused again", self.name,
                      policy.measurements.duplicates)
         log.info("%s done: %d steps (%d skipped), rejected %s", self.name, self.record.steps,
                  self.gate.skipped, {k: v for k, v in self.inbox.rejects.as_dict().items() if v})
-        return 0
 
 
 def run_agent(cfg: Config, name: str, bus: Bus, run: str, out_dir: Path,

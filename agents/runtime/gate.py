@@ -32,8 +32,8 @@ from agents.runtime.liveness import Liveness
 
 log = logging.getLogger(__name__)
 
-__all__ = ["COPIES_STALL_S", "SEQUENTIAL_WAIT_S", "TELEMETRY_WAIT_RT_FRAC", "TELEMETRY_WAIT_S",
-           "WAIT_REPORT_S", "StepGate"]
+__all__ = ["COPIES_STALL_S", "IDLE_TIMEOUTS", "SEQUENTIAL_WAIT_S", "TELEMETRY_WAIT_RT_FRAC",
+           "TELEMETRY_WAIT_S", "WAIT_REPORT_S", "StepGate", "report_after"]
 
 # realtime: at the untimed step 0 a follower waits at most this long for the plans of the
 # followers before it (the sequential first iteration; a lost one is not waited for)
@@ -45,9 +45,18 @@ TELEMETRY_WAIT_S = 5.0
 # tick and comes through the bridge within milliseconds; a lost one is not waited out)
 TELEMETRY_WAIT_RT_FRAC = 0.25
 WAIT_REPORT_S = 10.0  # a step waited for this long is logged with what it lacks
+# between steps an agent waits this many step timeouts for the world's next tick: the sim,
+# which waits one for the inputs, is the one to end a stalled run and name who stalled
+IDLE_TIMEOUTS = 2
 # lockstep, after the shaper's or the router's (the sim's) life changed: a step that lacks
 # only plan copies the shaper counted, with nothing heard for this long, goes on without them
 COPIES_STALL_S = 2.0
+
+
+def report_after(timeout_s: float) -> float:
+    """How long a step waits before it logs what it lacks: before a third of the step
+    timeout, so that the line is there when the sim's deadline ends the run."""
+    return min(WAIT_REPORT_S, timeout_s / 3)
 
 
 class StepGate:
@@ -209,11 +218,24 @@ class StepGate:
             self.copies_before -= short  # something else is missing: wait for it
 
     def lacking(self) -> str:
-        """What a stalled step is waiting for, in words."""
+        """What a stalled step is waiting for, from whom, in words (then the counts)."""
         t = self.tick
-        return (f"truth {t in self.truth}, measurements {self._meas()}/{self.tick_meas}, "
-                f"copies {self._copies()}/{self.ready.get(t)}, rejoin t0 {self.rejoin_t0}, "
-                f"meas before {self.meas_before}, copies before {self.copies_before}")
+        missing = []
+        if t not in self.truth:
+            missing.append(f"its truth of step {t} from {wire.WORLD}")
+        if self._meas() < self.tick_meas:
+            missing.append(f"{self.tick_meas - self._meas()} measurement message(s) from "
+                           f"{wire.WORLD}")
+        if self.shaper and not self.is_leader and not self.realtime:
+            if t not in self.ready:
+                missing.append(f"the manifest of step {t} from {wire.SHAPER}")
+            elif self._copies() < self.ready[t]:
+                missing.append(f"{self.ready[t] - self._copies()} plan copies "
+                               f"from {wire.SHAPER}")
+        return (f"{'; '.join(missing) or 'nothing counted'} (truth {t in self.truth}, "
+                f"measurements {self._meas()}/{self.tick_meas}, copies "
+                f"{self._copies()}/{self.ready.get(t)}, rejoin t0 {self.rejoin_t0}, meas before "
+                f"{self.meas_before}, copies before {self.copies_before})")
 
     # ------------------------------------------------------------------ the step
 
@@ -263,19 +285,27 @@ class StepGate:
     def wait_s(self, timeout_s: float, startup_s: float) -> float:
         """How long to wait for the next message: a pending tick wakes the loop now and then,
         so that a stalled step is reported with what it lacks before the timeout ends it."""
-        if self.tick is None:
-            return timeout_s if self.last_step >= 0 else max(timeout_s, startup_s)
+        if self.tick is None:  # the world's next tick: the sim ends a stalled run first;
+            if self.last_step < 0:  # in lockstep, woken now and then to send its step again
+                return max(timeout_s, startup_s)
+            return IDLE_TIMEOUTS * timeout_s if self.realtime else report_after(timeout_s)
         if self.realtime:
             return 0.01
         if self.use_telemetry:
             return 0.05
-        return min(timeout_s, COPIES_STALL_S if self.live.lives_changed else WAIT_REPORT_S)
+        return min(report_after(timeout_s),
+                   COPIES_STALL_S if self.live.lives_changed else WAIT_REPORT_S)
 
     def keeps_waiting(self, now: float, last_msg: float, timeout_s: float) -> bool:
         """Whether nothing heard for a while is still worth waiting out (a tick is pending,
         and the timeout has not passed since it, or since the last message)."""
         if self.tick is None:
-            return False
+            return (not self.realtime and self.last_step >= 0
+                    and now - last_msg < IDLE_TIMEOUTS * timeout_s)
         if self.realtime:
             return True
         return now - (self.tick_seen if self.use_telemetry else last_msg) < timeout_s
+
+    def idle(self) -> bool:
+        """Between two lockstep steps, the last one done: waiting for the world's tick."""
+        return self.tick is None and self.last_step >= 0 and not self.realtime

@@ -24,7 +24,15 @@ from agents.config import Config
 from agents.follower import LEADER
 from agents.links import CommModel
 from agents.rendezvous import follower_names
-from agents.runtime.inbox import STARTUP_S, AgentTimeoutError, Inbox, wait_for, watch_alive
+from agents.runtime.gate import report_after
+from agents.runtime.inbox import (
+    STARTUP_S,
+    AgentTimeoutError,
+    Inbox,
+    run_window,
+    wait_for,
+    watch_alive,
+)
 from sim.runtime.relay import Deliveries, LockstepRelay, ModelSteps, RealtimeRelay
 from sim.runtime.seeds import comm_stream
 
@@ -103,7 +111,7 @@ class ShaperDaemon:
         self.agents = [LEADER, *self.names]
         self.comm = CommModel(cfg.comm, comm_stream(sc.seed), sc.dt)
         self.control = Control(self.comm)
-        self.inbox = Inbox(targets=set(self.agents))
+        self.inbox = Inbox(targets=set(self.agents), window=run_window(cfg))
         self.subs: list[Any] = [
             bus.subscribe(wire.any_traj(run), self.inbox),
             bus.subscribe(wire.key_ack(run, wire.WORLD), self.inbox),
@@ -137,12 +145,12 @@ class ShaperDaemon:
                 self._serve_realtime()
             else:
                 self._serve_lockstep(partial)
-        finally:
+        finally:  # the account on every exit path (it replaces this life's running one)
             for s in self.subs:
                 s.undeclare()
             self.token.undeclare()
-        self._write()
-        partial.unlink(missing_ok=True)
+            self._write()
+            partial.unlink(missing_ok=True)
         return 0
 
     def _next(self, timeout_s: float, last_heard: float) -> tuple[Any, float]:
@@ -160,10 +168,15 @@ class ShaperDaemon:
                               self.cfg.comm.sequential_first)
         relay.start()
         written = -float("inf")  # when the running account was last written (monotonic s)
-        last_heard = time.monotonic()
+        last_heard = again_at = time.monotonic()
         while True:
             msg, last_heard = self._next(0.05, last_heard)
             relay.note_gone()
+            now = time.monotonic()
+            if msg is None and now - max(last_heard, again_at) > report_after(self.timeout_s):
+                again_at = now  # the step stalls: a copy or a manifest may have been lost
+                log.warning("shaper: nothing heard for %.1f s; the step's copies and "
+                            "manifests sent again (%d)", now - last_heard, self.out.again())
             if isinstance(msg, wire.StepAck):
                 return  # the sim ended the run
             if isinstance(msg, wire.Manifest):  # the world's tick
@@ -182,7 +195,9 @@ class ShaperDaemon:
         while True:
             wait = relay.send_due(time.monotonic())
             msg, last_heard = self._next(wait, last_heard)
-            if msg is None or isinstance(msg, wire.Manifest):  # a tick: nothing to relay
+            if isinstance(msg, wire.Manifest):  # a tick: nothing to relay
+                self.inbox.ledger.advance(msg.header.step)
+            if msg is None or isinstance(msg, wire.Manifest):
                 continue
             if isinstance(msg, wire.StepAck):
                 return
@@ -197,7 +212,8 @@ class ShaperDaemon:
         comm = self.comm
         tmp.write_text(json.dumps({
             "totals": comm.totals(), "links": comm.link_report(),
-            "rejects": self.inbox.rejects.as_dict(), "changes": comm.applied,
+            "rejects": self.inbox.rejects.as_dict(), "refused": self.inbox.refused(),
+            "copies_put": self.out.copies, "resent": self.out.resent, "changes": comm.applied,
             "control_refused": self.control.refused}))
         tmp.replace(path)
 
@@ -224,6 +240,12 @@ def merge_accounts(accounts: list[dict]) -> dict:
                 m[k] = max(m.get(k, v), v) if k.endswith("_max_s") else m.get(k, 0) + v
         for k, v in a.get("rejects", {}).items():
             out["rejects"][k] = out["rejects"].get(k, 0) + v
+        for fam, reasons in a.get("refused", {}).items():
+            mine = out.setdefault("refused", {}).setdefault(fam, {})
+            for k, v in reasons.items():
+                mine[k] = mine.get(k, 0) + v
+        out["copies_put"] = out.get("copies_put", 0) + int(a.get("copies_put", 0))
+        out["resent"] = out.get("resent", 0) + int(a.get("resent", 0))
         out["changes"] += list(a.get("changes", []))
         out["control_refused"] += int(a.get("control_refused", 0))
     for m in out["links"].values():
