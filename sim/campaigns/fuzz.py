@@ -222,12 +222,13 @@ def campaign(cfg, config_args: list[str], out: Path, n_messages: int, seed: int 
 
 
 def run_overrides(n_messages: int) -> list[str]:
-    """Config overrides that make a run long enough for `n_messages`: one step per 150
-    messages (30 at least), each lasting at least real time (0.2 s), so that the fire fits
-    in the run even when the machine is busy and the fuzzer slow."""
-    steps = max(30, n_messages // 150)
+    """Config overrides that make a run long enough for `n_messages`: one step per 100
+    messages (30 at least), each lasting at least 0.3 s, so that the fire fits in the run at
+    about 330 messages a second, half of what the fuzzer sends on a busy 2-core machine
+    (measured 650-750 a second; at 0.2 s and 150 a step it fell short)."""
+    steps = max(30, n_messages // 100)
     return [f"scenario.max_steps={steps}", "runtime.stop_when_landed=false",
-            "runtime.min_step_s=0.2"]
+            "runtime.min_step_s=0.3"]
 
 
 def main(args, config_argv: list[str]) -> int:
