@@ -126,9 +126,7 @@ class AutopilotWorld(World):
         fine_pl = np.zeros((self.sub, 3))
         meas = Measurements()
         for s in range(self.sub):
-            wb = self.boat_dist.advance(h)
-            self.xl = models.rk4_np(models.boat_rhs_np, self.xl, u_leader, h, self.bp)
-            self.xl[models.BPOS] += wb * h
+            self._boat_substep(u_leader, h)
             self.quad_dist.advance(h)  # drawn (not applied) so the sensor noise matches
             self._set_deck()
             self.fleet.advance(h)

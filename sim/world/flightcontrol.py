@@ -18,6 +18,15 @@ import numpy as np
 from sim.world.quadrotor import ROTOR_XY_SIGN, ROTOR_YAW_SIGN, AirframeParams, wrap_pi
 
 
+def _clip_xy(x: float, y: float, limit: float) -> tuple[float, float]:
+    """A horizontal vector cut to `limit` in magnitude, its direction kept."""
+    n = math.hypot(x, y)
+    if n > limit:
+        k = limit / n
+        return x * k, y * k
+    return x, y
+
+
 @dataclass(frozen=True)
 class ControlGains:
     """Loop gains and limits (SI units, per axis x/y/z where a triple)."""
@@ -179,11 +188,7 @@ class FlightController:
             cx += kx * (px - x[0])
             cy += ky * (py - x[1])
             cz += kz * (pz - x[2])
-        vxy = math.hypot(cx, cy)
-        if vxy > g.max_vel_xy:
-            k = g.max_vel_xy / vxy
-            cx *= k
-            cy *= k
+        cx, cy = _clip_xy(cx, cy, g.max_vel_xy)
         cz = min(max(cz, -g.max_vel_down), g.max_vel_up)
         if sp.pos_enu is None and sp.vel_enu is None:
             ax = ay = az = 0.0
@@ -208,11 +213,7 @@ class FlightController:
         if sp.acc_enu is not None:
             fx, fy, fz = _vec3(sp.acc_enu)
             ax, ay, az = ax + fx, ay + fy, az + fz
-        axy = math.hypot(ax, ay)
-        if axy > g.max_acc_xy:
-            k = g.max_acc_xy / axy
-            ax *= k
-            ay *= k
+        ax, ay = _clip_xy(ax, ay, g.max_acc_xy)
         az = min(max(az, -g.max_acc_z), g.max_acc_z)
         return ax, ay, az
 

@@ -110,6 +110,13 @@ class World:
         self.x, self.xl, self.t = x0, xl0, t0
         return meas
 
+    def _boat_substep(self, u_leader: np.ndarray, h: float) -> None:
+        """The boat over one substep h: RK4 of its model, then the current's drift (a
+        bounded world-frame velocity)."""
+        wb = self.boat_dist.advance(h)
+        self.xl = models.rk4_np(models.boat_rhs_np, self.xl, u_leader, h, self.bp)
+        self.xl[models.BPOS] += wb * h
+
     def advance(self, u_leader: np.ndarray, u_followers: dict[int, np.ndarray],
                 observers: list[str]) -> tuple[np.ndarray, np.ndarray, Measurements]:
         """Integrate one control step holding the inputs (zero-order hold).
@@ -124,10 +131,7 @@ class World:
         fine_pl = np.zeros((self.sub, 3))
         meas = Measurements()
         for s in range(self.sub):
-            wb = self.boat_dist.advance(h)
-            xl0 = self.xl
-            self.xl = models.rk4_np(models.boat_rhs_np, xl0, u_leader, h, self.bp)
-            self.xl[models.BPOS] += wb * h  # current drift: a bounded world-frame velocity
+            self._boat_substep(u_leader, h)
             wq = self.quad_dist.advance(h)  # (M, 3), in follower order
             flying = [i for i in range(len(self.names)) if i not in self.landed_offset]
             if flying:  # every flying follower in one RK4 step (the model is elementwise)
