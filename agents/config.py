@@ -6,6 +6,7 @@ key and what was allowed. Values marked [choice] in the docs are ours, not the p
 
 from __future__ import annotations
 
+import codecs
 import dataclasses
 import hashlib
 import json
@@ -22,7 +23,7 @@ __all__ = ["BRIDGE_PROFILES", "DEFAULT_SCENARIO", "MAVLINK_SCHEMES", "SETPOINT_C
            "AutopilotCfg", "BridgeCfg", "CommCfg", "Config", "DisturbanceCfg",
            "FollowerCfg", "LeaderCfg", "PlantCfg", "PlatformCfg", "PredictorCfg", "RuntimeCfg",
            "SafetyCfg", "ScenarioCfg", "SolverCfg", "iter_fields", "load_config",
-           "parse_override", "validate"]
+           "parse_override", "read_scenario_text", "validate"]
 
 _f = setting  # every section's field helper: default, rule and meaning together
 
@@ -304,10 +305,18 @@ class AutopilotCfg(Checked):
     tracking_per_acc_s2: float = _f(0.025, lo=0.0, hi=10.0,
                                     doc="what the tracking bound grows by per m/s^2 of the "
                                         "acceleration the plan asks for, s^2")
+    gcs_out: str = _f("", doc="HOST:PORT of a ground station every vehicle sends its stream to "
+                              "from the start, as SITL's --out (a GCS listening on udp 14550 "
+                              "finds them); empty: only to whoever sent to it")
     state_from: str = _f("telemetry", choices=("telemetry", "truth"),
                          doc="a follower's own state: its autopilot's telemetry, or the sim")
 
     def check(self) -> None:
+        if self.gcs_out:
+            host, _, port = self.gcs_out.rpartition(":")
+            if not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+                raise ConfigError(f"autopilot.gcs_out: {self.gcs_out!r} must be HOST:PORT "
+                                  f"(port 1-65535) or empty")
         if self.rate_hz / self.control_decimation < 100.0:
             raise ConfigError(f"autopilot.control_decimation: {self.control_decimation} leaves "
                               f"the controller below 100 Hz at autopilot.rate_hz "
@@ -353,13 +362,27 @@ class BridgeCfg(Checked):
     stale_action: str = _f("auto", choices=STALE_ACTIONS,
                            doc="asked of a vehicle whose setpoints go stale (auto: brake on "
                                "ardupilot, none otherwise; px4 has its own failsafe)")
+    stale_land_s: float = _f(0.0, lo=0.0, hi=3600.0,
+                             doc="emulator/ardupilot: still stale this long after the stale "
+                                 "action, ask for LAND (a dead follower lands; 0: never), s")
     takeoff: bool = _f(True, doc="emulator/ardupilot: NAV_TAKEOFF before streaming")
     takeoff_min_m: float = _f(1.0, lo=0.0, hi=100.0, doc="lowest takeoff height, m")
     takeoff_timeout_s: float = _f(20.0, lo=1.0, hi=300.0, doc="climb confirmed within, s")
     ack_timeout_s: float = _f(1.0, lo=0.05, hi=30.0, doc="a command is re-sent after, s")
-    retries: int = _f(3, lo=0, hi=20, doc="re-sends of an unconfirmed command")
+    retries: int = _f(3, lo=0, hi=20, doc="re-sends of an unconfirmed command (then backoff)")
     heartbeat_timeout_s: float = _f(30.0, lo=0.5, hi=600.0,
-                                    doc="wait for the vehicle's heartbeat, s")
+                                    doc="ardupilot/px4: no vehicle heartbeat this long is a "
+                                        "lost link (start again); all: warn while waiting, s")
+    backoff_s: float = _f(1.0, lo=0.05, hi=60.0,
+                          doc="pause after a refused or unconfirmed command before the "
+                              "start-up begins again; doubled each time, s")
+    backoff_max_s: float = _f(10.0, lo=0.05, hi=600.0, doc="longest backoff pause, s")
+    give_up_s: float = _f(0.0, lo=0.0, hi=86400.0,
+                          doc="FAILED (for good) after this long without reaching STREAMING; "
+                              "0: retry for ever, s")
+    position_max_age_s: float = _f(2.0, lo=0.1, hi=60.0,
+                                   doc="ardupilot/px4: a LOCAL_POSITION_NED older than this "
+                                       "is no position estimate (no arming), s")
     prestream_s: float = _f(1.2, lo=1.0, hi=10.0, lo_open=True,
                             doc="px4: stream setpoints this long before OFFBOARD, s")
     lockstep: bool = _f(False, doc="a lockstep simulator: every telemetry sample published, the "
@@ -373,6 +396,14 @@ class BridgeCfg(Checked):
                 raise ConfigError(f"bridge.vehicles: {url!r} must start with one of {schemes}")
         if not self.base_host or ":" in self.base_host:
             raise ConfigError(f"bridge.base_host: {self.base_host!r} must be a host name")
+        if self.backoff_max_s < self.backoff_s:
+            raise ConfigError(f"bridge.backoff_max_s {self.backoff_max_s} must be >= "
+                              f"bridge.backoff_s {self.backoff_s}")
+        if self.profile == "px4" and self.rate_hz <= 2.0:
+            raise ConfigError(f"bridge.rate_hz {self.rate_hz} must be > 2 for px4 (PX4 leaves "
+                              "OFFBOARD when setpoints come at 2 Hz or less)")
+        if self.profile == "px4" and self.stale_land_s > 0:
+            raise ConfigError("bridge.stale_land_s must be 0 for px4 (COM_OBL_RC_ACT decides)")
         if self.profile == "px4" and self.stale_action in ("brake", "loiter"):
             raise ConfigError("bridge.stale_action must be 'auto' or 'none' for px4 (PX4's own "
                               "offboard-loss failsafe COM_OF_LOSS_T acts)")
@@ -471,6 +502,29 @@ def _apply(data: dict[str, Any], path: list[str], value: Any) -> None:
     node[path[-1]] = value
 
 
+def read_scenario_text(p: Path) -> str:
+    """A scenario file's text; ConfigError naming the path and what is wrong with it (a
+    directory, unreadable, binary, UTF-16, not UTF-8) rather than a traceback."""
+    try:
+        raw = p.read_bytes()
+    except FileNotFoundError as exc:
+        raise ConfigError(f"config file {p} does not exist") from exc
+    except IsADirectoryError as exc:
+        raise ConfigError(f"config file {p} is a directory, not a scenario TOML file") from exc
+    except OSError as exc:  # permission, a FIFO's error, an I/O error
+        raise ConfigError(f"config file {p} cannot be read: {exc.strerror or exc}") from exc
+    if raw.startswith((codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE)):
+        raise ConfigError(f"config file {p} is UTF-16 encoded; a scenario is UTF-8 TOML")
+    if b"\x00" in raw:
+        raise ConfigError(f"config file {p} is binary (or UTF-16 without a byte-order "
+                          "mark), not a UTF-8 TOML text file")
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"config file {p} is not UTF-8 text (byte {exc.start} of "
+                          f"{len(raw)})") from exc
+
+
 def load_config(path: str | Path | None = None, overrides: typing.Sequence[str] = (),
                 seed: int | None = None) -> Config:
     """Load a scenario: TOML file (or defaults), then `dotted.key=value` overrides, then seed."""
@@ -478,9 +532,7 @@ def load_config(path: str | Path | None = None, overrides: typing.Sequence[str] 
     if path is not None:
         p = Path(path)
         try:
-            data = tomllib.loads(p.read_text())
-        except FileNotFoundError as exc:
-            raise ConfigError(f"config file {p} does not exist") from exc
+            data = tomllib.loads(read_scenario_text(p))
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"config file {p}: {exc}") from exc
     for item in overrides:

@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import queue
 import time
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -26,7 +27,16 @@ from agents.config import Config
 from agents.follower import LEADER
 from agents.layout import Group
 from agents.rendezvous import follower_names
-from agents.runtime.inbox import STARTUP_S, AgentTimeoutError, Inbox, wait_for, watch_alive
+from agents.runtime.gate import report_after
+from agents.runtime.inbox import (
+    EXIT_ABORTED,
+    STARTUP_S,
+    AgentTimeoutError,
+    Inbox,
+    run_window,
+    wait_for,
+    watch_alive,
+)
 from agents.wallclock import first_seq
 from sim.runtime.attendance import Attendance
 from sim.runtime.seeds import world_stream
@@ -65,11 +75,17 @@ class WorldPublisher:
     observer's measurements, the true states, the clock and the tick (a manifest counting
     the measurement messages sent to each agent, so no ordering across keys is assumed)."""
 
-    def __init__(self, bus: Bus, run: str, dt: float, names: list[str]) -> None:
+    def __init__(self, bus: Bus, run: str, dt: float, names: list[str],
+                 horizon: int = 20) -> None:
         self.bus, self.run, self.dt, self.names = bus, run, dt, names
         self.agents = [LEADER, *names]
         self.seq = first_seq()
         self.sent = np.zeros(len(self.agents))  # measurement messages sent to each agent
+        self.step_puts: list[tuple[str, bytes]] = []  # this tick's messages, to send again
+        # the last ticks' messages (a horizon's worth): an agent whose session lost some in a
+        # gap (its lease ran out under load) is sent those after its last input again
+        self.history: deque[tuple[int, list[tuple[str, bytes]]]] = deque(maxlen=horizon + 1)
+        self.resent = 0
         bus.prepare([wire.key_meas(run, o) for o in names]
                     + [wire.key_truth(run, a) for a in self.agents]
                     + [wire.key_clock(run), wire.key_ack(run, wire.WORLD),
@@ -77,12 +93,27 @@ class WorldPublisher:
 
     def put(self, key: str, make: Callable[[wire.Header], wire.Message], step: int,
             stamp: float) -> None:
-        self.bus.put(key, wire.encode(make(wire.Header(wire.WORLD, self.seq, step,
-                                                       float(stamp)))))
+        data = wire.encode(make(wire.Header(wire.WORLD, self.seq, step, float(stamp))))
+        self.bus.put(key, data)
+        self.step_puts.append((key, data))
         self.seq += 1
+
+    def again(self, since: int) -> int:
+        """Put the messages of the ticks from ``since`` on once more (those kept), byte for
+        byte, in order (a receiver that lost one takes it, the others ignore the copy); how
+        many."""
+        n = 0
+        for step, puts in self.history:
+            if step >= since:
+                for key, data in puts:
+                    self.bus.put(key, data)
+                n += len(puts)
+        return n
 
     def tick(self, t: int, meas: Measurements, world: World) -> None:
         run, stamp = self.run, t * self.dt
+        self.step_puts = []
+        self.history.append((t, self.step_puts))
         # one message per observer (more only past MEAS_BATCH samples: a long warm-up): the
         # step's samples grouped by target, the leader first, each group oldest first
         for obs, groups in meas.by_observer(LEADER).items():
@@ -135,11 +166,12 @@ class SimDaemon:
         self.autopilot = cfg.plant.kind == "autopilot"
         self.realtime = rt.clock == "realtime"
         self.world = _make_world(cfg, out_dir)
-        self.inbox = Inbox()
+        # the sim is the clock: no genuine input is of a step past the one it collects
+        self.inbox = Inbox(window=run_window(cfg), ahead=0)
         self.subs: list[Any] = [bus.subscribe(wire.any_input(run), self.inbox)]
         self.alive, watch = watch_alive(bus, run, self.inbox)
         self.subs.append(watch)
-        self.pub = WorldPublisher(bus, run, sc.dt, self.names)
+        self.pub = WorldPublisher(bus, run, sc.dt, self.names, sc.horizon)
         self.token = bus.declare_token(wire.key_alive(run, wire.WORLD))
         self.att = Attendance(self.names, self.realtime)
         self.rec = SimRecord(self.world.x, self.world.xl, self.world.platform_centre())
@@ -148,13 +180,22 @@ class SimDaemon:
         self.ckpt = out_dir / CHECKPOINT
 
     def run(self) -> int:
-        """Serve the run to its end; write the record to out_dir/sim.npz."""
+        """Serve the run to its end; write the record to out_dir/sim.npz on every exit path
+        (a step that cannot complete ends the run as aborted, naming what it lacked: 0, or
+        EXIT_ABORTED)."""
+        ended, rc = "", 0
         try:
             self._wait_up()
             meas, landed, t_start = self._begin()
             self._loop(meas, landed, t_start)
             if not self.autopilot:
                 self.ckpt.unlink(missing_ok=True)  # the run is over: nothing to resume
+        except AgentTimeoutError as exc:
+            ended, rc = str(exc), EXIT_ABORTED
+            log.error("sim: the run is aborted after %d steps: %s", self.rec.steps, exc)
+        except KeyboardInterrupt:  # whoever stopped it (the launcher) knows why: not said here
+            log.warning("sim: stopped by a signal after %d steps", self.rec.steps)
+            raise
         finally:
             try:
                 self.pub.end(self.rec.steps)
@@ -166,11 +207,15 @@ class SimDaemon:
                     self.out_dir.mkdir(parents=True, exist_ok=True)
                     self.world.write(self.out_dir / "autopilot.json")
                     self.world.close()
+                self._write(ended)
+        return rc
+
+    def _write(self, ended: str) -> None:
         att = self.att
         self.rec.write(self.out_dir / "sim.npz", len(self.agents), self.cfg.plant.substeps,
                        self.cfg.runtime.clock, att.dead, att.events,
-                       [att.late[a] for a in self.agents], self.inbox.rejects)
-        return 0
+                       [att.late[a] for a in self.agents], self.inbox.rejects, ended,
+                       self.inbox.refused(), self.pub.resent)
 
     def _wait_up(self) -> None:
         """Until every process of the run is up; the bridge is once its links stream, so
@@ -197,6 +242,7 @@ class SimDaemon:
             return meas, np.zeros(len(self.names), bool), 0
         self.world = resume["world"]
         t_start = resume["t_next"]
+        self.inbox.ledger.advance(t_start)
         self.rec.restore(resume, t_start)
         self.att.restore(resume)
         self.pub.sent[:] = resume["sent"]
@@ -231,6 +277,7 @@ class SimDaemon:
               landed: np.ndarray) -> Measurements:
         """Step t: tick, the agents' inputs, the world advanced; the step's measurements."""
         world, att, names = self.world, self.att, self.names
+        self.inbox.ledger.advance(t)  # before its tick: the inputs of t may come from now on
         if self.autopilot:
             world.report()  # the vehicles' telemetry of this step boundary
             att.bridge_check(t, self.alive)
@@ -268,10 +315,22 @@ class SimDaemon:
         # clock starts once it is done, as a mission starts once planned
         end = tick_at + (rt.deadline_frac * sc.dt if self.realtime and t > 0
                          else self.timeout_s)
+        report_at = tick_at + report_after(self.timeout_s)
         while True:
             self.att.update(t, self.alive, inputs)
             if self.att.complete(inputs):
                 return inputs, arrived, end
+            if not self.realtime and time.monotonic() > report_at:  # who it waits for
+                report_at = time.monotonic() + report_after(self.timeout_s)
+                # in case some were lost on their way: from the oldest step one of those it
+                # waits for, or of those back after their lease ran out, has not answered
+                missing = self.att.missing(inputs)
+                behind = set(missing) | (self.att.gone_now & self.alive)
+                since = min((self.att.heard_up_to(a) + 1 for a in behind), default=t)
+                n = self.pub.again(since)  # the ticks after their last inputs, again
+                self.pub.resent += n
+                log.warning("sim: step %d still waiting for the input of %s; ticks %d..%d "
+                            "sent again (%d messages)", t, ", ".join(missing), since, t, n)
             if LEADER not in self.alive:
                 raise AgentTimeoutError(f"sim: step {t}: the leader is gone")
             wait = min(0.05, end - time.monotonic())
