@@ -206,9 +206,11 @@ class PredictorCfg:
                       doc="[choice] quadrotor white-acceleration density, m^2/s^3 (a "
                           "manoeuvring quadrotor's: the filter follows it without the lag of "
                           "a smooth one; the prediction sets are calibrated on top)")
-    calibrate: bool = _f(True, doc="[choice] scale the quadrotor filter's prediction sets by "
-                                   "the factors its own measured errors call for "
-                                   "(agents/calibration.py); false: the filter's own claim")
+    calibrate: bool = _f(False, doc="[choice] scale the quadrotor filter's prediction sets by "
+                                    "the factors its own measured errors call for "
+                                    "(agents/calibration.py; off: the sets it makes against "
+                                    "unheard followers block the fleet, docs/CONCEPTS.md); "
+                                    "false: the filter's own claim")
     q_acc_min: float = _f(0.1, lo=0.0, doc="[choice] least adapted white-acceleration density")
     q_acc_max: float = _f(20.0, lo=0.0, doc="[choice] largest adapted white-acceleration density")
     q_adapt: float = _f(0.2, lo=0.0, hi=10.0,

@@ -44,9 +44,9 @@ ROWS: dict[str, tuple[str, ...]] = {
 # Known and open, per (row, seed), marked xfail (strict) by the tests, each with its measured
 # figures: the bar stays (R, h_C >= -0.05 m).
 KNOWN: dict[tuple[str, int], str] = {
-    ("9_two_silent", 1): "measured: min h_C -0.069 m < -0.05 m (f1 low at the rim, squeezed "
-                         "between the cells of the two silent followers: cell slack 0.35-0.40 m "
-                         "at steps 26-29), open",
+    ("9_two_silent", 5): "measured: min pair distance 0.997 m < R (f1 and f3 at step 29, each "
+                         "on the other's shifted plan, both free of their promises beside the "
+                         "silent f2: docs/CONCEPTS.md, where the argument does not hold), open",
 }
 
 MIN_DISTANCE_R = 1.0  # true pairwise distance, between steps included, in units of R: the paper's R
