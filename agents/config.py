@@ -20,7 +20,7 @@ from agents.fields import Checked, ConfigError, build, rule_text, section_type, 
 
 __all__ = ["BRIDGE_PROFILES", "DEFAULT_SCENARIO", "MAVLINK_SCHEMES", "SETPOINT_CONTENTS",
            "STALE_ACTIONS",
-           "AutopilotCfg", "BridgeCfg", "CommCfg", "Config", "DisturbanceCfg",
+           "AutopilotCfg", "BridgeCfg", "CommCfg", "Config", "DisturbanceCfg", "ExternalCfg",
            "FollowerCfg", "LeaderCfg", "PlantCfg", "PlatformCfg", "PredictorCfg", "RuntimeCfg",
            "SafetyCfg", "ScenarioCfg", "SolverCfg", "iter_fields", "load_config",
            "parse_override", "read_scenario_text", "validate"]
@@ -202,10 +202,53 @@ class CommCfg:
 @dataclass(frozen=True)
 class PlantCfg:
     substeps: int = _f(10, lo=10, hi=1000, doc="integration substeps per control step")
-    kind: str = _f("direct", choices=("direct", "autopilot"),
+    kind: str = _f("direct", choices=("direct", "autopilot", "external"),
                    doc="direct: the plant applies u*(0|t) (the paper); autopilot: the setpoint "
                        "x̂*(1|t) flies through the bridge, MAVLink and emulated autopilots "
-                       "(JSBSim)")
+                       "(JSBSim); external: through the bridge to vehicles the project does "
+                       "not simulate (SITL or real autopilots; the [external] section)")
+
+
+END_ACTIONS = ("none", "land", "hold")  # asked of every vehicle when the run ends
+
+
+@dataclass(frozen=True)
+class ExternalCfg(Checked):
+    """The external plant (`plant.kind = "external"`): vehicles the project does not simulate,
+    flown by the bridge on the realtime clock. The sim keeps the boat and a virtual deck
+    (world z = 0) ``deck_height_m`` above the vehicles' home ground; each vehicle's local
+    frame is its home, placed in the world frame by ``sitl_json`` or ``origins_m``."""
+
+    SECTION = "external"
+
+    sitl_json: str = _f("", doc="the listing `rdv sitl` wrote (sitl.json): each follower's "
+                                "vehicle URL and home; empty: bridge.vehicles or "
+                                "bridge.base_port, homes from origins_m")
+    origins_m: list = _f([], doc="each follower's home (local origin) in the world frame, "
+                                 "[[east, north], ...] m; empty: from sitl_json, else the "
+                                 "followers' start positions (where rdv sitl puts them)")
+    deck_height_m: float = _f(5.0, lo=0.0, hi=100.0,
+                              doc="the virtual deck's height above the vehicles' home ground, "
+                                  "m (world z = 0 is this high in each local frame)")
+    start_tol_m: float = _f(0.3, lo=0.01, hi=10.0,
+                            doc="a vehicle is at its start within this distance; the clock "
+                                "starts once every vehicle is, m")
+    end_action: str = _f("land", choices=("land", "hold"),
+                         doc="when the run ends (every follower riding the deck, or the "
+                             "steps out): LAND, or hold where they are (BRAKE)")
+    setpoint_lead_s: float = _f(0.17, lo=0.0, hi=0.5,
+                                doc="the bridge's lead_s: a follower's x̂*(1|t) is due at "
+                                    "(t+1) dt and reaches the bridge a solve after the tick, "
+                                    "about this long before, s")
+    telemetry_max_age_s: float = _f(0.5, lo=0.05, hi=10.0,
+                                    doc="the newest telemetry sample is flown on (by its "
+                                        "velocity) for at most this long, then held, s")
+
+    def check(self) -> None:
+        for i, o in enumerate(self.origins_m):
+            if not isinstance(o, list | tuple) or len(o) != 2 or not all(
+                    isinstance(v, int | float) and not isinstance(v, bool) for v in o):
+                raise ConfigError(f"external.origins_m[{i}]: {o!r} must be [east, north] m")
 
 
 # the MAVLink edge's vocabulary, as the bridge and autopilot sections allow it
@@ -337,6 +380,21 @@ class BridgeCfg(Checked):
     lockstep: bool = _f(False, doc="a lockstep simulator: every telemetry sample published, the "
                                    "setpoint's stamp in time_boot_ms, alive once every link "
                                    "streams (docs/BRIDGE.md)")
+    origins_enu_m: list = _f([], doc="each vehicle's local origin in the followers' world "
+                                     "frame, [[x, y, z], ...] ENU m: setpoints are sent minus "
+                                     "it, telemetry published plus it; empty: the same frame")
+    start_enu_m: list = _f([], doc="each vehicle's start, [[x, y, z], ...] ENU m (world "
+                                   "frame): flown to and held until its follower's setpoints "
+                                   "come; alive once every vehicle is there; empty: none")
+    start_tol_m: float = _f(0.3, lo=0.01, hi=10.0, doc="at its start within this distance, m")
+    lead_s: float = _f(0.0, lo=0.0, hi=0.5,
+                       doc="a setpoint's state is due this long after it arrives: each send "
+                           "moves it along its velocity and acceleration to the moment it is "
+                           "sent (an autopilot that propagates its target, as ArduCopter's "
+                           "GUIDED does, flies the plan on time); 0: sent as it came, s")
+    end_action: str = _f("none", choices=END_ACTIONS,
+                         doc="ardupilot/emulator: when the run ends (the world's last "
+                             "message, or the bridge stopped): LAND, hold (BRAKE) or nothing")
 
     def check(self) -> None:
         schemes = tuple(f"{s}:" for s in MAVLINK_SCHEMES)
@@ -353,6 +411,14 @@ class BridgeCfg(Checked):
                               "OFFBOARD when setpoints come at 2 Hz or less)")
         if self.profile == "px4" and self.stale_land_s > 0:
             raise ConfigError("bridge.stale_land_s must be 0 for px4 (COM_OBL_RC_ACT decides)")
+        for key in ("origins_enu_m", "start_enu_m"):
+            for i, v in enumerate(getattr(self, key)):
+                if not isinstance(v, list | tuple) or len(v) != 3 or not all(
+                        isinstance(c, int | float) and not isinstance(c, bool) for c in v):
+                    raise ConfigError(f"bridge.{key}[{i}]: {v!r} must be [x, y, z] m")
+        if self.profile == "px4" and self.end_action != "none":
+            raise ConfigError("bridge.end_action must be 'none' for px4 (its modes are "
+                              "PX4's to choose)")
         if self.profile == "px4" and self.stale_action in ("brake", "loiter"):
             raise ConfigError("bridge.stale_action must be 'auto' or 'none' for px4 (PX4's own "
                               "offboard-loss failsafe COM_OF_LOSS_T acts)")
@@ -417,6 +483,7 @@ class Config:
     runtime: RuntimeCfg = field(default_factory=RuntimeCfg)
     autopilot: AutopilotCfg = field(default_factory=AutopilotCfg)
     bridge: BridgeCfg = field(default_factory=BridgeCfg)
+    external: ExternalCfg = field(default_factory=ExternalCfg)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -511,6 +578,7 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"predictor.max_age: {cfg.predictor.max_age} is outside the allowed "
                           f"range [0, scenario.horizon={cfg.scenario.horizon}]")
     _validate_network(cfg)
+    _validate_external(cfg)
     per_step = cfg.scenario.dt * cfg.predictor.meas_rate
     if abs(per_step - round(per_step)) > 1e-9 or round(per_step) < 1 \
             or cfg.plant.substeps % round(per_step):
@@ -533,6 +601,22 @@ def validate(cfg: Config) -> None:
             v = item.get(k, 0)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ConfigError(f"{key}.{k}: expected an integer >= 0, got {v!r}")
+
+
+def _validate_external(cfg: Config) -> None:
+    """The external plant flies real vehicles: on the wall clock, through a bridge profile
+    that talks to a real autopilot, one home per follower."""
+    if cfg.plant.kind != "external":
+        return
+    if cfg.runtime.clock != "realtime":
+        raise ConfigError("plant.kind=external needs runtime.clock = \"realtime\" (the "
+                          "vehicles do not wait for a lockstep clock)")
+    if cfg.bridge.profile == "emulator":
+        raise ConfigError("plant.kind=external: bridge.profile must be \"ardupilot\" or "
+                          "\"px4\" (the emulator profile is the autopilot plant's)")
+    n, m = len(cfg.external.origins_m), cfg.scenario.followers
+    if n and n != m:
+        raise ConfigError(f"external.origins_m: {n} homes for scenario.followers = {m}")
 
 
 def _validate_rings(cfg: Config) -> None:
