@@ -55,7 +55,10 @@ SHORTHANDS: tuple[tuple[str, str, type], ...] = (
     ("--position-max-age-s", "position_max_age_s", float),
     ("--takeoff-min-m", "takeoff_min_m", float),
     ("--takeoff-timeout-s", "takeoff_timeout_s", float),
-    ("--prestream-s", "prestream_s", float))
+    ("--prestream-s", "prestream_s", float),
+    # the external plant's (docs/BRIDGE.md "The external plant")
+    ("--lead-s", "lead_s", float), ("--start-tol-m", "start_tol_m", float),
+    ("--end-action", "end_action", str))
 
 
 def _open_vehicles(settings: BridgeCfg, bus: Bus, run: str,
@@ -100,23 +103,29 @@ def _serve(settings: BridgeCfg, bus: Bus, run: str, vehicles: list[Vehicle],
             v.on_alive(up)
 
     subs.append(bus.watch_liveliness(wire.any_alive(run), on_alive))
-    if not settings.lockstep:
+    if settings.end_action != "none":
+        subs.append(bus.subscribe(wire.key_ack(run, wire.WORLD), _on_world_end(vehicles)))
+    # alive at once, or (lockstep, a start phase) once every link streams and every vehicle
+    # is at its start: a simulator's clock starts with the setpoint path complete
+    gated = settings.lockstep or bool(settings.start_enu_m)
+    if not gated:
         subs.append(bus.declare_token(wire.key_alive(run, wire.BRIDGE)))
     worker_stop = threading.Event()
     threads = [threading.Thread(target=v.serve, args=(worker_stop,), name=f"bridge-{v.agent}",
                                 daemon=True) for v in vehicles]
     for t in threads:
         t.start()
-    alive = not settings.lockstep
+    alive = not gated
     try:
         while not stop.wait(0.2 if alive else 0.02):
             if not all(t.is_alive() for t in threads):
                 log.error("a vehicle worker died; stopping the bridge")
                 break
-            if not alive and all(v.machine.streaming for v in vehicles):
+            if not alive and all(v.machine.streaming and v.at_start for v in vehicles):
                 subs.append(bus.declare_token(wire.key_alive(run, wire.BRIDGE)))
                 alive = True
-                log.info("bridge: every vehicle streams; alive")
+                log.info("bridge: every vehicle streams%s; alive",
+                         " at its start" if settings.start_enu_m else "")
     finally:
         worker_stop.set()
         for s in subs:
@@ -124,6 +133,24 @@ def _serve(settings: BridgeCfg, bus: Bus, run: str, vehicles: list[Vehicle],
         subs.clear()
         for t in threads:
             t.join(timeout=2.0)
+        for v in vehicles:  # stopped before the world's end came: the end action now
+            v.finish(time.monotonic())
+
+
+def _on_world_end(vehicles: list[Vehicle]):
+    """The callback of the world's StepAck (the run is over): every vehicle's end action."""
+    def on_ack(key: str, payload: bytes) -> None:
+        try:
+            msg = wire.decode_for_key(key, payload)
+        except wire.WireError as err:
+            log.debug("bridge: dropped a message on %s: %s", key, err)
+            return
+        if isinstance(msg, wire.StepAck):
+            log.info("bridge: the run is over (step %d): end action", msg.header.step)
+            for v in vehicles:
+                v.end_run()
+
+    return on_ack
 
 
 def run_bridge(settings: BridgeCfg, bus: Bus, run: str, agents: Sequence[str],

@@ -8,6 +8,7 @@ masks themselves are the MAVLink edge's (bridge/mavlink/).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -24,7 +25,10 @@ from bridge.mavlink.targets import (
     PositionTargetNED,
 )
 
-__all__ = ["ProfileError", "SetpointProfile", "setpoint_to_target", "type_mask"]
+__all__ = ["LEAD_SHIFT_MAX_S", "ProfileError", "SetpointProfile", "setpoint_at",
+           "setpoint_to_target", "type_mask"]
+
+LEAD_SHIFT_MAX_S = 0.5  # a setpoint is moved along its motion by at most this much time
 
 
 class ProfileError(ValueError):
@@ -76,6 +80,24 @@ class SetpointProfile:
     @property
     def mask(self) -> int:
         return type_mask(self.content, self.use_yaw)
+
+
+def setpoint_at(sp: wire.Setpoint, shift_s: float) -> wire.Setpoint:
+    """The setpoint moved ``shift_s`` along its own motion (constant acceleration): position
+    p + v s + a s^2 / 2, velocity v + a s; ``shift_s`` clipped to +-LEAD_SHIFT_MAX_S.
+
+    Why: an autopilot that propagates its target by the target's velocity and acceleration
+    (ArduCopter's GUIDED does, between two messages) and resets it to each message's position
+    flies a setpoint due later (x̂*(1|t), due one step after its step) that much early, and
+    every re-send of the same message resets the propagation: sent as the state of the moment
+    it is sent, the target is the plan's, on time."""
+    s = float(np.clip(shift_s, -LEAD_SHIFT_MAX_S, LEAD_SHIFT_MAX_S))
+    if s == 0.0:
+        return sp
+    acc = np.asarray(sp.acc_mps2, float)
+    vel = np.asarray(sp.vel_mps, float)
+    return dataclasses.replace(sp, pos_m=np.asarray(sp.pos_m, float) + vel * s + 0.5 * acc * s * s,
+                               vel_mps=vel + acc * s)
 
 
 def setpoint_to_target(sp: wire.Setpoint, profile: SetpointProfile,

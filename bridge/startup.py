@@ -399,6 +399,15 @@ class Startup:
         self._mode_request({"brake": "BRAKE", "loiter": "LOITER"}[act], "setpoints stale")
         return True
 
+    @property
+    def flown(self) -> bool:
+        """Has this machine armed the vehicle or streamed to it (so an end action is its)?"""
+        return self._started or self._armed_at is not None
+
+    def request_mode(self, mode: str, why: str) -> None:
+        """One request for an ArduCopter mode (the run's end: LAND or BRAKE)."""
+        self._mode_request(mode, why)
+
     def _mode_request(self, mode: str, why: str) -> None:
         """One DO_SET_MODE to an ArduCopter mode (not retried: the heartbeat shows it)."""
         log.warning("%s: %s, requesting %s", self.name, why, mode)

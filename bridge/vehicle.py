@@ -29,9 +29,11 @@ from agents import wire
 from agents.bus import Bus
 from agents.config import BridgeCfg
 from agents.wallclock import first_seq
+from bridge.frame_map import FrameMap
 from bridge.link import VehicleLink, VehicleStatus
 from bridge.mavlink.frames import NonFiniteError, telemetry_state
-from bridge.setpoints import SetpointProfile, setpoint_to_target
+from bridge.setpoints import SetpointProfile, setpoint_at, setpoint_to_target
+from bridge.start_phase import StartPhase
 from bridge.startup import Startup
 
 log = logging.getLogger(__name__)
@@ -81,6 +83,12 @@ class Vehicle:
         self.profile = SetpointProfile.of(settings)
         self.status = VehicleStatus(settings.profile)
         self.machine = Startup(link, self.status, settings, name=f"{agent}/sysid{index + 1}")
+        # the vehicle's local frame in the world's, its start phase, the run's end
+        self.frame = FrameMap.of(settings.origins_enu_m, index)
+        self.start = StartPhase(agent, np.asarray(settings.start_enu_m[index], float),
+                                settings.start_tol_m) if settings.start_enu_m else None
+        self._end_asked = False  # the run is over: set on Zenoh's thread, acted on by serve
+        self.ended_at: float | None = None
         self.rejects = wire.RejectCounter()
         self._seq = wire.SeqGuard()
         self._lock = threading.Lock()
@@ -156,6 +164,43 @@ class Vehicle:
             new, self._new = self._new, False
             return self._latest, self._arrival, new
 
+    @property
+    def at_start(self) -> bool:
+        """At its start (latched), or it has none."""
+        return self.start is None or self.start.reached
+
+    def end_run(self) -> None:
+        """The run is over (the world said so): the worker stops streaming and asks for the
+        end action once (Zenoh's thread: only a flag and a wake-up here)."""
+        self._end_asked = True
+        with contextlib.suppress(OSError):
+            self._wake_w.send(b"\0")
+
+    def _current(self, now: float) -> tuple[wire.Setpoint | None, float, bool]:
+        """What the worker streams: nothing once the run ended; the start while the start
+        phase runs; else the follower's latest setpoint (its arrival, whether it is new)."""
+        sp, arrival, new = self._take()
+        if self.ended_at is not None:
+            return None, -math.inf, False
+        if self.start is not None and self.start.active:
+            if sp is None:
+                return self.start.setpoint(now), now, False
+            self.start.follower_began()
+            log.info("%s: its follower's setpoints take over from the start phase", self.agent)
+        return sp, arrival, new
+
+    def finish(self, now: float) -> bool:
+        """The run's end action (``bridge.end_action``), once, if the vehicle was flown;
+        True when it was asked for now."""
+        act = self.s.end_action
+        if self.ended_at is not None or act == "none":
+            return False
+        self.ended_at = now
+        if not self.machine.flown:
+            return False
+        self.machine.request_mode({"land": "LAND", "hold": "BRAKE"}[act], "the run is over")
+        return True
+
     # -- worker thread
     def serve(self, stop: threading.Event) -> None:
         period = 1.0 / self.s.rate_hz
@@ -178,20 +223,24 @@ class Vehicle:
                         next_hb = now + hb_period
                 for msg in self.link.recv_all():
                     self._handle(msg, now)
-                sp, arrival, new = self._take()
+                if self._end_asked:
+                    self.finish(now)
+                sp, arrival, new = self._current(now)
                 pending_new = pending_new or new
                 fresh = sp is not None and now - arrival <= self.s.stale_s
-                if was_fresh and not fresh:
+                if was_fresh and not fresh and self.ended_at is None:
                     self.stale_events += 1
                     log.warning("%s: setpoints stale (%.2f s old): streaming stopped",
                                 self.agent, now - arrival)
                     self.machine.on_stale(now)
                 was_fresh = fresh
-                self.machine.poll(now, float(sp.pos_m[2]) if fresh and sp is not None else None)
+                # the takeoff height is the vehicle's own (its local frame)
+                self.machine.poll(now, float(self.frame.to_local(sp.pos_m)[2])
+                                  if fresh and sp is not None else None)
                 if not self.machine.streaming:
                     pending_new = False  # absorbed: sent (late) only as the latest value
                 elif fresh and sp is not None and (pending_new or now >= next_send):
-                    self._send(sp, now, arrival if pending_new else None)
+                    self._send(sp, now, arrival if pending_new else None, arrival)
                     next_send = now + period if pending_new else next_send + period
                     if next_send <= now:
                         next_send = now + period
@@ -224,12 +273,17 @@ class Vehicle:
                     while self._wake_r.recv(4096):
                         pass
 
-    def _send(self, sp: wire.Setpoint, now: float, arrival: float | None) -> None:
+    def _send(self, sp: wire.Setpoint, now: float, arrival: float | None,
+              arrival_of: float | None = None) -> None:
+        """Send ``sp`` now (``arrival``: when it came, if it is new; ``arrival_of``: when it
+        came in any case, for ``lead_s``)."""
         # lockstep: time_boot_ms carries the setpoint's stamp (the simulated time it is due),
         # so the simulator can tell that this step's target has reached the autopilot
         ms = (round(sp.header.stamp * 1000) if self.s.lockstep
               else int((now - self._t0) * 1000))
-        target = setpoint_to_target(sp, self.profile, ms)
+        if self.s.lead_s > 0 and arrival_of is not None:  # the plan's state of this moment
+            sp = setpoint_at(sp, now - (arrival_of + self.s.lead_s))
+        target = setpoint_to_target(self.frame.setpoint_to_local(sp), self.profile, ms)
         self.link.send_target(target)
         sent = time.monotonic()
         self.last_send_at = sent
@@ -265,7 +319,10 @@ class Vehicle:
                 now - self.last_telemetry < 0.999 / self.s.telemetry_hz:
             return  # lockstep: every sample (the agents step on the step boundary's one)
         try:
-            state = telemetry_state(st.pos_ned, st.vel_ned, st.att_ned)
+            state = self.frame.state_to_world(telemetry_state(st.pos_ned, st.vel_ned,
+                                                              st.att_ned))
+            if self.start is not None:
+                self.start.observe(state[:3], state[3:6], now)
             header = wire.Header(wire.BRIDGE, self.tseq.next(), self.forwarded_step,
                                  float(time.monotonic()))
             payload = wire.encode(wire.Telemetry(header, state, int(st.armed), st.mode,
@@ -310,6 +367,13 @@ class Vehicle:
             else now - self.status.last_heartbeat,
             "errors": self.errors, "link_dead": self.link.dead,
             "controller_lost": self.controller_lost,
+            "origin_enu_m": list(self.frame.origin),
+            "start_reached_s": None if self.start is None or self.start.reached_at is None
+            else self.start.reached_at - self._t0,
+            "start_error_m": None if self.start is None else self.start.error_m,
+            "ended_s": None if self.ended_at is None else self.ended_at - self._t0,
+            "streaming_s": next((t - self._t0 for t, s in self.machine.transitions
+                                 if s == "STREAMING"), None),
             "lost_to_last_send_ms": None if self.lost_at is None or self.last_send_at is None
             else (self.last_send_at - self.lost_at) * 1e3,
         }
