@@ -315,7 +315,8 @@ class FollowerAgent:
                          lam=np.asarray(deck.lam_max, float).copy(),
                          predicted=np.ones(self.N + 1, bool), age=None)
         t_gone, last = self._gone_plan.get(name, (t, None))
-        if self.cfg.plant.kind == "autopilot" and last is not None and last.kind == "follower":
+        if self.cfg.plant.kind in ("autopilot", "external") and last is not None \
+                and last.kind == "follower":
             return self._failsafe_track(pred, t - t_gone, np.asarray(last.states)[1, :3])
         x0 = np.zeros(models.Q_NX)
         x0[models.QPOS], x0[models.QVEL] = pred.pos[0], pred.vel[0]

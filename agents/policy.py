@@ -2,7 +2,9 @@
 agent daemon: how its measurements are fused (each target's samples in time order, none fused
 twice), the state a step starts from under the autopilot plant (the attitude is the MPC's own),
 and what goes to the vehicle afterwards (the setpoint x̂*(1|t), withheld after too many
-fallbacks in a row so that the autopilot's own failsafe acts). Pure: no I/O, no clocks.
+fallbacks in a row so that the autopilot's own failsafe acts; on the external plant, once
+landed, the deck's own motion, so that a vehicle over a virtual deck rides it). Pure: no
+I/O, no clocks.
 """
 
 from __future__ import annotations
@@ -92,10 +94,11 @@ class Decision:
     u_plan: np.ndarray  # (K, 4), row 0 is u
     landed: bool
     withhold: bool  # on the fallback ladder's last rung: no setpoints
+    rides: bool = False  # landed on a virtual deck: its setpoints ride the deck
 
     @property
     def sends_setpoint(self) -> bool:
-        return not self.landed and not self.withhold
+        return (not self.landed or self.rides) and not self.withhold
 
 
 class FollowerPolicy:
@@ -104,9 +107,13 @@ class FollowerPolicy:
     inner loops fly the feed-forward their own way, so the measured angles would feed back an
     attitude the model never commanded."""
 
-    def __init__(self, agent: FollowerAgent, cfg: Config, attitude_from_plan: bool) -> None:
+    def __init__(self, agent: FollowerAgent, cfg: Config, attitude_from_plan: bool,
+                 ride_deck: bool = False) -> None:
+        """``ride_deck``: the external plant, whose deck is virtual: nothing carries a landed
+        vehicle, so its setpoints go on, the deck's motion at its touchdown offset."""
         self.agent = agent
         self.attitude_from_plan = attitude_from_plan
+        self.ride_deck = ride_deck
         self.max_fallback_steps = cfg.solver.max_fallback_steps
         self.measurements = MeasurementFeed()
         self.att_plan: np.ndarray | None = None  # [phi, theta, psi] of x̂*(1|t-1)
@@ -142,8 +149,15 @@ class FollowerPolicy:
             log.warning("%s: step %d: %d fallbacks in a row; setpoints withheld so that the "
                         "autopilot's failsafe acts", self.agent.name, t, limit)
         self.withheld += int(withhold and not landed)
-        return Decision(out, u, u_plan, landed, withhold)
+        return Decision(out, u, u_plan, landed, withhold, landed and self.ride_deck)
 
     def setpoint(self, d: Decision) -> SetpointFields:
-        """The bridge's reference of a step that sends one: x̂*(1|t), due at t+1."""
+        """The bridge's reference of a step that sends one: x̂*(1|t), due at t+1; once
+        landed on a virtual deck, the deck's point of x̂*(1|t) (its touchdown offset on the
+        platform estimate) with the deck's velocity and no acceleration (the landed plan has
+        no inputs)."""
+        if d.landed:
+            x1 = d.out.plan[1]
+            return (x1[QPOS].copy(), x1[QVEL].copy(), np.zeros(3),
+                    float(self.att_plan[2]) if self.att_plan is not None else 0.0)
         return setpoint_of(d.out.plan, d.u_plan, self.agent.ocp.quad)

@@ -114,7 +114,11 @@ class AgentDaemon:
             names = self.gate.names
             self.agent = FollowerAgent(cfg, name, landing_spots(cfg)[names.index(name)],
                                        [m for m in names if m != name])
-            self.policy = FollowerPolicy(self.agent, cfg, attitude_from_plan=self._autopilot)
+            # external: the vehicles' attitude is their autopilots' too, and the deck virtual
+            external = cfg.plant.kind == "external"
+            self.policy = FollowerPolicy(self.agent, cfg,
+                                         attitude_from_plan=self._autopilot or external,
+                                         ride_deck=external)
             if cfg.solver.codegen:
                 # compiled on first use: that takes a minute for a large fleet's full
                 # problem, which must happen before the run starts, not inside a step's

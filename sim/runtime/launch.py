@@ -91,13 +91,31 @@ def _bridge_cmd(cfg: Config, config_args: list[str], run: str, port: int, base: 
              "lockstep": "true", "telemetry_hz": cfg.autopilot.telemetry_hz}
     if key_file is not None:
         plant["signing_key_file"] = json.dumps(str(key_file))
+    return _bridge_argv(cfg, config_args, [f"bridge.{k}={v}" for k, v in plant.items()],
+                        run, port, work)
+
+
+def _bridge_argv(cfg: Config, config_args: list[str], sets: list[str], run: str, port: int,
+                 work: Path) -> list[str]:
+    """`rdv bridge` on the run's config with the plant's ``sets`` (bridge.KEY=VALUE)."""
     cmd = [sys.executable, "-m", "sim.cli", "bridge", *config_args,
-           *(a for k, v in plant.items() for a in ("--set", f"bridge.{k}={v}")),
+           *(a for item in sets for a in ("--set", item)),
            "--run-id", run, "--router-port", str(port),
            "--followers", str(cfg.scenario.followers), "--stats", str(work / "bridge.json")]
     if cfg.runtime.secure:
         cmd += ["--pki", str(work / "pki")]
     return cmd
+
+
+def _external_bridge_cmd(cfg: Config, config_args: list[str], run: str, port: int,
+                         work: Path) -> list[str]:
+    """`rdv bridge` for the external plant: the run's config (its bridge section names the
+    profile and the vehicles, or `external.sitl_json` does), with each vehicle's frame map,
+    its start (the start phase) and the run's end action."""
+    from sim.runtime.external import bridge_overrides, external_vehicles
+
+    return _bridge_argv(cfg, config_args, bridge_overrides(cfg, external_vehicles(cfg)), run,
+                        port, work)
 
 
 _PACKAGES = ("agents", "sim", "bridge")  # what every process of a run imports
@@ -161,7 +179,7 @@ class Supervisor:
         # the sim resumes from its checkpoint (direct plant: the autopilots' JSBSim state is
         # not checkpointed)
         self.restarts = dict.fromkeys([*names, *([wire.SHAPER] if cfg.runtime.shaper else []),
-                                       *([] if cfg.plant.kind == "autopilot" else ["sim"])], 0)
+                                       *([] if cfg.plant.kind != "direct" else ["sim"])], 0)
 
     def _popen(self, label: str, cmd: list[str], mode: str) -> None:
         logf = open(self.work / f"{label}.log", mode)  # noqa: SIM115 (closed by close())
@@ -299,6 +317,9 @@ def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 60
         key_file = write_signing_key(work / KEY_FILE) if cfg.autopilot.signing else None
         (work / "bridge.json").unlink(missing_ok=True)
         bridge = _bridge_cmd(cfg, config_args, run, port, base, work, key_file)
+    elif cfg.plant.kind == "external":  # the outside vehicles, flown by the bridge
+        (work / "bridge.json").unlink(missing_ok=True)
+        bridge = _external_bridge_cmd(cfg, config_args, run, port, work)
     cmds = {role[-1]: _cmd(role, config_args + extra, run, port, work) for role in roles}
     if bridge is not None:
         cmds[wire.BRIDGE] = bridge

@@ -186,6 +186,33 @@ def _runtime_report(cfg: Config, sim: dict, work: Path, shaper: dict) -> dict:
     out["resent"] = _resent(work, agents, sim, shaper)
     if cfg.plant.kind == "autopilot":
         out["autopilot"] = _autopilot_report(cfg, work)
+    if cfg.plant.kind == "external":
+        out["external"] = _external_report(cfg, work)
+    return out
+
+
+#: what metrics.json keeps of the bridge's account of each outside vehicle
+_EXTERNAL_KEYS = ("url", "state", "transitions", "mode", "armed", "streaming_s",
+                  "start_reached_s", "start_error_m", "ended_s", "origin_enu_m",
+                  "setpoints_forwarded", "telemetry_published", "stale_events",
+                  "stale_requests", "backoffs", "refusal", "latency_ms")
+
+
+def _external_report(cfg: Config, work: Path) -> dict:
+    """The outside vehicles of an external-plant run: the bridge's account of each (when it
+    streamed, reached its start, was sent the end) and the telemetry the sim flew on."""
+    ej = work / "external.json"
+    tel = json.loads(ej.read_text()) if ej.exists() else {}
+    bj = work / "bridge.json"
+    bridge = json.loads(bj.read_text()) if bj.exists() else {}
+    out: dict = {"deck_height_m": cfg.external.deck_height_m,
+                 "end_action": cfg.external.end_action, "bridge_stats": bool(bridge),
+                 "sample_age_ms": tel.get("sample_age_ms"), "missing": tel.get("missing", []),
+                 "vehicles": {}}
+    for n, v in bridge.get("vehicles", {}).items():
+        row = {k: v.get(k) for k in _EXTERNAL_KEYS}
+        row["telemetry_samples"] = tel.get("vehicles", {}).get(n, {}).get("samples")
+        out["vehicles"][n] = row
     return out
 
 

@@ -139,7 +139,11 @@ class WorldPublisher:
 
 def _make_world(cfg: Config, out_dir: Path) -> World:
     """The world of the run's plant: the autopilot plant's fleet on the configured ports,
-    signed if asked; else the direct plant."""
+    signed if asked; the external plant's boat and deck; else the direct plant."""
+    if cfg.plant.kind == "external":
+        from sim.world.external_plant import ExternalWorld
+
+        return ExternalWorld(cfg, world_stream(cfg.scenario.seed))
     if cfg.plant.kind != "autopilot":
         return World(cfg, world_stream(cfg.scenario.seed))
     from bridge.mavlink.signing import KEY_FILE, load_signing_key
@@ -164,6 +168,9 @@ class SimDaemon:
         self.names = follower_names(sc.followers)
         self.agents = [LEADER, *self.names]
         self.autopilot = cfg.plant.kind == "autopilot"
+        # autopilot or external: vehicles flown through the bridge, not stepped by a model
+        self.flown = cfg.plant.kind != "direct"
+        self.external = cfg.plant.kind == "external"
         self.realtime = rt.clock == "realtime"
         self.world = _make_world(cfg, out_dir)
         # the sim is the clock: no genuine input is of a step past the one it collects
@@ -171,12 +178,16 @@ class SimDaemon:
         self.subs: list[Any] = [bus.subscribe(wire.any_input(run), self.inbox)]
         self.alive, watch = watch_alive(bus, run, self.inbox)
         self.subs.append(watch)
+        if self.external:  # the followers' truth: their vehicles' telemetry
+            from sim.runtime.external import TelemetryFeed
+
+            self.subs.append(TelemetryFeed(bus, run, self.world))
         self.pub = WorldPublisher(bus, run, sc.dt, self.names, sc.horizon)
         self.token = bus.declare_token(wire.key_alive(run, wire.WORLD))
         self.att = Attendance(self.names, self.realtime)
         self.rec = SimRecord(self.world.x, self.world.xl, self.world.platform_centre())
         self.need = set(self.agents) | ({wire.SHAPER} if rt.shaper else set()) \
-            | ({wire.BRIDGE} if self.autopilot else set())
+            | ({wire.BRIDGE} if self.flown else set())
         self.ckpt = out_dir / CHECKPOINT
 
     def run(self) -> int:
@@ -188,7 +199,7 @@ class SimDaemon:
             self._wait_up()
             meas, landed, t_start = self._begin()
             self._loop(meas, landed, t_start)
-            if not self.autopilot:
+            if not self.flown:
                 self.ckpt.unlink(missing_ok=True)  # the run is over: nothing to resume
         except AgentTimeoutError as exc:
             ended, rc = str(exc), EXIT_ABORTED
@@ -203,9 +214,9 @@ class SimDaemon:
                 for s in self.subs:
                     s.undeclare()
                 self.token.undeclare()
-                if self.autopilot:
+                if self.flown:
                     self.out_dir.mkdir(parents=True, exist_ok=True)
-                    self.world.write(self.out_dir / "autopilot.json")
+                    self.world.write(self.out_dir / f"{self.cfg.plant.kind}.json")
                     self.world.close()
                 self._write(ended)
         return rc
@@ -221,7 +232,7 @@ class SimDaemon:
         """Until every process of the run is up; the bridge is once its links stream, so
         the autopilots are answered meanwhile."""
         up_s = max(self.timeout_s, STARTUP_S)
-        if not self.autopilot:
+        if not self.flown:
             wait_for(lambda: self.need <= self.alive, up_s, "every process to come up")
             return
         end_up = time.monotonic() + up_s
@@ -235,8 +246,11 @@ class SimDaemon:
     def _begin(self) -> tuple[Measurements, np.ndarray, int]:
         """The first step's measurements, who has landed and the first step: the run's start,
         or (a restarted sim) on from the last step its killed life completed."""
-        resume = None if self.autopilot else load_checkpoint(self.ckpt, self.run_id)
+        resume = None if self.flown else load_checkpoint(self.ckpt, self.run_id)
         if resume is None:
+            if self.external:  # the vehicles are at their starts: the record begins there
+                self.world.sync()
+                self.rec = SimRecord(self.world.x, self.world.xl, self.world.platform_centre())
             meas = self.world.warmup_measurements(self.names)
             meas.extend(self.world.measure(self.names))
             return meas, np.zeros(len(self.names), bool), 0
@@ -263,7 +277,7 @@ class SimDaemon:
             meas = self._step(t, tick_at, meas, landed)
             if self.realtime and t == 0:
                 t0 = time.monotonic() - sc.dt  # tick 1 now, then every dt
-            if not self.autopilot:  # what a restarted sim goes on from
+            if not self.flown:  # what a restarted sim goes on from
                 save_checkpoint(self.ckpt, {
                     "run": self.run_id, "t_next": self.rec.steps, "world": self.world,
                     "meas": meas, "landed": landed, "sent": self.pub.sent,
@@ -278,8 +292,8 @@ class SimDaemon:
         """Step t: tick, the agents' inputs, the world advanced; the step's measurements."""
         world, att, names = self.world, self.att, self.names
         self.inbox.ledger.advance(t)  # before its tick: the inputs of t may come from now on
-        if self.autopilot:
-            world.report()  # the vehicles' telemetry of this step boundary
+        if self.flown:
+            world.report(tick_at)  # the vehicles' telemetry of this step boundary
             att.bridge_check(t, self.alive)
         self.pub.tick(t, meas, world)
         inputs, arrived, end = self._collect(t, tick_at)

@@ -86,8 +86,9 @@ class AutopilotWorld(World):
             for v in self.fleet.vehicles:
                 v.beat()
 
-    def report(self) -> None:
-        """The telemetry sample of this step boundary, from every vehicle."""
+    def report(self, _tick_at: float | None = None) -> None:
+        """The telemetry sample of this step boundary, from every vehicle (its simulated
+        clock is the boundary's: the tick's wall time is not needed)."""
         self.fleet.poll()
         self.fleet.report_now()
 
