@@ -25,10 +25,16 @@ from bridge.sitl import (
 )
 from sim.cli.args import add_config_args, load
 
-__all__ = ["FAILSAFE_PARAMS", "add_commands", "cmd_sitl"]
+__all__ = ["FAILSAFE_PARAMS", "TRACKING_PARAMS", "add_commands", "cmd_sitl"]
 
 #: docs/BRIDGE.md: a dead bridge ends in RTL, also from BRAKE (FS_OPTIONS bit 4 cleared)
 FAILSAFE_PARAMS = {"FS_GCS_ENABLE": 1.0, "FS_OPTIONS": 0.0}
+#: GUIDED's target shaping with limits just outside the followers' model (tilts of 0.5 rad,
+#: descents at 3 m/s): ArduCopter's defaults (2.5 m/s^2, 1.5 m/s down, jerk 5 m/s^3) turn
+#: every planned manoeuvre into a lag the plan does not know of (docs/BRIDGE.md)
+TRACKING_PARAMS = {"WPNAV_ACCEL": 800.0, "WPNAV_SPEED": 600.0, "WPNAV_SPEED_DN": 350.0,
+                   "WPNAV_SPEED_UP": 300.0, "WPNAV_ACCEL_Z": 500.0, "ANGLE_MAX": 4500.0,
+                   "PSC_JERK_XY": 20.0, "PSC_JERK_Z": 20.0}
 
 
 def _home(text: str | None) -> tuple[float, float, float, float]:
@@ -44,8 +50,8 @@ def _home(text: str | None) -> tuple[float, float, float, float]:
     return vals  # type: ignore[return-value]
 
 
-def _params(items: list[str], failsafe: bool) -> dict[str, float]:
-    out = dict(FAILSAFE_PARAMS) if failsafe else {}
+def _params(items: list[str], failsafe: bool, tracking: bool = True) -> dict[str, float]:
+    out = {**(FAILSAFE_PARAMS if failsafe else {}), **(TRACKING_PARAMS if tracking else {})}
     for item in items:
         name, sep, value = item.partition("=")
         try:
@@ -72,7 +78,7 @@ def _start_all(args: argparse.Namespace) -> tuple[list[SitlInstance], list[dict]
     elif not instances_free(first, m):
         raise ValueError(f"--first-instance {first}: instances {first}..{first + m - 1} "
                          "must be within 0..99 and their ports free")
-    params = _params(args.param, not args.no_failsafe)
+    params = _params(args.param, not args.no_failsafe, not args.no_tracking)
     sitls: list[SitlInstance] = []
     info: list[dict] = []
     try:
@@ -83,7 +89,10 @@ def _start_all(args: argparse.Namespace) -> tuple[list[SitlInstance], list[dict]
             wait_listening(s)
             info.append({"agent": f"f{i + 1}", "instance": s.instance, "sysid": i + 1,
                          "url": s.url, "pid": s.pid, "dir": str(s.directory),
-                         "home": list(homes[i]), "start_enu_m": [float(v) for v in starts[i]]})
+                         "home": list(homes[i]), "start_enu_m": [float(v) for v in starts[i]],
+                         # its home (local origin) in the scenario's world frame: the
+                         # external plant's frame map (external.sitl_json)
+                         "origin_enu_m": [float(starts[i][0]), float(starts[i][1]), 0.0]})
     except BaseException:
         for s in sitls:
             stop_sitl(s)
@@ -119,8 +128,9 @@ def cmd_sitl(args: argparse.Namespace) -> int:
         print(f"{len(sitls)} SITL instances (pids {', '.join(str(s.pid) for s in sitls)}), "
               f"listed in {out}; each boots when the bridge connects (EKF ready ≈ 41 s).\n"
               f"bridge: rdv bridge {args.config or ''} --profile ardupilot --scheme tcp "
-              f"--base-port {base} --followers {len(sitls)} --run-id R --router-port P",
-              flush=True)
+              f"--base-port {base} --followers {len(sitls)} --run-id R --router-port P\n"
+              f"or the whole run: rdv run CONFIG --set plant.kind=\"external\" "
+              f"--set external.sitl_json=\"{out}\" (config/external.toml)", flush=True)
         why = _serve(sitls, stop, args.max_s)
         print(f"rdv sitl: {why}; stopping", flush=True)
     finally:
@@ -149,6 +159,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                    help="an extra parameter default for every instance")
     p.add_argument("--no-failsafe", action="store_true",
                    help="without FS_GCS_ENABLE=1, FS_OPTIONS=0 (docs/BRIDGE.md)")
+    p.add_argument("--no-tracking", action="store_true",
+                   help="without the GUIDED limits that let ArduCopter fly the followers' "
+                   "model (WPNAV_ACCEL=800 ...; docs/BRIDGE.md)")
     p.add_argument("--max-s", type=float, default=0.0,
                    help="stop after this many seconds (0: until SIGINT/SIGTERM)")
     p.set_defaults(func=cmd_sitl)

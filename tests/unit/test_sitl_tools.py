@@ -12,7 +12,7 @@ import pytest
 from agents.config import load_config
 from agents.rendezvous import start_positions
 from bridge.sitl import DEFAULT_HOME, homes_at, instance_ports, instances_free, start_sitl
-from sim.cli.sitl import FAILSAFE_PARAMS, _home, _params
+from sim.cli.sitl import FAILSAFE_PARAMS, TRACKING_PARAMS, _home, _params
 
 
 def test_homes_sit_on_the_start_circle_about_the_reference() -> None:
@@ -41,7 +41,8 @@ def test_bad_input_names_what_is_wrong(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="LAT,LON,ALT_M,HEADING_DEG"):
         _home("1,2,3")
     assert _home(None) == DEFAULT_HOME
-    assert _params(["SIM_SPEEDUP=1"], True) == {**FAILSAFE_PARAMS, "SIM_SPEEDUP": 1.0}
+    assert _params(["SIM_SPEEDUP=1"], True, False) == {**FAILSAFE_PARAMS, "SIM_SPEEDUP": 1.0}
+    assert _params([], False) == TRACKING_PARAMS  # the GUIDED limits by default
     with pytest.raises(ValueError, match="NAME=NUMBER"):
         _params(["FS_GCS_ENABLE"], False)
     with pytest.raises(ValueError, match="NAME=NUMBER"):
