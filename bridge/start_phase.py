@@ -34,6 +34,7 @@ class StartPhase:
         self.active = True  # until the follower's first setpoint
         self.reached_at: float | None = None
         self.error_m: float | None = None  # distance to the start at the latest sample
+        self.reached_error_m: float | None = None  # ... when it was first there
 
     @property
     def reached(self) -> bool:
@@ -53,7 +54,7 @@ class StartPhase:
         self.error_m = float(np.linalg.norm(np.asarray(pos, float) - self.target))
         slow = float(np.linalg.norm(vel)) <= SETTLED_MPS
         if self.reached_at is None and self.error_m <= self.tol_m and slow:
-            self.reached_at = now
+            self.reached_at, self.reached_error_m = now, self.error_m
         return self.reached
 
     def follower_began(self) -> None:

@@ -370,7 +370,7 @@ class Vehicle:
             "origin_enu_m": list(self.frame.origin),
             "start_reached_s": None if self.start is None or self.start.reached_at is None
             else self.start.reached_at - self._t0,
-            "start_error_m": None if self.start is None else self.start.error_m,
+            "start_error_m": None if self.start is None else self.start.reached_error_m,
             "ended_s": None if self.ended_at is None else self.ended_at - self._t0,
             "streaming_s": next((t - self._t0 for t, s in self.machine.transitions
                                  if s == "STREAMING"), None),
