@@ -1,10 +1,11 @@
 """What tests in several folders share: a MAVLink ground station of the tests' own (a pymavlink
 client, its heartbeat and position targets), a run of the autopilot plant through processes
-with its metrics, the OCP's constraint points of a plan, and a bus that records every key its
-daemon uses."""
+with its metrics, the OCP's constraint points of a plan, a bus that records every key its
+daemon uses, and the SITL binary the environment names."""
 
 from __future__ import annotations
 
+import os
 import threading
 from collections.abc import Iterable
 from pathlib import Path
@@ -27,6 +28,17 @@ POS_YAW_MASK = 0x09F8  # position + yaw
 VEL_MASK = 0x0DC7  # velocity only
 BIND_TOL = 0.02  # m: a constraint within this of its radius counts as binding
 AUTOPILOT_CONFIG = Path(__file__).resolve().parents[1] / "config" / "autopilot.toml"
+
+
+def arducopter_binary() -> Path:
+    """The ArduCopter SITL binary ``RDV_ARDUCOPTER`` names; the test is skipped without one."""
+    path = os.environ.get("RDV_ARDUCOPTER", "")
+    if not path:
+        pytest.skip("RDV_ARDUCOPTER is not set (a SITL ArduCopter binary)")
+    binary = Path(path).resolve()
+    if not (binary.is_file() and os.access(binary, os.X_OK)):
+        pytest.skip(f"RDV_ARDUCOPTER={path} is not an executable file")
+    return binary
 
 
 def mavlink_client(port: int, key: bytes | None = None) -> Any:

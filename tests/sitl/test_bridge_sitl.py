@@ -10,7 +10,6 @@ dead follower are ``slow`` too.
 
 from __future__ import annotations
 
-import os
 import re
 import signal
 import subprocess
@@ -23,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from support import arducopter_binary as _binary
 
 from bridge.mavlink.connection import mavlink2, open_mavlink2
 from bridge.sitl import SitlInstance, free_instances, start_sitl, stop_sitl, wait_listening
@@ -34,16 +34,6 @@ FAILSAFE = {"FS_GCS_ENABLE": 1, "FS_OPTIONS": 0}
 GCS_TIMEOUT_S = 5.0  # FS_GCS_TIMEOUT's default
 RTL, LAND, BRAKE, GUIDED = 6, 9, 17, 4
 _TRANSITION = re.compile(r"^(\d+\.\d+) bridge\.startup f1/sysid1: (\w+) -> (\w+)")
-
-
-def _binary() -> Path:
-    path = os.environ.get("RDV_ARDUCOPTER", "")
-    if not path:
-        pytest.skip("RDV_ARDUCOPTER is not set (a SITL ArduCopter binary)")
-    binary = Path(path).resolve()
-    if not (binary.is_file() and os.access(binary, os.X_OK)):
-        pytest.skip(f"RDV_ARDUCOPTER={path} is not an executable file")
-    return binary
 
 
 @dataclass
