@@ -249,3 +249,43 @@ def test_a_landed_follower_rides_a_virtual_deck_only() -> None:
     assert np.allclose(acc, 0.0) and yaw == pytest.approx(0.4)
     _, d = _landed_decision(False, cfg)
     assert not d.sends_setpoint  # the other plants: the deck carries it
+
+
+# ---------------------------------------------------------------- launcher and record
+
+
+def test_the_launcher_starts_the_bridge_on_the_listing_with_frames_and_starts(
+        tmp_path: Path) -> None:
+    from sim.runtime.launch import _external_bridge_cmd
+
+    rows = [{"agent": f"f{i}", "url": f"tcp:127.0.0.1:{5960 + 10 * i}",
+             "start_enu_m": [0, 0, 10], "origin_enu_m": [i, -i, 0]} for i in (1, 2)]
+    (tmp_path / "sitl.json").write_text(json.dumps({"instances": rows}))
+    sets = ["--set", "scenario.followers=2", "--set",
+            f'external.sitl_json="{tmp_path / "sitl.json"}"']
+    cfg = load_config(EXTERNAL, [s for s in sets if s != "--set"])
+    cmd = _external_bridge_cmd(cfg, [str(EXTERNAL), *sets], "r1", 7447, tmp_path)
+    assert cmd[cmd.index("-m") + 2] == "bridge" and cmd[-1] == str(tmp_path / "bridge.json")
+    overrides = [cmd[i + 1] for i, a in enumerate(cmd) if a == "--set"]
+    got = load_config(EXTERNAL, overrides).bridge  # what the bridge process will load
+    assert got.profile == "ardupilot" and got.urls(2) == [r["url"] for r in rows]
+    assert np.allclose(got.origins_enu_m, [[1, -1, -3], [2, -2, -3]])
+    assert np.allclose(got.start_enu_m, start_positions(cfg), atol=1e-4)
+    assert (got.end_action, got.lead_s) == ("land", cfg.external.setpoint_lead_s)
+
+
+def test_metrics_report_each_outside_vehicle(tmp_path: Path) -> None:
+    from sim.runtime.merge import _external_report
+
+    (tmp_path / "bridge.json").write_text(json.dumps({"vehicles": {"f1": {
+        "url": "tcp:127.0.0.1:5960", "state": "STREAMING", "streaming_s": 49.3,
+        "start_reached_s": 50.2, "start_error_m": 0.17, "ended_s": 66.0,
+        "setpoints_forwarded": 700}}}))
+    (tmp_path / "external.json").write_text(json.dumps({
+        "vehicles": {"f1": {"samples": 1500}}, "sample_age_ms": {"median": 30.0}}))
+    rep = _external_report(_cfg(), tmp_path)
+    v = rep["vehicles"]["f1"]
+    assert (v["streaming_s"], v["start_reached_s"], v["ended_s"]) == (49.3, 50.2, 66.0)
+    assert v["telemetry_samples"] == 1500 and rep["sample_age_ms"] == {"median": 30.0}
+    assert rep["deck_height_m"] == 3.0 and rep["end_action"] == "land"
+    assert _external_report(_cfg(), tmp_path / "none")["vehicles"] == {}  # nothing left
