@@ -15,6 +15,7 @@ six (``slow``).
 from __future__ import annotations
 
 import json
+import resource
 import subprocess
 import sys
 import time
@@ -66,6 +67,12 @@ def _start_fleet(binary: Path, sets: list[str], where: Path,
     return sitls, listing
 
 
+def _children_cpu_s() -> float:
+    """CPU seconds of this process's reaped children and theirs (the run, the instances)."""
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
+
+
 def _fly(tmp_path: Path, sets: list[str], timeout_s: float,
          params: dict[str, float] | None = None) -> tuple[dict, float]:
     """The external run on a fresh fleet: its metrics and wall time."""
@@ -73,6 +80,7 @@ def _fly(tmp_path: Path, sets: list[str], timeout_s: float,
     sitls, listing = _start_fleet(binary, sets, tmp_path / "sitl", params)
     out = tmp_path / "run"
     t0 = time.monotonic()
+    cpu0 = _children_cpu_s()
     try:
         proc = subprocess.run(
             ["nice", "-n", "10", sys.executable, "-m", "sim.cli", "run", str(CONFIG),
@@ -84,7 +92,9 @@ def _fly(tmp_path: Path, sets: list[str], timeout_s: float,
         for s in sitls:
             stop_sitl(s)
     wall = time.monotonic() - t0
+    cpu = _children_cpu_s() - cpu0  # the run's processes and the instances, all reaped
     print(proc.stdout[-3000:], proc.stderr[-3000:])
+    print(f"CPU {cpu:.0f} s in {wall:.0f} s of wall time ({cpu / wall:.2f} cores)")
     metrics_file = out / "metrics.json"
     assert metrics_file.exists(), proc.stderr[-3000:]
     assert (out / "record.npz").exists()
