@@ -235,7 +235,8 @@ class ExternalCfg(Checked):
                                 "starts once every vehicle is, m")
     end_action: str = _f("land", choices=("land", "hold"),
                          doc="when the run ends (every follower riding the deck, or the "
-                             "steps out): LAND, or hold where they are (BRAKE)")
+                             "steps out): LAND, or hold where they are (BRAKE); px4: its "
+                             "offboard-loss failsafe decides")
     setpoint_lead_s: float = _f(0.17, lo=0.0, hi=0.5,
                                 doc="the bridge's lead_s: a follower's x̂*(1|t) is due at "
                                     "(t+1) dt and reaches the bridge a solve after the tick, "

@@ -82,12 +82,14 @@ def _toml_list(a: np.ndarray) -> str:
 
 def bridge_overrides(cfg: Config, fleet: ExternalVehicles) -> list[str]:
     """The bridge section's keys for an external run: the frame maps, the starts (the start
-    phase), the end action, and the URLs when a listing gives them."""
+    phase), the end action (none for PX4, whose offboard-loss failsafe decides), and the URLs
+    when a listing gives them."""
+    end = "none" if cfg.bridge.profile == "px4" else cfg.external.end_action
     out = [f"bridge.origins_enu_m={_toml_list(fleet.origins)}",
            f"bridge.start_enu_m={_toml_list(fleet.starts)}",
            f"bridge.start_tol_m={cfg.external.start_tol_m}",
            f"bridge.lead_s={cfg.external.setpoint_lead_s}",
-           f'bridge.end_action="{cfg.external.end_action}"']
+           f'bridge.end_action="{end}"']
     if fleet.urls is not None:
         out.append("bridge.vehicles=[" + ", ".join(json.dumps(u) for u in fleet.urls) + "]")
     return out
