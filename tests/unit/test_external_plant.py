@@ -188,7 +188,7 @@ def test_origins_default_to_the_start_circle_at_minus_the_deck_height() -> None:
     assert np.allclose(got.origins_enu_m, fleet.origins, atol=1e-4)
     assert np.allclose(got.start_enu_m, starts, atol=1e-4)
     assert got.end_action == "land"
-    px4 = _cfg('bridge.profile="px4"')
+    px4 = _cfg('bridge.profile="px4"', "bridge.stale_land_s=0")
     got = load_config(None, ['bridge.profile="px4"',
                              *bridge_overrides(px4, external_vehicles(px4))]).bridge
     assert got.end_action == "none"  # PX4's offboard-loss failsafe decides
