@@ -395,9 +395,12 @@ class ZenohBus:
         return self._add(self._session.declare_queryable(key, on_query))
 
     def get(self, key: str, payload: bytes | None = None, timeout_s: float = 2.0) -> list[bytes]:
-        """Every reply to a query on `key` (with `payload`), waiting at most `timeout_s`."""
+        """Every reply to a query on `key` (with `payload`), waiting at most `timeout_s`: not
+        consolidated, so that a second queryable on the key (a forger's, where the profile
+        lets anyone declare one) cannot hide the genuine answer."""
         self._check()
-        replies = self._session.get(validate_key(key), payload=payload, timeout=timeout_s)
+        replies = self._session.get(validate_key(key), payload=payload, timeout=timeout_s,
+                                    consolidation=self._z.ConsolidationMode.NONE)
         return [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
 
     def close(self) -> None:

@@ -92,7 +92,7 @@ class RecordingBus:
     def __init__(self, inner: Any) -> None:
         self.inner = inner
         self.used: dict[str, set[str]] = {k: set() for k in (
-            "put", "subscribe", "token", "watch", "queryable", "prepare")}
+            "put", "subscribe", "token", "watch", "queryable", "prepare", "get")}
         self.lock = threading.Lock()
 
     def _note(self, what: str, key: str) -> None:
@@ -126,6 +126,7 @@ class RecordingBus:
         return self.inner.declare_queryable(key, handler)
 
     def get(self, key, payload=None, timeout_s=2.0):
+        self._note("get", key)
         return self.inner.get(key, payload, timeout_s)
 
     def close(self) -> None:

@@ -29,6 +29,7 @@ from agents.runtime.inbox import STARTUP_S, AgentTimeoutError, Inbox, run_window
 from agents.runtime.liveness import Liveness
 from agents.runtime.publisher import Publisher, figure
 from agents.runtime.recorder import AgentRecord
+from agents.runtime.recovery import Asker, ask_after
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +66,7 @@ class AgentDaemon:
         self.gate = StepGate(cfg, name, self.live, self.use_telemetry)
         self.record = AgentRecord(name, out_dir, log_steps=not self.is_leader)
         self.pub = Publisher(bus, name)
+        self.asker = Asker(bus, run, self.inbox.recover)
         self.subs: list[Any] = []
         self.token: Any = None
         self.rejoined = False
@@ -89,6 +91,7 @@ class AgentDaemon:
             # the shaper's copies, or the published plans themselves (no shaper in between)
             subs.append(bus.subscribe(wire.links_to(run, name) if self._shaper
                                       else wire.any_traj(run), inbox))
+        subs.append(self.pub.kept.serve(bus, run, name))  # my last steps, to whoever asks
         # every agent: who is gone (its token lost after it was seen), and who came back
         subs.append(bus.watch_liveliness(wire.any_alive(run), self.live.on_alive))
         if self.use_telemetry:
@@ -142,6 +145,7 @@ class AgentDaemon:
 
     def _loop(self) -> None:
         last_msg = waiting_since = time.monotonic()  # when the inbox last handed over anything
+        resent_at = asked_at = stepped = last_msg
         gate = self.gate
         while True:
             try:
@@ -155,13 +159,20 @@ class AgentDaemon:
                                             f"{time.monotonic() - last_msg:.1f} s, waiting for "
                                             f"{what}") from exc
                 batch = []
-                if gate.idle():  # my step's input or plan may have been lost: both again
+                now = time.monotonic()
+                if gate.idle() and now - max(last_msg, resent_at) >= report_after(self.timeout_s):
+                    resent_at = now  # my step's input or plan may have been lost: both again
                     self._again()
             if self._take(batch):
                 return  # the world ended the run
             now = time.monotonic()
             gate.settle(now, last_msg)
             if not gate.ready_now(now):
+                late_since = gate.tick_seen if gate.tick is not None else stepped
+                if self._may_ask() and now - max(late_since, asked_at) >= ask_after(
+                        self.timeout_s):
+                    asked_at = now  # what the step (or the next tick) lacks: asked for
+                    self._ask()
                 if gate.tick is not None and now - waiting_since > report_after(self.timeout_s):
                     waiting_since = now  # what a stalled step is waiting for
                     log.warning("%s: step %d still waiting: %s", self.name, gate.tick,
@@ -171,6 +182,16 @@ class AgentDaemon:
                 continue
             waiting_since = time.monotonic()
             self._step(*gate.take())
+            stepped = time.monotonic()
+
+    def _may_ask(self) -> bool:
+        """Lockstep, once the run has begun: a late message of a step is asked for."""
+        gate = self.gate
+        return not gate.realtime and (gate.tick is not None or gate.last_step >= 0)
+
+    def _ask(self) -> None:
+        for process, since, keys in self.gate.asks(self.run_id):
+            self.asker.ask(process, since, keys)
 
     def _again(self) -> None:
         run, name = self.run_id, self.name
@@ -303,7 +324,8 @@ class AgentDaemon:
         policy = self.policy
         self.record.write(self.inbox.rejects, self.gate.skipped,
                           policy.withheld if policy else 0, self.live.gone_seen,
-                          self.inbox.refused(), self.resent)
+                          self.inbox.refused(), self.resent,
+                          {**self.asker.counts(), "answered": self.pub.kept.answered})
         if policy is not None and policy.measurements.duplicates:
             log.info("%s: %d measurements seen twice were not fused again", self.name,
                      policy.measurements.duplicates)

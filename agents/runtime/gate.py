@@ -29,6 +29,7 @@ from agents.config import Config
 from agents.follower import LEADER
 from agents.rendezvous import follower_names
 from agents.runtime.liveness import Liveness
+from agents.runtime.recovery import ask_after
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +50,8 @@ WAIT_REPORT_S = 10.0  # a step waited for this long is logged with what it lacks
 # which waits one for the inputs, is the one to end a stalled run and name who stalled
 IDLE_TIMEOUTS = 2
 # lockstep, after the shaper's or the router's (the sim's) life changed: a step that lacks
-# only plan copies the shaper counted, with nothing heard for this long, goes on without them
+# only plan copies the shaper counted, with nothing heard for this long since, goes on
+# without them
 COPIES_STALL_S = 2.0
 
 
@@ -198,7 +200,8 @@ class StepGate:
             self.tick = None
         if (not self.ready_now(now) and self.shaper and not self.realtime
                 and self.live.lives_changed and self.tick is not None
-                and self.tick in self.ready and now - last_msg > COPIES_STALL_S):
+                and self.tick in self.ready
+                and now - max(last_msg, self.live.changed_at) > COPIES_STALL_S):
             self._skip_lost_copies(now)
 
     def _skip_lost_copies(self, now: float) -> None:
@@ -236,6 +239,30 @@ class StepGate:
                 f"measurements {self._meas()}/{self.tick_meas}, copies "
                 f"{self._copies()}/{self.ready.get(t)}, rejoin t0 {self.rejoin_t0}, meas before "
                 f"{self.meas_before}, copies before {self.copies_before})")
+
+    def asks(self, run: str) -> list[tuple[str, int, list[str]]]:
+        """Whom to ask for what while a lockstep step waits, as (process, from step, keys):
+        between two steps the world's next tick or its end, within one what the step lacks
+        (the world's truth and measurements, the shaper's manifest and copies, or without a
+        shaper the plans it waits for)."""
+        me, world = self.name, wire.WORLD
+        mine = [wire.key_truth(run, me)] + ([] if self.is_leader else [wire.key_meas(run, me)])
+        t = self.tick
+        if t is None:
+            return [(world, self.last_step + 1, [wire.key_manifest(run, world), *mine,
+                                                  wire.key_ack(run, world)])]
+        out = []
+        if t not in self.truth or self._meas() < self.tick_meas:
+            out.append((world, t, mine))
+        if self.is_leader or self._lockstep_ready(t):
+            return out
+        if self.shaper:
+            return [*out, (wire.SHAPER, t, [wire.key_manifest(run, wire.SHAPER),
+                                            wire.links_to(run, me)])]
+        want = self.names[:self.order] if t == 0 else self.others
+        live = self.live
+        return out + [(a, max(t - 1, 0), [wire.key_traj(run, a)]) for a in want
+                      if a in live.alive and self.heard.get(a, -1) < max(t - 1, 0)]
 
     # ------------------------------------------------------------------ the step
 
@@ -284,16 +311,17 @@ class StepGate:
 
     def wait_s(self, timeout_s: float, startup_s: float) -> float:
         """How long to wait for the next message: a pending tick wakes the loop now and then,
-        so that a stalled step is reported with what it lacks before the timeout ends it."""
+        so that a late message is asked for, and a stalled step reported with what it lacks,
+        before the timeout ends it."""
         if self.tick is None:  # the world's next tick: the sim ends a stalled run first;
-            if self.last_step < 0:  # in lockstep, woken now and then to send its step again
+            if self.last_step < 0:  # in lockstep, woken now and then to ask for it
                 return max(timeout_s, startup_s)
-            return IDLE_TIMEOUTS * timeout_s if self.realtime else report_after(timeout_s)
+            return IDLE_TIMEOUTS * timeout_s if self.realtime else ask_after(timeout_s)
         if self.realtime:
             return 0.01
         if self.use_telemetry:
             return 0.05
-        return min(report_after(timeout_s),
+        return min(ask_after(timeout_s),
                    COPIES_STALL_S if self.live.lives_changed else WAIT_REPORT_S)
 
     def keeps_waiting(self, now: float, last_msg: float, timeout_s: float) -> bool:

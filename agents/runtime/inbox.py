@@ -87,17 +87,29 @@ class Inbox:
                                      f"{msg.totals.shape[0]} agents, not {n}")
 
     def __call__(self, key: str, payload: bytes) -> None:
+        self._take(key, payload, asked=False)
+
+    def recover(self, key: str, payload: bytes) -> bool:
+        """A message an answer to this process's request holds: taken as a sample is when it
+        was lacking (True); a copy of one already held is what most answers are, so it is
+        not counted as refused."""
+        return self._take(key, payload, asked=True)
+
+    def _take(self, key: str, payload: bytes, asked: bool) -> bool:
         try:
             msg = wire.decode_for_key(key, payload)
             self.ledger.screen(msg)
             self._check_run(msg)
             self.ledger.hold(key, msg)
         except wire.WireError as exc:
+            if asked and exc.reason == "duplicate":
+                return False
             self.rejects.record(exc)
             self.by_section[(_section(key), exc.reason)] += 1
             log.debug("dropped %s: %s", key, exc)
-            return
+            return False
         self.q.put((key, msg))
+        return True
 
     def refused(self) -> dict[str, dict[str, int]]:
         """{key section: {reason: count}} of what was refused (honest counters, per family)."""

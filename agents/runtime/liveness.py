@@ -27,6 +27,7 @@ class Liveness:
         self.back_pending: set[str] = set()  # restarted neighbours not heard from since
         # the shaper's or the sim's token came back: counts taken across its gap can be off
         self.lives_changed = 0
+        self.changed_at = 0.0  # when (CLOCK_MONOTONIC s) it last did
         self.shaper_restarted = False  # its counts start again from 0
         self.sim_restarted = False  # it resumes from its checkpoint: my last inputs again
         self.bridge_seen = False
@@ -42,6 +43,7 @@ class Liveness:
             self.back_pending.add(who)
             if who in (wire.SHAPER, wire.WORLD):
                 self.lives_changed += 1
+                self.changed_at = time.monotonic()
             if who == wire.SHAPER:
                 self.shaper_restarted = True
                 self._ledger.forget_section("link")  # it delivers and counts them anew

@@ -1,5 +1,6 @@
 """How an agent puts its messages: numbered from its first seq, stamped with the step they
-belong to, and the last two of each key kept to send again to a restarted peer."""
+belong to, the last two of each key kept to send again to a restarted peer, and the last
+steps' messages kept for whoever asks for one it lacks (agents/runtime/recovery.py)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from collections.abc import Callable
 
 from agents import wire
 from agents.bus import Bus
+from agents.runtime.recovery import Kept
 from agents.wallclock import first_seq
 
 __all__ = ["Publisher", "figure"]
@@ -21,6 +23,7 @@ class Publisher:
     def __init__(self, bus: Bus, name: str) -> None:
         self.bus, self.name, self.seq = bus, name, first_seq()
         self.last: dict[str, deque[bytes]] = {}  # key -> the last payloads put on it
+        self.kept = Kept()  # the last steps' messages, served when asked
         self._step, self._stamp = 0, 0.0
 
     def at(self, step: int, stamp: float) -> Publisher:
@@ -33,6 +36,7 @@ class Publisher:
         self.seq += 1
         data = wire.encode(msg)
         self.last.setdefault(key, deque(maxlen=2)).append(data)
+        self.kept.add(self._step, key, data)
         self.bus.put(key, data)
 
     def again(self, key: str) -> int:

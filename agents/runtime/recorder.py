@@ -60,9 +60,11 @@ class AgentRecord:
 
     def write(self, rejects: wire.RejectCounter, skipped: int, withheld: int,
               gone_seen: list[tuple[str, float]],
-              refused: dict[str, dict[str, int]] | None = None, resent: int = 0) -> Path:
+              refused: dict[str, dict[str, int]] | None = None, resent: int = 0,
+              recovery: dict | None = None) -> Path:
         """``agent_<name>.npz``: the rows, the rejections by reason, steps skipped, setpoints
-        withheld and the processes seen gone (name, CLOCK_MONOTONIC s)."""
+        withheld, the processes seen gone (name, CLOCK_MONOTONIC s), what it refused by key
+        family, sent again and asked for (``recovery``)."""
         self.out_dir.mkdir(parents=True, exist_ok=True)
         # a signal can stop a step between its columns: only whole rows are the record
         whole = min((len(v) for v in self.rows.values() if v), default=0)
@@ -76,6 +78,7 @@ class AgentRecord:
         save_npz(path, rejects=np.array(rejects.as_array()), skipped=np.array(skipped),
                  setpoints_withheld=np.array(withheld),
                  refused=np.array(json.dumps(refused or {})), resent=np.array(resent),
+                 recovery=np.array(json.dumps(recovery or {})),
                  **arrays)
         if self.steplog is not None:
             self.steplog.close(remove=True)

@@ -6,8 +6,9 @@ sim, shaper, bridge, operator) with the `openssl` command line. `tls_extra` give
 its BusConfig insertions; `access_control` is the router's policy: default deny for
 publications, each process allowed the keys the key space allots it (agents/wire/keys.py:
 an agent its own trajectory/input/setpoint/status keys, the shaper the delivery keys, the sim
-the world's keys, the bridge telemetry, the operator the shaper's control key); everyone may
-subscribe. Multicast scouting stays off in every profile.
+the world's keys, the bridge telemetry, the operator the shaper's control key), and to answer
+queries on the keys it serves (its own kept messages, agents/runtime/recovery.py); everyone
+may subscribe and ask for kept messages. Multicast scouting stays off in every profile.
 """
 
 from __future__ import annotations
@@ -19,11 +20,13 @@ from agents import wire
 from agents.bus import key_matches
 from agents.rendezvous import follower_names
 
-__all__ = ["PKIError", "access_control", "make_pki", "may_put", "process_names", "tls_extra"]
+__all__ = ["PKIError", "access_control", "make_pki", "may", "may_put", "process_names",
+           "tls_extra"]
 
 # the processes other than agents: their rule's id and the messages it allows on their keys
+# (what each serves to queries is its own rule: `_serve`)
 _PROCESS_RULES = ((wire.WORLD, "world", ("put",)),
-                  (wire.SHAPER, "shaper", ("put", "declare_queryable", "reply")),
+                  (wire.SHAPER, "shaper", ("put",)),
                   (wire.BRIDGE, "bridge", ("put",)),
                   (wire.OPERATOR, "operator", ("put", "query")))
 
@@ -94,31 +97,53 @@ def access_control(followers: int, run: str = "*") -> dict:
         {"id": "forward", "permission": "allow", "flows": ["egress"],
          "messages": ["put", "query", "reply"], "key_exprs": [everything]},
     ]
+    rules.append({"id": "ask", "permission": "allow", "flows": ["ingress"],
+                  "messages": ["query"], "key_exprs": wire.askable(run)})
     subjects = [{"id": n, "cert_common_names": [n]} for n in process_names(followers)]
-    policies = [{"id": "all", "rules": ["subscribe", "forward"],
+    policies = [{"id": "all", "rules": ["subscribe", "forward", "ask"],
                  "subjects": [s["id"] for s in subjects]}]
     for who, rule, messages in _PROCESS_RULES:
         rules.append({"id": rule, "permission": "allow", "flows": ["ingress"],
                       "messages": list(messages), "key_exprs": wire.allotted(who, run)})
-        policies.append({"id": who, "rules": [rule], "subjects": [who]})
+        policies.append({"id": who, "rules": [rule, *_serve(who, run, rules)],
+                         "subjects": [who]})
     for a in ["leader", *follower_names(followers)]:
         rules.append({"id": f"own-{a}", "permission": "allow", "flows": ["ingress"],
                       "messages": ["put"], "key_exprs": wire.allotted(a, run)})
-        policies.append({"id": a, "rules": [f"own-{a}"], "subjects": [a]})
+        policies.append({"id": a, "rules": [f"own-{a}", *_serve(a, run, rules)],
+                         "subjects": [a]})
     return {"enabled": True, "default_permission": "deny", "rules": rules,
             "subjects": subjects, "policies": policies}
 
 
-def may_put(policy: dict, subject: str, key: str) -> bool:
-    """Whether the router's `policy` lets `subject` (a certificate's common name) put on
-    the concrete `key`: an allow rule of one of its policies covers the key for "put"."""
+def _serve(who: str, run: str, rules: list[dict]) -> list[str]:
+    """The rule (added to `rules`) that lets `who` answer queries on the keys it serves
+    (`wire.served`: its own kept messages); its id, none if it serves nothing."""
+    keys = wire.served(who, run)
+    if not keys:
+        return []
+    rules.append({"id": f"serve-{who}", "permission": "allow", "flows": ["ingress"],
+                  "messages": ["declare_queryable", "reply"], "key_exprs": keys})
+    return [f"serve-{who}"]
+
+
+def may(policy: dict, subject: str, message: str, key: str) -> bool:
+    """Whether the router's `policy` lets `subject` (a certificate's common name) send
+    `message` ("put", "query", "declare_queryable", "reply") on the concrete `key`: an allow
+    rule of one of its policies covers the key for it."""
     rules = {r["id"]: r for r in policy["rules"]}
     for p in policy["policies"]:
         if subject not in p["subjects"]:
             continue
         for rid in p["rules"]:
             r = rules[rid]
-            if (r["permission"] == "allow" and "ingress" in r["flows"] and "put" in r["messages"]
+            if (r["permission"] == "allow" and "ingress" in r["flows"]
+                    and message in r["messages"]
                     and any(key_matches(e, key) for e in r["key_exprs"])):
                 return True
     return False
+
+
+def may_put(policy: dict, subject: str, key: str) -> bool:
+    """Whether the router's `policy` lets `subject` put on the concrete `key`."""
+    return may(policy, subject, "put", key)

@@ -16,6 +16,7 @@ Keys (``run`` and every name must match :data:`RUN_RE` / :data:`NAME_RE`)::
     rdv/<run>/manifest/<process>        Manifest: the world's tick, the shaper's deliveries
     rdv/<run>/ack/<process>             StepAck from <process> (the world's: the run ended)
     rdv/<run>/alive/<process>           liveliness token of <process> (no payload)
+    rdv/<run>/kept/<process>            queryable: the messages <process> put in its last steps
     rdv/<run>/shaper/config             queryable to change a link model while running
     rdv/<run>/mavlink/<agent>/<MSG>     a vehicle's MAVLink message, republished (msgpack map)
 
@@ -40,14 +41,17 @@ __all__ = [
     "allotted",
     "any_alive",
     "any_input",
+    "any_kept",
     "any_link",
     "any_status",
     "any_traj",
     "any_truth",
+    "askable",
     "key_ack",
     "key_alive",
     "key_clock",
     "key_input",
+    "key_kept",
     "key_link",
     "key_manifest",
     "key_mavlink",
@@ -64,6 +68,7 @@ __all__ = [
     "process_of",
     "run_keys",
     "section_of",
+    "served",
 ]
 
 PREFIX = "rdv"
@@ -103,6 +108,7 @@ key_truth = _named("truth")          # (run, agent) -> its true state (the world
 key_manifest = _named("manifest")    # (run, process) -> its manifests (world, shaper)
 key_ack = _named("ack")              # (run, process) -> its StepAck
 key_alive = _named("alive")          # (run, process) -> its liveliness token
+key_kept = _named("kept")            # (run, process) -> what it put in its last steps (query)
 
 
 def key_link(run: str, dst: str, src: str) -> str:
@@ -142,6 +148,7 @@ any_input = _every("input")  # every agent's input
 any_truth = _every("truth")  # every agent's true state
 any_status = _every("status")  # every agent's status
 any_alive = _every("alive")  # every process's liveliness token
+any_kept = _every("kept")    # every process's kept messages: anyone of the run may ask
 
 
 def links_to(run: str, dst: str) -> str:
@@ -179,6 +186,27 @@ def allotted(process: str, run: str = "*") -> list[str]:
         check_run(run)
     own = _ALLOTTED.get(process) or tuple(f"{k}/{_n(process)}" for k in _AGENT_OWN)
     return [_key(run, k) for k in own]
+
+
+def askable(run: str = "*") -> list[str]:
+    """The keys any process of the run may query (``run`` "*": any run): every process's
+    kept messages. The shaper's control key is the operator's to ask (its allotment)."""
+    if run != "*":
+        check_run(run)
+    return [_key(run, "kept", "*")]
+
+
+def served(process: str, run: str = "*") -> list[str]:
+    """The keys ``process`` may answer queries on (``run`` "*": any run): its own kept
+    messages (the sim, the shaper and every agent keep their last steps; a process answers
+    for nobody else), and the shaper its control key. The bridge's telemetry and the
+    operator's requests are not lockstep data: nobody waits on a count of them."""
+    if run != "*":
+        check_run(run)
+    if process in (BRIDGE, OPERATOR):
+        return []
+    own = [_key(run, "kept", process if process in (WORLD, SHAPER) else _n(process))]
+    return own + ([_key(run, "shaper", "config")] if process == SHAPER else [])
 
 
 # ----------------------------------------------------------------------------- parsing

@@ -1,7 +1,8 @@
 """A test hook: messages of a run not put, each once, so that a test can check a lost message
 is recovered. ``RDV_TEST_DROP="truth/f2@5,input/f4@7"`` makes every daemon of the run (the
 launcher's children inherit it) leave out the first message it would put on a key of that
-section and subject (``*``: any) whose header step is the one given; unset, nothing changes."""
+section and subject (``*``: any) whose header step is the one given (``*``: any, as the
+world's end ``ack/sim@*``, whose step is the run's length); unset, nothing changes."""
 
 from __future__ import annotations
 
@@ -19,12 +20,13 @@ DROP_ENV = "RDV_TEST_DROP"
 
 
 def parse_drops(spec: str) -> list[tuple[str, str, int]]:
-    """"section/subject@step,..." as (section, subject, step) triples (pure)."""
+    """"section/subject@step,..." as (section, subject, step) triples, step -1 for "*"
+    (pure)."""
     out = []
     for item in filter(None, (x.strip() for x in spec.split(","))):
         where, _, step = item.partition("@")
         section, _, subject = where.partition("/")
-        out.append((section, subject or "*", int(step)))
+        out.append((section, subject or "*", -1 if step.strip() == "*" else int(step)))
     return out
 
 
@@ -36,7 +38,7 @@ def _matches(key: str, payload: bytes, drop: tuple[str, str, int]) -> bool:
     if subject != "*" and (len(parts) < 4 or parts[3] != subject):
         return False
     try:
-        return int(msgpack.unpackb(payload, raw=False)["h"][3]) == step
+        return step < 0 or int(msgpack.unpackb(payload, raw=False)["h"][3]) == step
     except (ValueError, KeyError, TypeError, IndexError, msgpack.UnpackException):
         return False
 

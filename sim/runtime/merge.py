@@ -184,6 +184,7 @@ def _runtime_report(cfg: Config, sim: dict, work: Path, shaper: dict) -> dict:
     out["changes"] = shaper.get("changes", [])
     out["refused_by_family"] = _refused(work, agents, shaper)
     out["resent"] = _resent(work, agents, sim, shaper)
+    out["recovery"] = _recovery(work, agents, sim, shaper)
     if cfg.plant.kind == "autopilot":
         out["autopilot"] = _autopilot_report(cfg, work)
     return out
@@ -248,6 +249,23 @@ def _resent(work: Path, agents: list[str], sim: dict, shaper: dict) -> dict[str,
             with np.load(f) as z:
                 out[a] = int(z["resent"]) if "resent" in z.files else 0
     return {k: v for k, v in out.items() if v}
+
+
+def _recovery(work: Path, agents: list[str], sim: dict, shaper: dict) -> dict[str, dict]:
+    """What each process asked for, recovered (by key family) and answered while a step
+    waited (only those that did any)."""
+    out: dict[str, dict] = {}
+    for who, f in [("sim", work / "sim.npz"), *((a, work / f"agent_{a}.npz") for a in agents)]:
+        got: dict = {}
+        if who == "sim" and "recovery" in sim:
+            got = json.loads(str(sim["recovery"]))
+        elif who != "sim" and f.exists():
+            with np.load(f) as z:
+                got = json.loads(str(z["recovery"])) if "recovery" in z.files else {}
+        out[who] = got
+    out[wire.SHAPER] = shaper.get("recovery", {})
+    return {k: v for k, v in out.items()
+            if v.get("asked") or v.get("answered") or v.get("recovered")}
 
 
 def _rejects(counts: np.ndarray) -> dict[str, int]:

@@ -22,6 +22,7 @@ from agents import wire
 from agents.bus import Bus
 from agents.follower import LEADER
 from agents.links import CommModel, arrival_step
+from agents.runtime.recovery import Kept
 from agents.shaper import DeliveryQueue
 from agents.wallclock import first_seq
 
@@ -37,20 +38,31 @@ class Deliveries:
     receiver holds a plan once (a second copy, the link model's duplicate or anyone's, is
     ignored there), so only what it holds can be counted against it."""
 
-    def __init__(self, bus: Bus, run: str, names: list[str], dt: float) -> None:
+    def __init__(self, bus: Bus, run: str, names: list[str], dt: float,
+                 keep: bool = True) -> None:
         self.bus, self.run, self.names, self.dt = bus, run, names, dt
         self.seq = first_seq()
         self.sent = np.zeros(len(names))  # distinct plans sent to each follower so far
         self.copies = 0  # every copy put, duplicates included
         self.batch: list[tuple[str, bytes]] = []  # the step's puts, to send again
+        self.batch_step = 0  # the step of the manifest that will count them
         self.resent = 0
+        # lockstep: the last batches, served to a follower that asks for what it lacks,
+        # each under the step of its manifest (the realtime clock counts nothing)
+        self.kept: Kept | None = Kept() if keep else None
         self._delivered: set[tuple[str, str, int]] = set()  # (dst, src, step)
         bus.prepare([wire.key_link(run, d, s) for s in [LEADER, *names] for d in names
                      if d != s] + [wire.key_manifest(run, wire.SHAPER)])
 
-    def new_batch(self) -> None:
-        """What is put from now on is for the next step (what :meth:`again` puts)."""
-        self.batch = []
+    def new_batch(self, step: int) -> None:
+        """What is put from now on is for ``step`` (what :meth:`again` puts)."""
+        self.batch, self.batch_step = [], step
+
+    def _put(self, key: str, data: bytes, step: int) -> None:
+        self.bus.put(key, data)
+        self.batch.append((key, data))
+        if self.kept is not None:
+            self.kept.add(step, key, data)
 
     def again(self) -> int:
         """Put the step's copies and manifests once more, byte for byte (a follower that lost
@@ -61,9 +73,7 @@ class Deliveries:
         return len(self.batch)
 
     def copy(self, dst: str, src: str, step: int, data: bytes) -> None:
-        key = wire.key_link(self.run, dst, src)
-        self.bus.put(key, data)
-        self.batch.append((key, data))
+        self._put(wire.key_link(self.run, dst, src), data, self.batch_step)
         self.copies += 1
         if (dst, src, step) not in self._delivered:
             self._delivered.add((dst, src, step))
@@ -76,8 +86,7 @@ class Deliveries:
         data = wire.encode(wire.Manifest(wire.Header(wire.SHAPER, self.seq, step,
                                                      step * self.dt), handshake,
                                          self.sent.copy()))
-        self.bus.put(key, data)
-        self.batch.append((key, data))
+        self._put(key, data, step)
         self.seq += 1
 
 
@@ -110,6 +119,8 @@ class LockstepRelay:
         self.got: dict[int, set[str]] = {}  # step -> whose plans of it are in
         self.gone: set[str] = set()  # dead followers send no more plans
         self.first_tick: int | None = None
+        self.tick: int | None = None  # the world's latest tick heard
+        self.done = -1  # the latest step whose deliveries went out
 
     def start(self) -> None:
         self.out.manifest(0, -1)  # nothing is due at step 0 but the handshake
@@ -119,6 +130,7 @@ class LockstepRelay:
 
     def on_tick(self, tick: int) -> None:
         """The world's tick of ``tick``: joined mid-run, close the steps it saw in part."""
+        self.tick = tick if self.tick is None else max(self.tick, tick)
         if self.first_tick is None:
             self.first_tick = tick
             if tick > 0:
@@ -138,13 +150,27 @@ class LockstepRelay:
         """Once every live agent's plan of step t is in, deliver what is due at t+1."""
         if t not in self.got or not self.got[t] | self.gone >= set(self.agents):
             return
-        self.out.new_batch()
+        self.out.new_batch(t + 1)
         for at in sorted(k for k in self.inflight if k <= t + 1):
             for dst, s, step, d in self.inflight.pop(at):
                 if dst in self.alive:  # a restarted follower is delivered to again at once
                     self.out.copy(dst, s, step, d)
         self.out.manifest(t + 1, -1)
         del self.got[t]
+        self.done = max(self.done, t)
+
+    def awaited(self) -> dict[str, int]:
+        """Whose plan of which step the relay waits for (the oldest each lacks): of the steps
+        it holds in part, and every live agent's of the world's latest tick not yet closed."""
+        steps = set(self.got)
+        if self.tick is not None and self.tick > self.done:
+            steps.add(self.tick)
+        out: dict[str, int] = {}
+        for t in sorted(steps):
+            for a in self.agents:
+                if a not in self.got.get(t, set()) and a not in self.gone and a in self.alive:
+                    out.setdefault(a, t)
+        return out
 
     def on_plan(self, msg: wire.Trajectory) -> None:
         """A published plan: its copies scheduled (handshakes sent at once)."""

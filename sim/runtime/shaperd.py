@@ -33,6 +33,7 @@ from agents.runtime.inbox import (
     wait_for,
     watch_alive,
 )
+from agents.runtime.recovery import Asker, add_recovery, ask_after
 from sim.runtime.relay import Deliveries, LockstepRelay, ModelSteps, RealtimeRelay
 from sim.runtime.seeds import comm_stream
 
@@ -119,7 +120,11 @@ class ShaperDaemon:
             bus.subscribe(wire.key_shaper_config(run), self.control.on_put),
             bus.declare_queryable(wire.key_shaper_config(run), self.control)]
         self.token = bus.declare_token(wire.key_alive(run, wire.SHAPER))
-        self.out = Deliveries(bus, run, self.names, sc.dt)
+        self.out = Deliveries(bus, run, self.names, sc.dt,
+                              keep=cfg.runtime.clock != "realtime")
+        if self.out.kept is not None:  # its last batches, to a follower that asks
+            self.subs.append(self.out.kept.serve(bus, run, wire.SHAPER))
+        self.asker = Asker(bus, run, self.inbox.recover)
         self.steps = ModelSteps(self.comm, self.control)
         self.alive, watch = watch_alive(bus, run, self.inbox)
         self.subs.append(watch)
@@ -168,11 +173,14 @@ class ShaperDaemon:
                               self.cfg.comm.sequential_first)
         relay.start()
         written = -float("inf")  # when the running account was last written (monotonic s)
-        last_heard = again_at = time.monotonic()
+        last_heard = again_at = asked_at = time.monotonic()
         while True:
             msg, last_heard = self._next(0.05, last_heard)
             relay.note_gone()
             now = time.monotonic()
+            if msg is None and now - max(last_heard, asked_at) >= ask_after(self.timeout_s):
+                asked_at = now
+                self._ask(relay)
             if msg is None and now - max(last_heard, again_at) > report_after(self.timeout_s):
                 again_at = now  # the step stalls: a copy or a manifest may have been lost
                 log.warning("shaper: nothing heard for %.1f s; the step's copies and "
@@ -188,6 +196,15 @@ class ShaperDaemon:
             relay.complete_open()
             if msg is not None:
                 relay.on_plan(msg)
+
+    def _ask(self, relay: LockstepRelay) -> None:
+        """Nothing heard for a while: the plans the relay waits for, and the world's next
+        tick or its end, asked for."""
+        run = self.run_id
+        for a, t in relay.awaited().items():
+            self.asker.ask(a, t, [wire.key_traj(run, a)])
+        self.asker.ask(wire.WORLD, 0 if relay.tick is None else relay.tick + 1,
+                       [wire.key_manifest(run, wire.WORLD), wire.key_ack(run, wire.WORLD)])
 
     def _serve_realtime(self) -> None:
         relay = RealtimeRelay(self.comm, self.steps, self.out, self.names)
@@ -214,6 +231,8 @@ class ShaperDaemon:
             "totals": comm.totals(), "links": comm.link_report(),
             "rejects": self.inbox.rejects.as_dict(), "refused": self.inbox.refused(),
             "copies_put": self.out.copies, "resent": self.out.resent, "changes": comm.applied,
+            "recovery": {**self.asker.counts(), "answered": self.out.kept.answered
+                         if self.out.kept is not None else 0},
             "control_refused": self.control.refused}))
         tmp.replace(path)
 
@@ -246,6 +265,7 @@ def merge_accounts(accounts: list[dict]) -> dict:
                 mine[k] = mine.get(k, 0) + v
         out["copies_put"] = out.get("copies_put", 0) + int(a.get("copies_put", 0))
         out["resent"] = out.get("resent", 0) + int(a.get("resent", 0))
+        out["recovery"] = add_recovery(out.get("recovery", {}), a.get("recovery", {}))
         out["changes"] += list(a.get("changes", []))
         out["control_refused"] += int(a.get("control_refused", 0))
     for m in out["links"].values():

@@ -59,7 +59,7 @@ class SimRecord:
     def write(self, path: Path, n_agents: int, substeps: int, clock: str, dead: dict[str, int],
               events: list[str], late: list[int], rejects: wire.RejectCounter,
               ended: str = "", refused: dict[str, dict[str, int]] | None = None,
-              resent: int = 0) -> None:
+              resent: int = 0, recovery: dict | None = None) -> None:
         """``sim.npz`` (docs/RECORDS.md); ``ended``: why the run was ended before its end
         ("" when it ran to it)."""
         landed = [*self.landed_rec, self.landed_rec[-1] if self.landed_rec
@@ -74,7 +74,7 @@ class SimRecord:
                  tick_late_s=np.array(self.tick_late), step_s=np.array(self.step_s),
                  late=np.array(late), rejects=np.array(rejects.as_array()),
                  ended=np.array(ended), refused=np.array(json.dumps(refused or {})),
-                 resent=np.array(resent))
+                 resent=np.array(resent), recovery=np.array(json.dumps(recovery or {})))
 
 
 def save_checkpoint(path: Path, state: dict) -> None:

@@ -37,6 +37,7 @@ from agents.runtime.inbox import (
     wait_for,
     watch_alive,
 )
+from agents.runtime.recovery import ASK_TIMEOUT_S, Asker, Kept, ask_after
 from agents.wallclock import first_seq
 from sim.runtime.attendance import Attendance
 from sim.runtime.seeds import world_stream
@@ -86,6 +87,7 @@ class WorldPublisher:
         # gap (its lease ran out under load) is sent those after its last input again
         self.history: deque[tuple[int, list[tuple[str, bytes]]]] = deque(maxlen=horizon + 1)
         self.resent = 0
+        self.kept = Kept()  # the last ticks' messages and the end, served when asked
         bus.prepare([wire.key_meas(run, o) for o in names]
                     + [wire.key_truth(run, a) for a in self.agents]
                     + [wire.key_clock(run), wire.key_ack(run, wire.WORLD),
@@ -96,6 +98,7 @@ class WorldPublisher:
         data = wire.encode(make(wire.Header(wire.WORLD, self.seq, step, float(stamp))))
         self.bus.put(key, data)
         self.step_puts.append((key, data))
+        self.kept.add(step, key, data)
         self.seq += 1
 
     def again(self, since: int) -> int:
@@ -172,6 +175,8 @@ class SimDaemon:
         self.alive, watch = watch_alive(bus, run, self.inbox)
         self.subs.append(watch)
         self.pub = WorldPublisher(bus, run, sc.dt, self.names, sc.horizon)
+        self.subs.append(self.pub.kept.serve(bus, run, wire.WORLD))
+        self.asker = Asker(bus, run, self.inbox.recover)
         self.token = bus.declare_token(wire.key_alive(run, wire.WORLD))
         self.att = Attendance(self.names, self.realtime)
         self.rec = SimRecord(self.world.x, self.world.xl, self.world.platform_centre())
@@ -183,7 +188,7 @@ class SimDaemon:
         """Serve the run to its end; write the record to out_dir/sim.npz on every exit path
         (a step that cannot complete ends the run as aborted, naming what it lacked: 0, or
         EXIT_ABORTED)."""
-        ended, rc = "", 0
+        ended, rc, signalled = "", 0, False
         try:
             self._wait_up()
             meas, landed, t_start = self._begin()
@@ -194,11 +199,14 @@ class SimDaemon:
             ended, rc = str(exc), EXIT_ABORTED
             log.error("sim: the run is aborted after %d steps: %s", self.rec.steps, exc)
         except KeyboardInterrupt:  # whoever stopped it (the launcher) knows why: not said here
+            signalled = True
             log.warning("sim: stopped by a signal after %d steps", self.rec.steps)
             raise
         finally:
             try:
                 self.pub.end(self.rec.steps)
+                if not signalled:
+                    self._linger()
             finally:
                 for s in self.subs:
                     s.undeclare()
@@ -210,12 +218,22 @@ class SimDaemon:
                 self._write(ended)
         return rc
 
+    def _linger(self) -> None:
+        """The world's end is kept and served a while after it is put, since a process that
+        lost it asks for it: until the agents and the shaper are gone (at once in a clean
+        run), at most three asks' time."""
+        others = self.need - {wire.BRIDGE, wire.WORLD}
+        end = time.monotonic() + 3 * ask_after(self.timeout_s) + ASK_TIMEOUT_S
+        while others & self.alive and time.monotonic() < end:
+            time.sleep(0.01)
+
     def _write(self, ended: str) -> None:
         att = self.att
         self.rec.write(self.out_dir / "sim.npz", len(self.agents), self.cfg.plant.substeps,
                        self.cfg.runtime.clock, att.dead, att.events,
                        [att.late[a] for a in self.agents], self.inbox.rejects, ended,
-                       self.inbox.refused(), self.pub.resent)
+                       self.inbox.refused(), self.pub.resent,
+                       {**self.asker.counts(), "answered": self.pub.kept.answered})
 
     def _wait_up(self) -> None:
         """Until every process of the run is up; the bridge is once its links stream, so
@@ -316,10 +334,16 @@ class SimDaemon:
         end = tick_at + (rt.deadline_frac * sc.dt if self.realtime and t > 0
                          else self.timeout_s)
         report_at = tick_at + report_after(self.timeout_s)
+        ask_at = tick_at + ask_after(self.timeout_s)
         while True:
             self.att.update(t, self.alive, inputs)
             if self.att.complete(inputs):
                 return inputs, arrived, end
+            if not self.realtime and time.monotonic() > ask_at:  # late inputs: asked for
+                ask_at = time.monotonic() + ask_after(self.timeout_s)
+                for a in self.att.missing(inputs):
+                    if a in self.alive:
+                        self.asker.ask(a, t, [wire.key_input(self.run_id, a)])
             if not self.realtime and time.monotonic() > report_at:  # who it waits for
                 report_at = time.monotonic() + report_after(self.timeout_s)
                 # in case some were lost on their way: from the oldest step one of those it

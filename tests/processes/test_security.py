@@ -141,3 +141,17 @@ def test_rdv_pki_and_a_secure_rdv_router_for_a_fleet_on_several_machines(tmp_pat
     finally:
         os.killpg(router.pid, signal.SIGTERM)
         router.wait(timeout=10)
+
+
+def test_kept_messages_are_served_by_their_publisher_only(router, pki):
+    """Any process may ask for what another kept (lockstep recovery), and only that process
+    may answer: a queryable declared on another's kept key is refused at the router."""
+    d, _ = pki
+    with _client(router, d, "f1") as f1, _client(router, d, "f2") as f2, \
+            _client(router, d, "sim") as sim:
+        f1.declare_queryable("rdv/r1/kept/f1", lambda _k, _p: b"f1's own")
+        f2.declare_queryable("rdv/r1/kept/f1", lambda _k, _p: b"forged")
+        sim.declare_queryable("rdv/r1/kept/sim", lambda _k, _p: b"the world's")
+        time.sleep(0.5)
+        assert sim.get("rdv/r1/kept/f1", b"?", timeout_s=2.0) == [b"f1's own"]
+        assert f2.get("rdv/r1/kept/sim", b"?", timeout_s=2.0) == [b"the world's"]

@@ -15,7 +15,7 @@ from agents import wire
 from agents.bus import MemoryBus, MemoryHub, key_matches
 from agents.config import load_config
 from agents.runtime.daemon import run_agent
-from agents.runtime.security import access_control, may_put
+from agents.runtime.security import access_control, may, may_put
 from sim.runtime.shaperd import run_shaper
 from sim.runtime.simd import run_sim
 
@@ -63,11 +63,30 @@ def test_every_put_is_allotted_to_its_process(used):
 def test_subscriptions_tokens_and_queryables_stay_in_the_run(used):
     run = wire.run_keys(RUN)
     for who, u in used.items():
-        for what in ("subscribe", "watch", "token", "queryable"):
+        for what in ("subscribe", "watch", "token", "queryable", "get"):
             outside = sorted(k for k in u[what] if not key_matches(run, k))
             assert not outside, f"{who} {what} outside its run: {outside}"
         assert wire.key_alive(RUN, who) in u["token"]
-    assert used[wire.SHAPER]["queryable"] == {wire.key_shaper_config(RUN)}
+    assert used[wire.SHAPER]["queryable"] == {wire.key_shaper_config(RUN),
+                                              wire.key_kept(RUN, wire.SHAPER)}
+
+
+def test_every_process_serves_its_own_kept_messages_and_only_those(used):
+    """Each daemon answers queries for the messages it kept, on its own key, as the access
+    control lets it; asking another process is what anyone of the run may do."""
+    acl = access_control(2, RUN)
+    for who, u in used.items():
+        assert wire.key_kept(RUN, who) in u["queryable"], who
+        refused = sorted(k for k in u["queryable"] if not may(acl, who, "declare_queryable", k)
+                         or not may(acl, who, "reply", k))
+        assert not refused, f"{who} serves keys the access control refuses: {refused}"
+        asked = sorted(k for k in u["get"] if not may(acl, who, "query", k))
+        assert not asked, f"{who} asks on keys the access control refuses: {asked}"
+    assert not may(acl, "f1", "declare_queryable", wire.key_kept(RUN, "f2"))
+    assert not may(acl, "f1", "reply", wire.key_kept(RUN, wire.WORLD))
+    assert not may(acl, wire.SHAPER, "declare_queryable", wire.key_kept(RUN, wire.WORLD))
+    assert may(acl, "f1", "query", wire.key_kept(RUN, wire.WORLD))
+    assert not may(acl, "f1", "query", wire.key_shaper_config(RUN))
 
 
 def test_the_allotment_refuses_what_belongs_to_another():
