@@ -147,6 +147,47 @@ def _rejects(m: dict) -> str | None:
     return "\n".join(lines)
 
 
+def _refused(m: dict) -> str | None:
+    """What each process refused, per key family: copies of a message it held (duplicate),
+    another content for one (conflict) and the rest, by reason. None of them is in the link
+    counts, which count genuine plans only."""
+    by = (m.get("runtime") or {}).get("refused_by_family")
+    if by is None:
+        return None
+    if not by:
+        return "refused copies (per process and key family): none"
+    rows = []
+    for who, fams in by.items():
+        for fam, reasons in sorted(fams.items()):
+            other = {r: c for r, c in sorted(reasons.items())
+                     if r not in ("duplicate", "conflict") and c}
+            rows.append([who, fam, _fmt(reasons.get("duplicate", 0)),
+                         _fmt(reasons.get("conflict", 0)), _fmt(sum(other.values())),
+                         ", ".join(f"{r} {c}" for r, c in other.items()) or "-"])
+    return ("refused copies (per process and key family; not in the link counts)\n"
+            + format_table(["process", "family", "duplicate", "conflict", "refused", "why"],
+                           rows))
+
+
+def _recovery(m: dict) -> str | None:
+    """Per process: the late messages it asked for and recovered (by key family), the kept
+    ones it answered with, and what it sent again on a timer."""
+    rt = m.get("runtime") or {}
+    rec, resent = rt.get("recovery") or {}, rt.get("resent") or {}
+    if not rec and not resent:
+        return None
+    rows = []
+    for who in [*rec, *(w for w in resent if w not in rec)]:
+        r = rec.get(who, {})
+        got = r.get("recovered") or {}
+        rows.append([who, _fmt(r.get("asked", 0)), _fmt(sum(got.values())),
+                     ", ".join(f"{f} {n}" for f, n in got.items()) or "-",
+                     _fmt(r.get("answered", 0)), _fmt(resent.get(who, 0))])
+    return ("recovery (lockstep: late messages asked for, or sent again on a timer)\n"
+            + format_table(["process", "asked", "recovered", "of", "answered", "resent"],
+                           rows))
+
+
 def _runtime(m: dict) -> str | None:
     rt = m.get("runtime")
     if not rt:
@@ -188,7 +229,7 @@ def report(run_dir: str | Path) -> str:
     if dead:
         sub.append("dead processes: " + ", ".join(f"{n} at step {k}" for n, k in dead.items()))
     sections = [head + "\n  " + "\n  ".join(sub), _agents(m), _fleet(m), _links(m),
-                _rejects(m), _runtime(m)]
+                _rejects(m), _refused(m), _recovery(m), _runtime(m)]
     return "\n\n".join(s for s in sections if s)
 
 

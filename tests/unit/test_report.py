@@ -71,9 +71,27 @@ def test_report_of_a_multi_process_run(run_dir: Path, tmp_path: Path) -> None:
                     "agents": {"f1": {"missed": 7, "late_inputs": 1, "skipped_steps": 0,
                                       "input_latency_ms_p50": 61.5,
                                       "input_latency_ms_max": 100.9,
-                                      "busy_ms_p50": 30.0, "busy_ms_max": 125.5}}}
+                                      "busy_ms_p50": 30.0, "busy_ms_max": 125.5}},
+                    "refused_by_family": {
+                        "f2": {"link": {"duplicate": 12, "conflict": 1},
+                               "truth": {"seq_jump": 3, "stamp": 1, "duplicate": 2}},
+                        "shaper": {"traj": {"malformed": 5}}},
+                    "recovery": {"f2": {"asked": 4, "recovered": {"link": 1, "truth": 1},
+                                        "answered": 0},
+                                 "shaper": {"asked": 2, "recovered": {}, "answered": 9}},
+                    "resent": {"sim": 16}}
     (d / "metrics.json").write_text(json.dumps(m))
     text = report(d)
+    refused = text.split("refused copies")[1].split("\n\n")[0].splitlines()
+    assert any(r.split() == ["f2", "link", "12", "1", "0", "-"] for r in refused), refused
+    assert any(r.split() == ["f2", "truth", "2", "0", "4", "seq_jump", "3,", "stamp", "1"]
+               for r in refused), refused
+    assert any(r.split() == ["shaper", "traj", "0", "0", "5", "malformed", "5"]
+               for r in refused), refused
+    rec = _rows(text, "recovery")
+    assert rec["f2"] == ["f2", "4", "2", "link", "1,", "truth", "1", "0", "0"]
+    assert rec["shaper"] == ["shaper", "2", "0", "-", "9", "0"]
+    assert rec["sim"] == ["sim", "0", "0", "-", "0", "16"]
     assert "(multi-process)" in text
     assert "dead processes: f4 at step 9" in text
     assert "  f3: stale 2" in text and "  f1:" not in text.split("rejected messages")[1]
