@@ -144,7 +144,8 @@ def fuzz_class(ctx: Context) -> ClassResult:
     sent, rejected = rep["messages_sent"], rep["rejections_total"]
     res.tried = sent
     res.caught = min(sent, rejected)  # one message can reach several subscribers
-    clean = rep["trajectories_equal_clean_run"] and not rep["dead_processes"]
+    clean = (rep["trajectories_equal_clean_run"] and rep["links_equal_clean_run"]
+             and not rep["dead_processes"] and not rep["tracebacks"])
     if not clean:
         res.caught = min(res.caught, sent - 1)  # something got through or killed a daemon
     if rep["dead_processes"]:
@@ -160,11 +161,28 @@ def fuzz_class(ctx: Context) -> ClassResult:
                  f"); trajectories equal the clean run: {rep['trajectories_equal_clean_run']} "
                  f"(max difference {rep['max_abs_difference']:g}); dead processes: "
                  f"{rep['dead_processes'] or 'none'}; memory growth in the second half of the "
-                 f"fire at most {max(growth.values(), default=0)} kB")
+                 f"fire at most {max(growth.values(), default=0)} kB; {_losses_note(rep)}")
     if retries:
         res.notes += (f"; the fuzzer's client missed the run's router {len(retries)} time(s) "
                       "and the run was started again")
     return res
+
+
+def _losses_note(rep: dict) -> str:
+    """The genuine messages lost and copied again under fire, and what became of them."""
+    got = rep.get("recovered_by_family") or {}
+    lt = rep.get("link_totals") or {}
+    step = rep.get("step_ms_max")
+    return (f"{rep.get('lost', 0)} of {rep.get('lost_scheduled', 0)} scheduled genuine messages "
+            f"lost (every kind in turn every 5 steps, the end included), {rep.get('asked', 0)} "
+            f"requests, recovered {', '.join(f'{k} {v}' for k, v in got.items()) or 'none'}, "
+            f"sent again on a timer {sum((rep.get('resent') or {}).values())}; "
+            f"{rep['by_class'].get('delayed', 0)} delayed and "
+            f"{rep['by_class'].get('duplicate', 0)} duplicated genuine copies; outcome "
+            f"{rep.get('outcome')}, link counts equal the clean run's: "
+            f"{rep.get('links_equal_clean_run')} (sent {lt.get('sent')}, delivered "
+            f"{lt.get('delivered')}, dropped {lt.get('dropped')}); longest step "
+            f"{(step or 0) / 1e3:.1f} s (deadline 60 s); tracebacks {rep.get('tracebacks')}")
 
 
 # ------------------------------------------------------------------ network: fault rows
