@@ -174,7 +174,10 @@ class ShaperDaemon:
         relay.start()
         written = -float("inf")  # when the running account was last written (monotonic s)
         last_heard = again_at = asked_at = time.monotonic()
+        end: tuple[int, float] | None = None  # the world's end: its last step, until when
         while True:
+            if end is not None and (relay.done >= end[0] or time.monotonic() > end[1]):
+                return  # the sim ended the run, and its last step's plans are in
             msg, last_heard = self._next(0.05, last_heard)
             relay.note_gone()
             now = time.monotonic()
@@ -186,7 +189,10 @@ class ShaperDaemon:
                 log.warning("shaper: nothing heard for %.1f s; the step's copies and "
                             "manifests sent again (%d)", now - last_heard, self.out.again())
             if isinstance(msg, wire.StepAck):
-                return  # the sim ended the run
+                # the last step's plans may still be queued behind the end (another callback
+                # thread): they are the run's, and counted, so they are waited for a while
+                end = (msg.ack_step - 1, now + 2 * ask_after(self.timeout_s))
+                continue
             if isinstance(msg, wire.Manifest):  # the world's tick
                 relay.on_tick(msg.header.step)
                 if time.monotonic() - written >= ACCOUNT_EVERY_S:  # a killed life's account
