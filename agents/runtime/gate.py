@@ -125,9 +125,23 @@ class StepGate:
         """The world's tick: step ``msg.header.step`` begins."""
         if self.tick is None or msg.header.step > self.tick:
             self.tick_seen = now
+            self._overtaken(msg.header.step)
         self.tick, self.tick_meas = msg.header.step, int(msg.totals[self.order + 1])
         if self.rejoin_t0 is not None and self.meas_before is None:
             self.meas_before = self.tick_meas - self.n_meas  # those sent before I was here
+
+    def _overtaken(self, step: int) -> None:
+        # In lockstep the world ticks again only once it has my input, unless it saw me gone
+        # (my session's lease ran out, frozen or starved): then it went on without my step,
+        # and the measurements it counted for that step, put while I was cut off, are
+        # written off rather than waited for, or I would never step again.
+        if self.realtime or self.tick is None or self._meas() >= self.tick_meas:
+            return
+        short = self.tick_meas - self._meas()
+        self.meas_before = (self.meas_before or 0) + short
+        log.warning("%s: the world went on to step %d without my step %d; %d measurement "
+                    "message(s) it counted never came and are not waited for", self.name, step,
+                    self.tick, short)
 
     def on_deliveries(self, msg: wire.Manifest, shaper_restarted: bool) -> None:
         """The shaper's manifest; ``shaper_restarted``: its first after its token came back

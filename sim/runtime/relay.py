@@ -7,7 +7,9 @@ manifest "step t+1 delivered" (the same FIFO stream) counting the copies sent to
 follower; at step 0 each follower's plan is a handshake (the sequential first iteration) sent
 at once with its own manifest. A restarted shaper joins a run under way: the world's first
 tick it hears is past 0, and a step it has not seen whole is closed when the world's next
-tick shows that every plan of it has been published. Realtime: each copy leaves after its
+tick shows that every plan of it has been published. A follower seen gone that plans again
+(restarted, or its session back after its lease ran out) is waited for from the step it plans
+again at. Realtime: each copy leaves after its
 link's drawn delay (no manifests).
 """
 
@@ -118,6 +120,7 @@ class LockstepRelay:
         self.inflight: dict[int, list[tuple[str, str, int, bytes]]] = {}  # arrival -> copies
         self.got: dict[int, set[str]] = {}  # step -> whose plans of it are in
         self.gone: set[str] = set()  # dead followers send no more plans
+        self.back_at: dict[str, int] = {}  # a follower back: the step it planned again at
         self.first_tick: int | None = None
         self.tick: int | None = None  # the world's latest tick heard
         self.done = -1  # the latest step whose deliveries went out
@@ -148,7 +151,8 @@ class LockstepRelay:
 
     def complete(self, t: int) -> None:
         """Once every live agent's plan of step t is in, deliver what is due at t+1."""
-        if t not in self.got or not self.got[t] | self.gone >= set(self.agents):
+        excused = self.gone | {a for a, t0 in self.back_at.items() if t < t0}
+        if t not in self.got or not self.got[t] | excused >= set(self.agents):
             return
         self.out.new_batch(t + 1)
         for at in sorted(k for k in self.inflight if k <= t + 1):
@@ -168,15 +172,20 @@ class LockstepRelay:
         out: dict[str, int] = {}
         for t in sorted(steps):
             for a in self.agents:
-                if a not in self.got.get(t, set()) and a not in self.gone and a in self.alive:
+                if (a not in self.got.get(t, set()) and a not in self.gone and a in self.alive
+                        and t >= self.back_at.get(a, t)):
                     out.setdefault(a, t)
         return out
 
     def on_plan(self, msg: wire.Trajectory) -> None:
         """A published plan: its copies scheduled (handshakes sent at once)."""
         src, t = msg.header.sender, msg.header.step
-        if src in self.gone and src in self.alive:
-            self.gone.discard(src)  # restarted and planning again: its plans are waited for
+        if src in self.gone and src in self.alive and (self.tick is None or t >= self.tick):
+            # restarted (or its session back after a gap) and planning again at the world's
+            # step: its plans are waited for from this step on; the plans it sends again of
+            # the steps it missed are relayed, but nobody waits for the rest of those steps
+            self.gone.discard(src)
+            self.back_at[src] = t
         self.steps.to(t)
         data = wire.encode(msg)
         handshake = t == 0 and self.sequential_first and src != LEADER

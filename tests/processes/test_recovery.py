@@ -63,3 +63,47 @@ def test_a_lost_message_is_sent_again_and_the_run_is_the_clean_one(tmp_path, mon
 @pytest.mark.parametrize("drop", sorted(set(DROPS) - {"truth/f2@5", "ack/sim@*"}))
 def test_every_kind_lost_once_is_recovered(tmp_path, monkeypatch, drop):
     _lose(tmp_path, monkeypatch, drop)
+
+
+def _step_of(work: Path) -> int:
+    """The steps the sim has completed (its checkpoint's), -1 before the first."""
+    from sim.runtime.sim_record import CHECKPOINT, load_checkpoint
+
+    try:
+        ckpt = load_checkpoint(work / CHECKPOINT, None)
+    except (OSError, EOFError, ValueError):  # being replaced
+        return -1
+    return -1 if ckpt is None else int(ckpt["t_next"])
+
+
+@pytest.mark.slow
+def test_a_follower_cut_off_past_its_lease_comes_back_and_lands(tmp_path):
+    """f3 frozen (SIGSTOP) for 2.5 s in lockstep, longer than its session's 1 s lease: the
+    world goes on without it (its vehicle held). Woken, it writes off the measurements put
+    while it was cut off, skips to the world's step, and the shaper waits for its plans again
+    from there, not for those of the steps it missed: the run lands, every follower."""
+    import os
+    import signal
+    import time
+
+    ov = ["runtime.min_step_s=0.3"]
+    cfg = load_config(PAPER, ov, seed=0)
+    out = tmp_path / "run"
+    th, box = launch_in_thread(cfg, [str(PAPER), "--seed", "0", "--set", ov[0]], out, "cut",
+                               free_port(), timeout_s=300, step_timeout_s=20.0)
+    end = time.monotonic() + 240
+    while _step_of(out / "procs") < 6 and th.is_alive() and time.monotonic() < end:
+        time.sleep(0.05)
+    pid = json.loads((out / "procs" / "pids.json").read_text())["f3"]
+    os.kill(pid, signal.SIGSTOP)
+    time.sleep(2.5)
+    os.kill(pid, signal.SIGCONT)
+    th.join(timeout=300)
+    assert not th.is_alive()
+    assert "err" not in box, box.get("err")
+    res = box["res"]
+    assert res.record["landed"][-1].all()
+    assert "f3" in res.dead  # seen gone, and back
+    logs = {p.stem: p.read_text() for p in (out / "procs").glob("*.log")}
+    assert "f3 is back" in logs["sim"]
+    assert "are not waited for" in logs["f3"] and "skipped steps" in logs["f3"]
