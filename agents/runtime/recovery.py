@@ -69,7 +69,7 @@ class Kept:
         with self._lock:
             pairs = [(k, d) for s in sorted(self._by_step) if s >= since
                      for k, d in self._by_step[s] if any(_matches(e, k) for e in exprs)]
-        self.answered += len(pairs)
+            self.answered += len(pairs)
         return wire.encode_answer(pairs)
 
     def serve(self, bus: Bus, run: str, name: str) -> Any:
