@@ -132,6 +132,7 @@ def _two(tmp_path: Path, speed: float) -> None:
     assert rec["fine_p"].shape[1] == 2
 
 
+@pytest.mark.slow  # about 70 s: .ci/run runs it as a step of its own
 def test_two_sitl_vehicles_land_on_the_virtual_deck_boat_holding(tmp_path: Path) -> None:
     _two(tmp_path, 0.0)
 
