@@ -622,6 +622,7 @@ class FollowerAgent:
         nb_rad = np.zeros((len(self.neighbours), N, nf))
         sources: dict[str, str] = {}
         tracked: list[tuple[int, Track]] = []  # the neighbours constrained along a track
+        braking: list[bool] = []  # which of them are predicted by their failsafe's law
         free = False
         for j, (name, (tr, src)) in enumerate(zip(self.neighbours, self.neighbour_tracks(t),
                                                   strict=True)):
@@ -652,9 +653,11 @@ class FollowerAgent:
                     free = True
                 continue
             tracked.append((j, tr))
+            braking.append(src == "brake")
         if tracked:  # all at once: 23 neighbours' points and radii in a few array operations
             idx = [j for j, _ in tracked]
-            nb_pos[idx], nb_rad[idx] = self._radii(x, [tr for _, tr in tracked], own_pos)
+            nb_pos[idx], nb_rad[idx] = self._radii(x, [tr for _, tr in tracked], own_pos,
+                                                   np.asarray(braking))
         return nb_pos, nb_rad, centre, sources, free
 
     def _solve(self, t: int, x: np.ndarray, xref: np.ndarray, centre: np.ndarray,
@@ -800,15 +803,17 @@ class FollowerAgent:
         acc = np.linalg.norm(np.diff(old[:, models.QVEL], axis=0), axis=-1)[:, None] / self.dt
         return pos, np.where(covered, self.budget.compat(self._taus, acc), UNBOUND)
 
-    def _radii(self, x: np.ndarray, tracks: list[Track], own_pos: np.ndarray | None
-               ) -> tuple[np.ndarray, np.ndarray]:
+    def _radii(self, x: np.ndarray, tracks: list[Track], own_pos: np.ndarray | None,
+               braking: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The constraint points (n, N, nf, 3) and collision radii (n, N, nf) against
         neighbours followed along a track (a plan, shifted, or predicted).
 
         A point from a plan of age a is avoided by the separation budget's radius for that
         age; a point from the EKF by the same budget without the plan terms plus its
         tightening sqrt(s lambda_max(P)), and not at all beyond `safety.predicted_steps`
-        (its set would swallow the platform; the receding horizon replans).
+        (its set would swallow the platform; the receding horizon replans). A neighbour whose
+        controller died (`braking`) is predicted by its failsafe's own law, not as a free
+        flight, from a settled estimate: it is avoided over the whole horizon.
         """
         sf, N, bud = self.cfg.safety, self.N, self.budget
         fr, taus = self.ocp.fractions, self._taus
@@ -820,6 +825,8 @@ class FollowerAgent:
         pred = np.logical_or(predicted[:, :-1], predicted[:, 1:])
         lam = np.where(pred & sf.tighten, np.maximum(lam_k[:, :-1], lam_k[:, 1:]), 0.0)
         far = pred & (np.arange(N) >= sf.predicted_steps)
+        if braking is not None:
+            far &= ~np.asarray(braking, bool)[:, None]
         chord = self._chords(x, tracks, pos, own_pos, ~far)
         acc_own, acc_nb = self._accelerations(tracks)
         rad = np.empty(pos.shape[:3])

@@ -204,3 +204,23 @@ def test_under_an_autopilot_a_dead_controllers_vehicle_holds_its_last_setpoint_t
     # then it descends at the land speed
     assert tr.pos[N, 2] == pytest.approx(target[2] - 0.5 * (N * DT - 3.0), abs=0.05)
     assert np.all(np.isfinite(tr.vel))
+
+
+def test_a_braking_neighbour_is_avoided_over_the_whole_horizon(agent, cfg):
+    """Its failsafe's law, not a free flight, predicts it: every step of the horizon keeps
+    clear of it, not only the first `safety.predicted_steps` (an EKF flight's)."""
+    t = 10
+    p = _fly_f2(agent, t)
+    for name in agent.neighbours[1:]:  # the others hover far away, heard from by plans only
+        far = np.array([40.0, 10.0 * int(name[1:]), 8.0])
+        for k in range(t * 5 + 1):
+            agent.observe(name, k * DT / 5, far)
+    agent.set_gone("f2", True, t)
+    x = np.zeros(9)
+    x[:3] = p + np.array([3.0, 0.0, 0.0])
+    lead, _ = agent.track("leader", t)
+    _, rad, _, sources, _ = agent._constraints(t, x, x, lead, None)
+    j = agent.neighbours.index("f2")
+    assert sources["f2"] == "brake"
+    assert cfg.safety.predicted_steps < agent.N
+    assert np.all(rad[j] >= cfg.safety.R)
