@@ -8,6 +8,7 @@ vehicle only, signed when the link is (counted by reason in ``rejects``).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 from collections import Counter
@@ -59,17 +60,48 @@ class VehicleLink:
         self.sent: Counter[str] = Counter()
         self.rejects: Counter[str] = Counter({r: 0 for r in LINK_REJECTS})
         self._closed = False
-        self.conn: Any = open_mavlink2(url, GCS_SYSID, component, robust=True, retries=3)
         self.dead = False  # a TCP peer closed the connection (no silent busy loop on EOF)
-        if url.startswith("tcp"):
-            self.conn.handle_eof = self._on_eof
-            self.conn.handle_disconnect = self._on_eof
+        self.reconnects = 0  # times a closed TCP link was connected again
         self.signing = signing_key is not None
+        self._key, self._link_id = signing_key, link_id
         self._sig_failed = False
         self.verifier = Verifier(self.name)
-        if signing_key is not None:
-            install_signing(self.conn, signing_key, self.verifier.clock, self._check_signature,
-                            self._allow_unsigned, link_id)
+        self.conn: Any = self._open(retries=3)
+
+    def _open(self, retries: int) -> Any:
+        conn = open_mavlink2(self.url, GCS_SYSID, self.component, robust=True, retries=retries)
+        if self.url.startswith("tcp"):
+            conn.handle_eof = self._on_eof
+            conn.handle_disconnect = self._on_eof
+        if self._key is not None:
+            install_signing(conn, self._key, self.verifier.clock, self._check_signature,
+                            self._allow_unsigned, self._link_id)
+        return conn
+
+    @property
+    def reconnectable(self) -> bool:
+        """A link we connected (``tcp:``) can be connected again when the vehicle closes it
+        (a SITL or a companion computer restarted); one we listen on or UDP cannot close."""
+        return self.url.startswith("tcp:")
+
+    def reopen(self) -> bool:
+        """Connect a closed TCP link again: one attempt, no sleeping (the caller paces the
+        attempts). True once it is up; counters, signing and its clock carry over."""
+        if not self.dead:
+            return True
+        if self._closed or not self.reconnectable:
+            return False
+        try:
+            conn = self._open(retries=0)
+        except OSError as err:
+            log.debug("%s: reconnect failed: %s", self.name, err)
+            return False
+        with contextlib.suppress(OSError):
+            self.conn.close()
+        self.conn, self.dead = conn, False
+        self.reconnects += 1
+        log.warning("%s: connected again (reconnect %d)", self.name, self.reconnects)
+        return True
 
     def _on_eof(self) -> None:
         if not self.dead:

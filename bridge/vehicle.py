@@ -116,6 +116,8 @@ class Vehicle:
         self.latency: list[float] = []      # arrival on Zenoh -> MAVLink send, new setpoints
         self.intervals: list[float] = []    # between consecutive setpoint sends
         self._last_sent: float | None = None
+        self._retry_at: float | None = None  # a closed TCP link is connected again then
+        self._retry_gap = settings.backoff_s
         self._t0 = time.monotonic()
 
     # -- Zenoh thread
@@ -212,7 +214,7 @@ class Vehicle:
         while not stop.is_set():
             now = time.monotonic()
             timeout = 0.05
-            if self.link.dead:  # TCP closed by the vehicle: nothing more to do on this link
+            if self.link.dead and not self._reconnect(now):  # TCP closed by the vehicle
                 stop.wait(0.2)
                 continue
             try:
@@ -272,6 +274,27 @@ class Vehicle:
                 with contextlib.suppress(OSError):
                     while self._wake_r.recv(4096):
                         pass
+
+    def _reconnect(self, now: float) -> bool:
+        """A TCP link the vehicle closed: connect again, paced like the start-up's backoff
+        (``bridge.backoff_s`` doubled up to ``backoff_max_s``), for as long as the bridge
+        runs. Once connected the start-up machine follows the vehicle from its heartbeat (a
+        silence longer than ``heartbeat_timeout_s`` starts it again) and streaming resumes
+        as soon as the vehicle is back in the mode the stream needs."""
+        if not self.link.reconnectable:
+            return False
+        if self._retry_at is None:
+            self._retry_gap = self.s.backoff_s
+            self._retry_at = now + self._retry_gap
+            return False
+        if now < self._retry_at:
+            return False
+        if self.link.reopen():
+            self._retry_at = None
+            return True
+        self._retry_gap = min(2.0 * self._retry_gap, self.s.backoff_max_s)
+        self._retry_at = now + self._retry_gap
+        return False
 
     def _send(self, sp: wire.Setpoint, now: float, arrival: float | None,
               arrival_of: float | None = None) -> None:
@@ -366,6 +389,7 @@ class Vehicle:
             "vehicle_heartbeat_age_s": None if self.status.last_heartbeat is None
             else now - self.status.last_heartbeat,
             "errors": self.errors, "link_dead": self.link.dead,
+            "link_reconnects": self.link.reconnects,
             "controller_lost": self.controller_lost,
             "origin_enu_m": list(self.frame.origin),
             "start_reached_s": None if self.start is None or self.start.reached_at is None

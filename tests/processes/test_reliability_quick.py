@@ -14,7 +14,9 @@ from sim.campaigns.reliability import failures, run
 
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
 
-pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="no openssl")
+# about 45 s: a step of CI's own (`.ci/run`), beside the default run
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(shutil.which("openssl") is None, reason="no openssl")]
 
 
 def test_a_trimmed_quick_campaign_writes_a_consistent_account(tmp_path) -> None:

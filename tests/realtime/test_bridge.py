@@ -52,19 +52,13 @@ class FakeVehicle:
     VEL_NED = (0.5, -0.25, 0.1)
     ATT = (0.1, -0.05, 0.4)
 
+    SCHEME = "udpin"
+
     def __init__(self, sysid: int, key: bytes | None = None) -> None:
-        self.port = _free_udp_port()
+        self.port = self._free_port()
         self.sysid = sysid
-        self.conn: Any = mavutil.mavlink_connection(
-            f"udpin:127.0.0.1:{self.port}", source_system=sysid, source_component=1)
-        mav = mavlink2.MAVLink(self.conn, srcSystem=sysid, srcComponent=1)
-        mav.robust_parsing = True
-        self.conn.mav = mav
-        self.conn.WIRE_PROTOCOL_VERSION = "2.0"
-        self.conn.first_byte = False
-        if key is not None:  # sign outgoing; accept unsigned so the test can see them
-            self.conn.setup_signing(key, sign_outgoing=True,
-                                    allow_unsigned_callback=lambda *_: True, link_id=7)
+        self.key = key
+        self.conn: Any = self._listen()
         self.custom_mode = arducopter_mode_number("STABILIZE")
         self.armed = False
         self.z = 0.0
@@ -79,11 +73,28 @@ class FakeVehicle:
         self._thread = threading.Thread(target=self._serve, daemon=True)
         self._thread.start()
 
+    @staticmethod
+    def _free_port() -> int:
+        return _free_udp_port()
+
+    def _listen(self) -> Any:
+        conn = mavutil.mavlink_connection(f"{self.SCHEME}:127.0.0.1:{self.port}",
+                                          source_system=self.sysid, source_component=1)
+        mav = mavlink2.MAVLink(conn, srcSystem=self.sysid, srcComponent=1)
+        mav.robust_parsing = True
+        conn.mav = mav
+        conn.WIRE_PROTOCOL_VERSION = "2.0"
+        conn.first_byte = False
+        if self.key is not None:  # sign outgoing; accept unsigned so the test can see them
+            conn.setup_signing(self.key, sign_outgoing=True,
+                               allow_unsigned_callback=lambda *_: True, link_id=7)
+        return conn
+
     @property
     def url(self) -> str:
         return f"udpout:127.0.0.1:{self.port}"
 
-    def bridge_addr(self) -> tuple[str, int] | None:
+    def bridge_addr(self) -> Any:
         clients = list(getattr(self.conn, "clients", ()))
         return clients[0] if clients else None
 
@@ -124,6 +135,9 @@ class FakeVehicle:
         next_hb = next_tel = t0
         while not self._stop.is_set():
             now = time.monotonic()
+            if not self._link_up(now):
+                self._stop.wait(0.002)
+                continue
             while (msg := self.conn.recv_msg()) is not None:
                 self._on(msg, time.monotonic())
             if self.sending.is_set() and self.bridge_addr() is not None:
@@ -143,6 +157,10 @@ class FakeVehicle:
                     self.conn.mav.attitude_send(ms, *self.ATT, 0.0, 0.0, 0.0)
                     next_tel += 0.05
             self._stop.wait(0.002)
+
+    def _link_up(self, _now: float) -> bool:
+        """Whether the link is up (this thread's own: a subclass may take it down)."""
+        return True
 
     def targets_between(self, t0: float, t1: float) -> list[Any]:
         with self.lock:
