@@ -12,7 +12,7 @@ import contextlib
 import logging
 import math
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 from agents.config import MAVLINK_SCHEMES
@@ -253,6 +253,13 @@ class VehicleStatus:
     @property
     def alt_m(self) -> float | None:
         return None if self.pos_ned is None else -self.pos_ned[2]
+
+    def forget(self) -> None:
+        """A new connection (the vehicle may have rebooted): nothing is known of it until it
+        speaks again."""
+        fresh = VehicleStatus(self.autopilot)
+        for f in fields(self):
+            setattr(self, f.name, getattr(fresh, f.name))
 
     def position_ready(self, now: float, max_age_s: float) -> tuple[bool, str]:
         """Has the vehicle a position estimate to arm on, and do its prearm checks pass

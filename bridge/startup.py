@@ -134,6 +134,12 @@ class Startup:
         self._since = now
         self._goto(state, now, why)
 
+    def on_reconnect(self, now: float) -> None:
+        """The link was connected again: the vehicle may be a new boot (its stream rates,
+        mode and arming unknown), so the sequence begins from its first heartbeat, which
+        asks for the streams again."""
+        self._restart(now, "WAIT_HEARTBEAT", "its link was connected again")
+
     @property
     def wanted_mode(self) -> str:
         return "OFFBOARD" if self.autopilot == "px4" else "GUIDED"

@@ -278,9 +278,9 @@ class Vehicle:
     def _reconnect(self, now: float) -> bool:
         """A TCP link the vehicle closed: connect again, paced like the start-up's backoff
         (``bridge.backoff_s`` doubled up to ``backoff_max_s``), for as long as the bridge
-        runs. Once connected the start-up machine follows the vehicle from its heartbeat (a
-        silence longer than ``heartbeat_timeout_s`` starts it again) and streaming resumes
-        as soon as the vehicle is back in the mode the stream needs."""
+        runs. Once connected, nothing is known of the vehicle (it may have rebooted): the
+        start-up machine begins again from its first heartbeat, which asks for its streams,
+        and skips what the vehicle already is (armed, at height, in the mode)."""
         if not self.link.reconnectable:
             return False
         if self._retry_at is None:
@@ -291,6 +291,8 @@ class Vehicle:
             return False
         if self.link.reopen():
             self._retry_at = None
+            self.status.forget()
+            self.machine.on_reconnect(now)
             return True
         self._retry_gap = min(2.0 * self._retry_gap, self.s.backoff_max_s)
         self._retry_at = now + self._retry_gap

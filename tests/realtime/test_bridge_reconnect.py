@@ -138,6 +138,9 @@ def test_the_bridge_streams_again_after_the_vehicle_hangs_up() -> None:
     v = stats["vehicles"]["f1"]
     print(f"setpoints again {back:.2f} s after a 1.5 s hang-up; {recent} in the last 0.5 s")
     assert v["link_reconnects"] == 1 and not v["link_dead"]
+    # the new connection began from the vehicle's first heartbeat (it may have rebooted)
+    states = v["transitions"]
+    assert states.count("WAIT_HEARTBEAT") == 1 and states[-1] == "STREAMING", states
     # connected again within a backoff step or two of the vehicle listening (at most 1 s)
     assert 1.5 < back <= 1.5 + 2 * settings.backoff_max_s + 1.0
     assert recent >= 5  # 20 Hz again

@@ -149,7 +149,7 @@ def rig(tmp_path: Path, params: dict[str, float] | None = None,
             yield r
         finally:
             r.watch.conn.close()
-            bridge = r.bridge  # a test may have started another
+            bridge, sitl = r.bridge, r.sitl  # a test may have started others
     finally:
         if bridge is not None:
             _stop(bridge)
@@ -227,6 +227,32 @@ def test_a_bridge_restarted_over_a_hovering_vehicle_streams_at_once(tmp_path: Pa
         again = [s for _, s in r.transitions()[before:]]
         print(f"restarted bridge: STREAMING {t_stream - restarted:.2f} s after, {again}")
         assert "ARM" not in again and "TAKEOFF" not in again
+
+
+@pytest.mark.slow
+def test_a_restarted_sitl_is_connected_again_and_flown_again(tmp_path: Path) -> None:
+    """The vehicle closes the TCP link (its SITL stops) and the same instance boots again on
+    the same port: the bridge connects again, sees the new vehicle disarmed, waits for its
+    EKF as on a fresh start, arms on the fresh setpoints and streams; never FAILED."""
+    with rig(tmp_path) as r:
+        r.wait_state("STREAMING", 90.0)
+        r.wait_alt(0.9 * TARGET_ENU[2], 20.0)
+        r.watch.conn.close()
+        stop_sitl(r.sitl)
+        down = time.time() - r.started
+        before = len(r.transitions())
+        r.sitl = start_sitl(_binary(), r.sitl.instance, tmp_path / "sitl_again", sysid=1)
+        wait_listening(r.sitl)
+        r.watch = _monitor(r.sitl)
+        t_stream = r.wait_state("STREAMING", 150.0, skip=before)
+        r.wait_alt(0.9 * TARGET_ENU[2], 30.0)
+        again = [s for _, s in r.transitions()[before:]]
+        log = r.log.read_text(encoding="utf-8", errors="replace")
+        print(f"SITL restarted: STREAMING again {t_stream - down:.1f} s after it stopped, "
+              f"{again}")
+        assert "connected again" in log
+        # the new vehicle from its first heartbeat (its streams asked for again) and its EKF
+        assert again[:2] == ["WAIT_HEARTBEAT", "WAIT_READY"] and "ARM" in again, again
 
 
 def _kill_and_time_failsafe(r: Rig) -> float:
