@@ -27,17 +27,6 @@ from agents.rendezvous import landing_spots
 DT = 0.2
 
 
-@pytest.fixture(scope="module")
-def cfg():
-    return load_config(overrides=["solver.codegen=false"])
-
-
-@pytest.fixture()
-def agent(cfg):
-    names = [f"f{i + 1}" for i in range(cfg.scenario.followers)]
-    return FollowerAgent(cfg, "f1", landing_spots(cfg)[0], names[1:])
-
-
 def _fly_f2(agent: FollowerAgent, steps: int = 10, v=(2.0, 0.0, -1.0)) -> np.ndarray:
     """Measurements of f2 flying at constant velocity v from (0, 5, 8); its position now."""
     v = np.asarray(v)

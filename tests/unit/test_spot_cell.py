@@ -8,20 +8,7 @@ import numpy as np
 import pytest
 
 from agents.collection import Track
-from agents.config import load_config
 from agents.follower import FollowerAgent, hermite_points
-from agents.rendezvous import landing_spots
-
-
-@pytest.fixture(scope="module")
-def cfg():
-    return load_config(overrides=["solver.codegen=false"])
-
-
-@pytest.fixture()
-def agent(cfg):
-    names = [f"f{i + 1}" for i in range(cfg.scenario.followers)]
-    return FollowerAgent(cfg, "f1", landing_spots(cfg)[0], names[1:])
 
 
 def _still(pos, n: int, lam: float = 0.0) -> Track:
