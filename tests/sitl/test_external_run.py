@@ -123,8 +123,8 @@ def _check(m: dict, followers: int, r_m: float) -> None:
     separation_open(m["min_pair_distance_m"], r_m, "on ArduCopter SITL")
 
 
-def _two(tmp_path: Path, speed: float) -> None:
-    sets = ["scenario.followers=2", f"leader.speed={speed}"]
+def _two(tmp_path: Path, speed: float, extra: tuple[str, ...] = ()) -> None:
+    sets = ["scenario.followers=2", f"leader.speed={speed}", *extra]
     m, wall = _fly(tmp_path, sets, 420.0)
     print(f"two SITL vehicles, boat at {speed} m/s: run {wall:.0f} s")
     _check(m, 2, load_config(CONFIG, sets).safety.R)
@@ -140,6 +140,13 @@ def test_two_sitl_vehicles_land_on_the_virtual_deck_boat_holding(tmp_path: Path)
 @pytest.mark.slow
 def test_two_sitl_vehicles_land_on_the_virtual_deck_boat_at_1_mps(tmp_path: Path) -> None:
     _two(tmp_path, 1.0)
+
+
+@pytest.mark.slow
+def test_two_sitl_vehicles_under_the_secure_profile(tmp_path: Path) -> None:
+    """The same flight with every process on mutual TLS and the access-control list (the
+    bridge's own certificate; the vehicles' MAVLink links are as without it)."""
+    _two(tmp_path, 0.0, ("runtime.secure=true",))
 
 
 @pytest.mark.slow
