@@ -345,9 +345,10 @@ class AutopilotCfg(Checked):
     signing: bool = _f(False, doc="MAVLink 2 signing on every bridge-autopilot link")
     tracking_m: float = _f(0.06, lo=0.0, hi=10.0,
                            doc="bound on how far an autopilot's vehicle is from the MPC's plan "
-                               "while it flies it, at rest, m (identified: docs/AUTOPILOT.md): "
-                               "the followers plan from the plan's own state and the "
-                               "separation budget carries the bound")
+                               "while it flies it, at rest, m (measured: docs/AUTOPILOT.md, "
+                               "the autopilot plant): with safety.compat the followers plan "
+                               "from the plan's own state and the separation budget carries "
+                               "the bound")
     tracking_per_acc_s2: float = _f(0.025, lo=0.0, hi=10.0,
                                     doc="what the tracking bound grows by per m/s^2 of the "
                                         "acceleration the plan asks for, s^2")
