@@ -17,8 +17,8 @@ import numpy as np
 from sim.campaigns.campaign import Case, run_cases
 from sim.campaigns.draws import BASE_CONFIG, Draw, draws
 
-__all__ = ["LAND_SHARE", "PARAMS", "cases", "consistency", "main", "summary", "table",
-           "verdict"]
+__all__ = ["FAILURE_KINDS", "LAND_SHARE", "PARAMS", "cases", "consistency", "failure_kinds",
+           "main", "summary", "table", "verdict"]
 
 LAND_SHARE = 0.97  # the share of draws that must land every follower within eps
 # the drawn parameters the plots are drawn against: key in Draw.params, axis label
@@ -72,14 +72,29 @@ def consistency(results: list[dict]) -> dict:
             "ok": all(v is None or v >= p for v in share)}
 
 
+#: what a failing draw broke, in the order a reader weighs it (a draw may break several)
+FAILURE_KINDS = ("separation", "funnel", "outcome", "landing")
+
+
+def failure_kinds(r: dict) -> list[str]:
+    """The kinds of `FAILURE_KINDS` a judged draw broke (empty: it passed)."""
+    broke = {"separation": bool(r["separation_violations"]),
+             "funnel": bool(r["funnel_violations"]),
+             "outcome": r["outcome"] not in ("landed", "safe_hold"),
+             "landing": any(f.startswith("landing error") for f in r.get("failures", ()))}
+    return [k for k in FAILURE_KINDS if broke[k]]
+
+
 def summary(results: list[dict]) -> dict:
     """The campaign's verdict against the acceptance."""
     n = len(results)
     failing = [r for r in results if r["failures"]]
+    kinds = {k: [r["label"] for r in failing if k in failure_kinds(r)] for k in FAILURE_KINDS}
     landed = sum(r["all_landed"] and not r["failures"] for r in results)
     holds = [r for r in results if r["outcome"] == "safe_hold" and not r["failures"]]
     cons = consistency(results)
-    return {"draws": n, "failing": len(failing), "all_safe": not failing,
+    return {"draws": n, "failing": len(failing), "failing_by_kind": kinds,
+            "all_safe": not failing,
             "landed_within_eps": landed, "landed_share": landed / n if n else None,
             "land_share_required": LAND_SHARE,
             "safe_holds": [{"label": r["label"], "reason": r["hold_reason"]} for r in holds],
@@ -182,6 +197,9 @@ def main(n: int, seed: int, extra: tuple[str, ...], jobs: int, out: Path,
         print(f"  safe hold {h['label']}: {h['reason']}")
     c = s["consistency"]
     shares = ", ".join("-" if v is None else f"{v:.3f}" for v in c["share_inside"])
+    if s["failing"]:
+        print("failing draws by what they broke: " + ", ".join(
+            f"{k} {len(v)}" for k, v in s["failing_by_kind"].items()))
     print(f"{n} draws (seed {seed}) in {time.perf_counter() - t0:.0f} s: {s['failing']} "
           f"failing, {s['landed_within_eps']} landed within eps "
           f"({100 * (s['landed_share'] or 0):.1f} %, {100 * LAND_SHARE:.0f} % required), "

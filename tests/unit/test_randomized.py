@@ -5,7 +5,14 @@ the consistency figure weighs every draw's claims."""
 from __future__ import annotations
 
 from sim.campaigns.draws import draws
-from sim.campaigns.randomized import LAND_SHARE, cases, consistency, summary, verdict
+from sim.campaigns.randomized import (
+    LAND_SHARE,
+    cases,
+    consistency,
+    failure_kinds,
+    summary,
+    verdict,
+)
 
 
 def _result(label: str, dmin: float = 1.2, hc: float = 0.1, outcome: str = "landed",
@@ -46,6 +53,19 @@ def test_the_summary_holds_the_acceptance():
     bad["failures"] = verdict(bad)
     s = summary([*ok, bad])
     assert not s["passed"] and s["failing"] == 1 and s["min_pair_distance_m"] == 0.99
+
+
+def test_failing_draws_are_counted_by_what_they_broke():
+    rs = [_result("a"), _result("b", dmin=0.9), _result("c", dmin=0.9, hc=-0.2),
+          _result("d", err=0.2), _result("e", outcome="in_flight", err=None)]
+    for r in rs:
+        r["failures"] = verdict(r)
+    assert [failure_kinds(r) for r in rs] == [[], ["separation"], ["separation", "funnel"],
+                                              ["landing"], ["outcome"]]
+    s = summary(rs)
+    assert s["failing"] == 4
+    assert s["failing_by_kind"] == {"separation": ["b", "c"], "funnel": ["c"],
+                                    "outcome": ["e"], "landing": ["d"]}
 
 
 def test_the_consistency_figure_weighs_the_claims():
