@@ -149,3 +149,15 @@ class RecordingBus:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def fault_cases(seeds: Iterable[int], marks: tuple = ()) -> list:
+    """(row, seed) parameters of the fault rows with `marks`, the known failures
+    (sim/campaigns/faults.py KNOWN) marked xfail (strict) as well."""
+    from sim.campaigns.faults import KNOWN, ROWS
+
+    def param(r: str, s: int):
+        known = (pytest.mark.xfail(strict=True, reason=KNOWN[(r, s)]),) if (r, s) in KNOWN else ()
+        return pytest.param(r, s, marks=(*marks, *known))
+
+    return [param(r, s) for r in sorted(ROWS) for s in seeds]

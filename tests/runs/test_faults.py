@@ -1,8 +1,9 @@
 """Fault injection on the network, in one process: every run lands all followers or ends in a
-safe hold, and never comes closer than 0.95 R or below the funnel by more than 5 cm.
+safe hold, and never comes closer than R or below the funnel by more than 5 cm.
 
-The rows are in sim/faults.py; tests/runs/test_faults_runtime.py runs them through real
-processes. CI runs seeds 0-1 of every row; `pytest -m slow` runs seeds 2-9 as well.
+The rows are in sim/campaigns/faults.py; tests/runs/test_faults_runtime.py runs them through
+real processes. The default run has seed 0 of every row, CI seed 1 as a step of its own
+(`slow`); `pytest -m slow` runs seeds 1-9.
 """
 
 from __future__ import annotations
@@ -11,10 +12,11 @@ from functools import cache
 from pathlib import Path
 
 import pytest
+from support import fault_cases
 
 from agents.config import load_config
 from sim.analysis.metrics import compute_metrics
-from sim.campaigns.faults import KNOWN, ROWS, violations
+from sim.campaigns.faults import ROWS, violations
 from sim.runtime.runner import run_inproc
 
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
@@ -31,19 +33,14 @@ def _check(row: str, seed: int) -> None:
     assert not violations(run(row, seed))
 
 
-def cases(seeds) -> list:
-    """(row, seed) pairs, the known failures (sim/faults.py KNOWN) marked xfail (strict)."""
-    return [pytest.param(r, s, marks=pytest.mark.xfail(strict=True, reason=KNOWN[(r, s)]))
-            if (r, s) in KNOWN else pytest.param(r, s) for r in sorted(ROWS) for s in seeds]
-
-
-@pytest.mark.parametrize(("row", "seed"), cases((0, 1)))
+@pytest.mark.parametrize(("row", "seed"),
+                         fault_cases((0,)) + fault_cases((1,), (pytest.mark.slow,)))
 def test_fault_row(row: str, seed: int) -> None:
     _check(row, seed)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("row", "seed"), cases(range(2, 10)))
+@pytest.mark.parametrize(("row", "seed"), fault_cases(range(2, 10)))
 def test_fault_row_full_campaign(row: str, seed: int) -> None:
     _check(row, seed)
 

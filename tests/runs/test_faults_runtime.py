@@ -14,11 +14,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support import fault_cases
 
 from agents import wire
 from agents.bus import free_port, open_client
 from agents.config import load_config
-from sim.campaigns.faults import KNOWN, LIVE, LIVE_CHANGES, ROWS, run_row_processes, violations
+from sim.campaigns.faults import LIVE, LIVE_CHANGES, ROWS, run_row_processes, violations
 from sim.runtime.launch import launch
 from sim.runtime.runner import run_inproc
 
@@ -29,17 +30,8 @@ def run_row(row: str, seed: int, out: Path):
     return run_row_processes(PAPER, row, seed, out)
 
 
-def cases(seeds, marks: tuple = ()) -> list:
-    """(row, seed) pairs with `marks`, the known failures (sim/campaigns/faults.py KNOWN) marked
-    xfail (strict) as well."""
-    def param(r: str, s: int):
-        known = (pytest.mark.xfail(strict=True, reason=KNOWN[(r, s)]),) if (r, s) in KNOWN else ()
-        return pytest.param(r, s, marks=(*marks, *known))
-
-    return [param(r, s) for r in sorted(ROWS) for s in seeds]
-
-
-@pytest.mark.parametrize(("row", "seed"), cases((0,)) + cases((1,), (pytest.mark.slow,)))
+@pytest.mark.parametrize(("row", "seed"),
+                         fault_cases((0,)) + fault_cases((1,), (pytest.mark.slow,)))
 def test_fault_row_through_processes(row: str, seed: int, tmp_path) -> None:
     m, res, _ = run_row(row, seed, tmp_path)
     assert not violations(m)
@@ -51,7 +43,7 @@ def test_fault_row_through_processes(row: str, seed: int, tmp_path) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("row", "seed"), cases(range(2, 10)))
+@pytest.mark.parametrize(("row", "seed"), fault_cases(range(2, 10)))
 def test_fault_row_through_processes_full_campaign(row: str, seed: int, tmp_path) -> None:
     m, _, _ = run_row(row, seed, tmp_path)
     assert not violations(m)
