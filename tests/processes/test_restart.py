@@ -36,11 +36,12 @@ def _kill_and_wait(tmp_path: Path, run: str, who: str, at_step: int):
     with open_client(f"tcp/127.0.0.1:{port}") as bus:
         bus.subscribe(wire.key_clock(run), lambda k, p: steps.append(wire.decode(p).header.step))
         end = time.monotonic() + 180
-        while (not steps or steps[-1] < at_step) and time.monotonic() < end and th.is_alive():
+        # the highest tick heard: a stalled step's sim sends older ticks again
+        while (not steps or max(steps) < at_step) and time.monotonic() < end and th.is_alive():
             time.sleep(0.02)
         first_pid = json.loads((procs / "pids.json").read_text())[who]
         os.kill(first_pid, signal.SIGKILL)
-        killed_at = steps[-1]
+        killed_at = max(steps)
         th.join(timeout=300)
     assert not th.is_alive(), "the run did not end"
     assert "err" not in box, box.get("err")

@@ -137,11 +137,13 @@ def test_a_killed_follower_is_treated_as_silent_and_the_run_goes_on(tmp_path):
     with open_client(f"tcp/127.0.0.1:{port}") as bus:
         bus.subscribe(wire.key_clock(run), lambda k, p: steps.append(wire.decode(p).header.step))
         end = time.monotonic() + 120
-        while (not steps or steps[-1] < 13) and time.monotonic() < end and th.is_alive():
+        # the highest tick seen: a stalled step's sim sends older ticks again, so the last
+        # one heard can be behind the run
+        while (not steps or max(steps) < 13) and time.monotonic() < end and th.is_alive():
             time.sleep(0.02)
         time.sleep(0.1)
         pids = json.loads((tmp_path / "run" / "procs" / "pids.json").read_text())
-        killed_mono, killed_at = time.monotonic(), steps[-1] + 1  # before: seen can be at once
+        killed_mono, killed_at = time.monotonic(), max(steps) + 1  # before: seen can be at once
         os.kill(pids["f3"], signal.SIGKILL)
         th.join(timeout=240)
     assert "res" in box

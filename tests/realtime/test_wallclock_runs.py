@@ -44,14 +44,14 @@ def test_a_frozen_follower_rejoins_on_the_realtime_clock_without_stale_steps(tmp
     with open_client(f"tcp/127.0.0.1:{port}") as bus:
         bus.subscribe(wire.key_clock(run), lambda k, p: steps.append(wire.decode(p).header.step))
         end = time.monotonic() + 120
-        while (not steps or steps[-1] < 8) and time.monotonic() < end and th.is_alive():
+        while (not steps or max(steps) < 8) and time.monotonic() < end and th.is_alive():
             time.sleep(0.02)
         pid = json.loads((tmp_path / "procs" / "pids.json").read_text())["f3"]
         os.kill(pid, signal.SIGSTOP)
         try:
-            stopped = steps[-1]
+            stopped = max(steps)
             time.sleep(3.0)
-            resumed = steps[-1]
+            resumed = max(steps)
         finally:
             os.kill(pid, signal.SIGCONT)
         th.join(timeout=240)
@@ -118,7 +118,7 @@ def test_rdv_status_shows_the_running_fleet(tmp_path, capsys):
     with open_client(f"tcp/127.0.0.1:{port}") as bus:  # wait until the clock runs
         bus.subscribe(wire.key_clock(run), lambda k, p: steps.append(wire.decode(p).header.step))
         deadline = time.monotonic() + 180
-        while (not steps or steps[-1] < 5) and time.monotonic() < deadline and th.is_alive():
+        while (not steps or max(steps) < 5) and time.monotonic() < deadline and th.is_alive():
             time.sleep(0.05)
     capsys.readouterr()
     assert main(["status", "--run-id", run, "--connect", f"tcp/127.0.0.1:{port}", "--once",

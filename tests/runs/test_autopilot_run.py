@@ -83,11 +83,12 @@ def _kill_during(cfg, args, out: Path, run: str, label: str, at_step: int):
     with open_client(f"tcp/127.0.0.1:{port}") as bus:
         bus.subscribe(wire.key_clock(run), lambda k, p: steps.append(wire.decode(p).header.step))
         end = time.monotonic() + 300
-        while (not steps or steps[-1] < at_step) and time.monotonic() < end and th.is_alive():
+        # the highest tick heard: a stalled step's sim sends older ticks again
+        while (not steps or max(steps) < at_step) and time.monotonic() < end and th.is_alive():
             time.sleep(0.01)
         pids = json.loads((out / "procs" / "pids.json").read_text())
         os.kill(pids[label], signal.SIGKILL)
-        killed_at = steps[-1]
+        killed_at = max(steps)
         th.join(timeout=400)
     assert "res" in box, box.get("err")
     return box["res"], killed_at
