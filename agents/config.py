@@ -92,6 +92,10 @@ class LeaderCfg:
     q: list = _f([10.0, 10.0, 10.0, 1.0, 1.0, 1.0], doc="diagonal of Q_l (6)")
     tau_x_max: float = _f(130.0, lo=0.0, doc="|tau_X| bound, N")
     tau_n_max: float = _f(70.0, lo=0.0, doc="|tau_N| bound, N m")
+    r_rate: list = _f([1.0, 1.0],
+                      doc="[choice] weights of each input's change per step, in units of its "
+                          "bound (2): keeps the boat's thrust from chattering between its "
+                          "bounds (the paper's cost has none)")
 
 
 @dataclass(frozen=True)
@@ -199,8 +203,11 @@ class PredictorCfg:
     meas_rate: float = _f(25.0, lo=1.0, hi=1000.0, doc="measurement rate, Hz")
     sigma_p: float = _f(0.1, lo=0.0, hi=10.0, doc="position measurement noise, m")
     sigma_psi: float = _f(0.05, lo=0.0, hi=3.0, doc="heading measurement noise, rad")
-    q_u: float = _f(5e-4, lo=0.0, doc="boat surge process noise, m^2/s^3")
-    q_v: float = _f(5e-4, lo=0.0, doc="boat sway process noise, m^2/s^3")
+    q_u: float = _f(1e-4, lo=0.0, doc="boat surge process noise of the hull's own "
+                                      "manoeuvres, m^2/s^3 (the boat filter adds the "
+                                      "current's, disturbance.boat_sigma^2)")
+    q_v: float = _f(1e-4, lo=0.0, doc="boat sway process noise of the hull's own "
+                                      "manoeuvres, m^2/s^3 (plus disturbance.boat_sigma^2)")
     q_r: float = _f(5e-5, lo=0.0, doc="boat yaw process noise, rad^2/s^3")
     q_acc: float = _f(2.0, lo=0.0,
                       doc="[choice] quadrotor white-acceleration density, m^2/s^3 (a "
@@ -621,7 +628,10 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"follower.q: expected 9 weights, got {len(cfg.follower.q)}")
     if len(cfg.leader.q) != 6:
         raise ConfigError(f"leader.q: expected 6 weights, got {len(cfg.leader.q)}")
-    for key, q in (("follower.q", cfg.follower.q), ("leader.q", cfg.leader.q)):
+    if len(cfg.leader.r_rate) != 2:
+        raise ConfigError(f"leader.r_rate: expected 2 weights, got {len(cfg.leader.r_rate)}")
+    for key, q in (("follower.q", cfg.follower.q), ("leader.q", cfg.leader.q),
+                   ("leader.r_rate", cfg.leader.r_rate)):
         if any(not isinstance(v, int | float) or isinstance(v, bool) or v < 0 for v in q):
             raise ConfigError(f"{key}: weights must be numbers >= 0, got {q}")
     if cfg.platform.spot_radius + cfg.platform.r_safe > cfg.platform.radius + 1e-9:

@@ -92,6 +92,19 @@ class SelectionStats:
     escalated: int = 0  # ranked steps whose plan came too near a neighbour left out
 
 
+def boat_velocity_noise(cfg: Config) -> tuple[float, float]:
+    """The boat filter's surge and sway process noise densities (m^2/s^3): the hull's own
+    manoeuvres (predictor.q_u, q_v) plus the current's. The current is a world-frame velocity
+    whose increments have density disturbance.boat_sigma^2, the same in every direction, so
+    in body axes too: the design bound the separation budget takes from the same section.
+    Without it a filter sized for one sea state lags a rougher one by more than it claims
+    (0.02-0.04 m in common to every follower of the random campaign's landings outside eps,
+    where each claimed sigma 0.024 m)."""
+    dc, pr = cfg.disturbance, cfg.predictor
+    current = dc.boat_sigma ** 2 if dc.enabled else 0.0
+    return pr.q_u + current, pr.q_v + current
+
+
 def hermite_points(track_pos: np.ndarray, track_vel: np.ndarray, fractions: tuple[float, ...],
                    dt: float) -> np.ndarray:
     """Positions inside every step by cubic Hermite interpolation: (..., N, nf, 3) from
@@ -230,8 +243,9 @@ class FollowerAgent:
         self._inject = np.random.default_rng([cfg.scenario.seed, zlib.crc32(name.encode())])
         self.injected = {"failure": 0, "timeout": 0}
         self.collection = DataCollection(name, self.N, max_age=pr.max_age)
+        q_u, q_v = boat_velocity_noise(cfg)
         self.boat = BoatPredictor(sigma_p=max(pr.sigma_p, 1e-3), sigma_psi=max(pr.sigma_psi, 1e-3),
-                                  q_u=pr.q_u, q_v=pr.q_v, q_r=pr.q_r, ekf=pr.ekf)
+                                  q_u=q_u, q_v=q_v, q_r=pr.q_r, ekf=pr.ekf)
         self.quads = {n: QuadPredictor(sigma_p=max(pr.sigma_p, 1e-3), q_acc=pr.q_acc, ekf=pr.ekf,
                                        q_range=(pr.q_acc_min, pr.q_acc_max),
                                        q_adapt=pr.q_adapt)

@@ -28,11 +28,18 @@ class LeaderAgent:
         self.cfg = cfg
         self.ocp = LeaderOCP(cfg)
         self.prev: tuple[int, np.ndarray, np.ndarray] | None = None
+        self.u_last: np.ndarray | None = None  # the input of the last step (its rate is costed)
 
     def step(self, t: int, x: np.ndarray) -> LeaderOutput:
         """One step at step index t from the measured boat state x (6,)."""
+        out = self._step(t, x)
+        self.u_last = np.asarray(out.u, float).copy()
+        return out
+
+    def _step(self, t: int, x: np.ndarray) -> LeaderOutput:
         ref = leader_reference(self.cfg, t * self.cfg.scenario.dt)
-        sol = self.ocp.solve(x, ref)
+        # (at the first step None: the boat was cruising at its initial state)
+        sol = self.ocp.solve(x, ref, self.u_last)
         if sol.ok and np.all(np.isfinite(sol.u0)):
             self.prev = (t, sol.states, sol.inputs)
             return LeaderOutput(sol.status, np.clip(sol.u0, self.ocp.ulo, self.ocp.uhi),

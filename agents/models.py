@@ -102,6 +102,14 @@ def _boat_rhs(x, u, p: BoatParams, lib):
     return [c * su - s * sv, s * su + c * sv, r, du, dv, dr]
 
 
+def boat_trim_input(x: np.ndarray, p: BoatParams) -> np.ndarray:
+    """The input [tau_X, tau_N] that holds the boat's surge and yaw rate where they are
+    (du = dr = 0 in :func:`_boat_rhs`): what it was applying while it cruised so."""
+    su, sv, r = x[B_SURGE], x[B_SWAY], x[B_YAWRATE]
+    return np.array([p.d11 * su - p.m22 * sv * r,
+                     p.d33 * r + (p.m22 - p.m11) * sv * su])
+
+
 class _NumpyLib:
     cos = staticmethod(np.cos)
     sin = staticmethod(np.sin)

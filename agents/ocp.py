@@ -509,13 +509,21 @@ class LeaderOCP(_StageNLP):
         F = models.boat_casadi(models.BoatParams(), sc.dt)
         P_x0 = ca.SX.sym("x0", self.nx)
         P_ref = ca.SX.sym("xref", self.nx, N + 1)
-        p = ca.vertcat(P_x0, ca.vec(P_ref))
+        P_u = ca.SX.sym("u_prev", self.nu)  # the input applied over the last step
+        p = ca.vertcat(P_x0, ca.vec(P_ref), P_u)
         Q = ca.diag(ca.DM(lc.q))
+        bound = np.array([lc.tau_x_max, lc.tau_n_max])
+        # each input's change per step in units of its bound ([choice]: the paper's cost has
+        # none; without it the optimum of an underactuated hull's tracking at low speed
+        # switches the thrust between its bounds from one step to the next)
+        W = ca.diag(ca.DM(np.divide(lc.r_rate, bound**2, out=np.zeros(2), where=bound > 0)))
         X = [ca.SX.sym(f"X{k}", self.nx) for k in range(N + 1)]
         U = [ca.SX.sym(f"U{k}", self.nu) for k in range(N)]
         w, g, lbg, ubg, eq = [], [], [], [], []
         cost = 0
         for k in range(N):
+            du = U[k] - (P_u if k == 0 else U[k - 1])
+            cost += ca.dot(du, W @ du)
             w += [X[k], U[k]]
             if k == 0:
                 g.append(X[0] - P_x0)
@@ -548,9 +556,14 @@ class LeaderOCP(_StageNLP):
         self.ulo, self.uhi = ulo, -ulo
         self._finish(cfg, w, g, lbg, ubg, eq, cost, p)
 
-    def solve(self, x0: np.ndarray, xref: np.ndarray) -> Solution:
-        """x0: (6,) boat state; xref: (N+1, 6) reference."""
-        pv = np.concatenate([x0, xref.ravel()])
+    def solve(self, x0: np.ndarray, xref: np.ndarray,
+              u_prev: np.ndarray | None = None) -> Solution:
+        """x0: (6,) boat state; xref: (N+1, 6) reference; u_prev: (2,) the input applied
+        over the last step (None: the input that holds x0's surge and yaw rate)."""
+        if u_prev is None:
+            u_prev = np.clip(models.boat_trim_input(np.asarray(x0, float), models.BoatParams()),
+                             self.ulo, self.uhi)
+        pv = np.concatenate([x0, xref.ravel(), u_prev])
         if self._guess is None:
             states = np.repeat(x0[None, :], self.N + 1, 0)
             guess = self._pack(states, np.zeros((self.N, self.nu)))

@@ -206,3 +206,14 @@ def test_boat_world_velocity_matches_position_rate():
     x = np.array([0.0, 0.0, 0.6, 1.3, -0.4, 0.1])
     np.testing.assert_allclose(boat_rhs_np(x, np.zeros(2), BP)[0:2], boat_world_velocity(x),
                                atol=1e-15)
+
+
+@pytest.mark.parametrize("x", [
+    [0.0, 0.0, 0.3, 1.0, 0.0, 0.0],
+    [1.0, 2.0, -0.7, 0.6, 0.05, 0.12],
+    [0.0, 0.0, 2.0, -0.4, -0.1, -0.3],
+])
+def test_boat_trim_input_holds_surge_and_yaw_rate(x):
+    x = np.asarray(x)
+    d = boat_rhs_np(x, models.boat_trim_input(x, BP), BP)
+    assert abs(d[models.B_SURGE]) < 1e-12 and abs(d[models.B_YAWRATE]) < 1e-12
