@@ -109,7 +109,11 @@ _NOT_IN_NLP = {
 def _structure(cfg: Config) -> dict:
     """The configuration an NLP is built from: all of it but what only the run uses."""
     d = cfg.to_dict()
-    for section in ("comm", "runtime", "disturbance", "predictor", "autopilot"):
+    # what flies the plan (the plant, the bridge, outside vehicles) is not in the problem
+    # (their bounds reach it as the radii, which are parameters): the autopilot plant and
+    # the external one share the direct plant's compiled solvers
+    for section in ("comm", "runtime", "disturbance", "predictor", "plant", "autopilot",
+                    "bridge", "external"):
         d.pop(section, None)
     for section, keys in _NOT_IN_NLP.items():
         for key in keys:

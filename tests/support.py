@@ -28,6 +28,11 @@ POS_YAW_MASK = 0x09F8  # position + yaw
 VEL_MASK = 0x0DC7  # velocity only
 BIND_TOL = 0.02  # m: a constraint within this of its radius counts as binding
 AUTOPILOT_CONFIG = Path(__file__).resolve().parents[1] / "config" / "autopilot.toml"
+# for a problem structure that one test alone builds (a fleet size no other test flies):
+# interpreting its NLP functions costs that test less than compiling them does on a fresh
+# machine (the 12-follower fleet's two structures: about 3 minutes to compile, 40 s to fly
+# interpreted); the same solves, only the derivatives are evaluated by CasADi's machine
+INTERPRETED = ("solver.codegen=false",)
 
 
 def arducopter_binary() -> Path:

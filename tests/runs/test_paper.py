@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support import INTERPRETED
 
 from agents.config import load_config
 from sim.analysis.metrics import compute_metrics
@@ -19,7 +20,7 @@ from sim.runtime.runner import run_inproc
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
 VARIANTS = {
     "paper": (),
-    "m4": ("scenario.followers=4",),
+    "m4": ("scenario.followers=4", *INTERPRETED),
     "boat1ms": ("leader.speed=1.0",),
 }
 CI_SEEDS = (0, 1)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from support import INTERPRETED
 
 from agents.config import load_config
 from sim.analysis.metrics import pair_distance_series
@@ -19,7 +20,7 @@ PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
 # two followers on a circle, each landing on the spot diagonally opposite: they cross
 # through the platform's centre head-on; nobody is silent, so both replan at every step on
 # the other's plan of the step before
-HEAD_ON = ("scenario.followers=2", "comm.silent=[]", "scenario.max_steps=60")
+HEAD_ON = ("scenario.followers=2", "comm.silent=[]", "scenario.max_steps=60", *INTERPRETED)
 
 
 def _run(overrides: tuple[str, ...], seed: int) -> tuple[float, dict]:

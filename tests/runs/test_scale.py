@@ -1,9 +1,9 @@
 """Fleets beyond the paper's six: 12 and 24 followers on ring spots, optimally assigned, with
 inner rings landing first, under the paper's communication losses (leader never heard, f1
-silent from step 10). Every run lands all followers and keeps 0.95 R between every pair.
+silent from step 10). Every run lands all followers and keeps R between every pair.
 
-CI lands the 12-follower fleet of seed 0 (about 40 s); `pytest -m slow` runs seeds 0-4 of
-both fleets (about 5 minutes on two cores).
+CI lands the 12-follower fleet of seed 0 (about 40 s, interpreted: no other test builds its
+problems); `pytest -m slow` runs seeds 0-4 of both fleets (about 5 minutes on two cores).
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from support import INTERPRETED
 
 from agents.config import load_config
 from agents.follower import FollowerAgent
@@ -30,7 +31,7 @@ def _check(r: dict) -> None:
 
 
 def test_scale12_seed0_lands_apart_with_selection() -> None:
-    cfg = load_config(CONFIG / "scale12.toml", seed=0)
+    cfg = load_config(CONFIG / "scale12.toml", INTERPRETED, seed=0)
     agents: list[FollowerAgent] = []
 
     def make(c, name, spot, neighbours):
