@@ -126,8 +126,12 @@ def test_ctrl_c_stops_the_run_and_keeps_its_results(tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "sim.cli", "run", str(PAPER), "--out", str(out), "-q",
            "--no-plots", "--set", "runtime.min_step_s=0.2"]
+    # Ctrl-C at a terminal: SIGINT as the launcher's default, even where this test runs in
+    # the background of a shell (which starts its jobs with SIGINT ignored, and a Python
+    # started so never turns SIGINT into KeyboardInterrupt)
     p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True, start_new_session=True)
+                         text=True, start_new_session=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         ckpt = out / "procs" / "sim.ckpt"  # written after every step the world flew
         end = time.monotonic() + 180
