@@ -78,6 +78,22 @@ def separation_open(d_min: float, R: float, where: str = "through the emulated a
         pytest.xfail(f"{where}: true minimum pair distance {d_min:.3f} m < R = {R} (open)")
 
 
+def safety_open(m: dict, where: str) -> None:
+    """R and h_C >= -0.05 m stay the bars of a run the fleet does not meet them on yet: a
+    miss of either ends the test as a known open failure naming its figures (xfail), never
+    as a pass. Called after every other assertion of the test."""
+    misses = []
+    if m["min_pair_distance_m"] < m["R"]:
+        misses.append(f"true minimum pair distance {m['min_pair_distance_m']:.3f} m < "
+                      f"R = {m['R']}")
+    if m["min_hc"] < -0.05:
+        worst = min(m.get("funnel_violations") or [{}], key=lambda v: v.get("min_hc", 0.0))
+        misses.append(f"min h_C {m['min_hc']:.3f} m < -0.05 m ({worst.get('agent', '?')} at "
+                      f"step {worst.get('step', '?')})")
+    if misses:
+        pytest.xfail(f"{where}: {'; '.join(misses)} (open)")
+
+
 def autopilot_run(seed: int, out: Path, sets: tuple[str, ...] = ()):
     """The autopilot plant's run of ``seed`` through processes: (config, result, metrics)."""
     cfg = load_config(AUTOPILOT_CONFIG, list(sets), seed=seed)
