@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from support import BIND_TOL, constraint_points
+from support import BIND_TOL, INTERPRETED, constraint_points
 
 from agents.config import load_config
 from agents.follower import FollowerAgent
@@ -44,7 +44,7 @@ def test_ranked_slots_never_leave_out_a_binding_constraint():
     every left-out neighbour's constraints, at the OCP's own constraint points, clear of
     binding: none of them would have been active in the full problem. A step whose plan came
     too near one is solved again on the full problem (escalated)."""
-    cfg = load_config(CONFIGS / "scale12.toml", seed=0)
+    cfg = load_config(CONFIGS / "scale12.toml", INTERPRETED, seed=0)
     agents: list[_RankRecording] = []
 
     def make(c, name, spot, neighbours):
