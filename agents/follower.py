@@ -1004,6 +1004,11 @@ class FollowerAgent:
         gaps = self._clearances(states, nb_pos[rest], nb_rad[rest])
         return bool(np.all(gaps >= self.cfg.safety.selection_margin))
 
+    @property
+    def problems(self) -> list[FollowerOCP]:
+        """The problems built so far: the slots' one, and the full-size one once built."""
+        return [self.ocp] if self._full is None else [self.ocp, self._full]
+
     def prepare_full(self) -> None:
         """Build the full-size OCP (every neighbour a slot) now, if it can ever be needed;
         otherwise it is built the first time more neighbours can bind than there are

@@ -106,19 +106,18 @@ _NOT_IN_NLP = {
 }
 
 
-def _structure(cfg: Config) -> dict:
-    """The configuration an NLP is built from: all of it but what only the run uses."""
+def _structure(cfg: Config, sections: tuple[str, ...]) -> dict:
+    """The configuration an NLP is built from: the sections it reads, less what only the run
+    uses. What flies the plan (the plant, the bridge, outside vehicles) is never among them
+    (their bounds reach the problem as radii, which are parameters): the autopilot and the
+    external plant share the direct plant's compiled solvers, and the leader's problem is
+    one for every follower and safety setting."""
     d = cfg.to_dict()
-    # what flies the plan (the plant, the bridge, outside vehicles) is not in the problem
-    # (their bounds reach it as the radii, which are parameters): the autopilot plant and
-    # the external one share the direct plant's compiled solvers
-    for section in ("comm", "runtime", "disturbance", "predictor", "plant", "autopilot",
-                    "bridge", "external"):
-        d.pop(section, None)
-    for section, keys in _NOT_IN_NLP.items():
-        for key in keys:
-            d[section].pop(key, None)
-    return d
+    out = {}
+    for section in sections:
+        out[section] = {k: v for k, v in d[section].items()
+                        if k not in _NOT_IN_NLP.get(section, ())}
+    return out
 
 
 class _StageNLP:
@@ -129,6 +128,9 @@ class _StageNLP:
     nx_phys: int
     nu_phys: int
     nu: int  # physical inputs plus the stage's slacks
+    # the configuration sections the problem is built from (its compiled key; a test checks
+    # that building it reads no other)
+    READS: tuple[str, ...]
 
     def _finish(self, cfg: Config, w: list, g: list, lbg: list, ubg: list, eq: list,
                 cost, p) -> None:
@@ -144,7 +146,7 @@ class _StageNLP:
             # the sizes too: the neighbour slots are not in the configuration, and ipopt's
             # options (unlike fatrop's per-constraint list) do not tell 0 slots from 5
             sizes = [int(self._w.numel()), int(self._g.numel()), int(p.numel())]
-            key = fingerprint(name, opts, _structure(cfg), sizes)
+            key = fingerprint(name, opts, _structure(cfg, self.READS), sizes)
             self.compiled = compiled_library(lambda: ca.nlpsol(name, plugin, nlp, opts), key)
         if self.compiled is not None:
             opts = {k: v for k, v in opts.items() if k != "expand"}
@@ -308,6 +310,8 @@ class FollowerOCP(_StageNLP):
     a few cm at h = 0.1 s; 2: adds the acceleration, error ~ jerk h^3 / 6), covered by the
     margin.
     """
+
+    READS = ("scenario", "follower", "platform", "safety", "solver")
 
     def __init__(self, cfg: Config, n_neighbours: int):
         self.cfg = cfg
@@ -503,6 +507,8 @@ class FollowerOCP(_StageNLP):
 
 class LeaderOCP(_StageNLP):
     """Problem 2 for the leader (boat): track its own reference; no inter-agent constraints."""
+
+    READS = ("scenario", "leader", "solver")
 
     def __init__(self, cfg: Config):
         self.cfg = cfg

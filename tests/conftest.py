@@ -7,6 +7,10 @@ marks the long campaigns; the default run leaves them out."""
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -15,7 +19,32 @@ import pytest
 from agents.config import Config, load_config
 
 PAPER = Path(__file__).resolve().parents[1] / "config" / "paper.toml"
+_PREBUILD = pytest.StashKey[subprocess.Popen]()
 FOLDERS = ("unit", "processes", "realtime", "runs", "sitl", "conformance")  # each a marker too
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """The paper scenario's problems compiled on the second core (`rdv compile`) while the
+    first runs the tests that need none: on a fresh machine the first run compiles them
+    once (about a minute), and the runs that load them wait for it (agents/codegen.py's
+    lock) instead of compiling it themselves. RDV_TEST_PREBUILD=0 turns it off."""
+    if os.environ.get("RDV_TEST_PREBUILD", "1") == "0":
+        return
+    session.config.stash[_PREBUILD] = subprocess.Popen(
+        [sys.executable, "-m", "sim.cli", "compile", str(PAPER)], cwd=PAPER.parents[1],
+        stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        start_new_session=True)
+
+
+def pytest_sessionfinish(session: pytest.Session) -> None:
+    proc = session.config.stash.get(_PREBUILD, None)
+    if proc is not None and proc.poll() is None:  # a session that ended before it did:
+        os.killpg(proc.pid, signal.SIGTERM)      # it and its compiler, by their group
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

@@ -129,6 +129,26 @@ def cmd_run(args: argparse.Namespace) -> int:
     return exit_code(metrics)
 
 
+def cmd_compile(args: argparse.Namespace) -> int:
+    from agents import codegen
+    from agents.prebuild import prebuild
+
+    cfg = load(args)
+    if not cfg.solver.codegen:
+        print("solver.codegen is off: the problems are interpreted, nothing to compile")
+        return 0
+    if codegen.compiler() is None:
+        print("rdv: no C compiler (set CC, or install gcc): the problems stay interpreted",
+              file=sys.stderr)
+        return 1
+    built = prebuild(cfg)
+    for b in built:
+        state = f"compiled now in {b.seconds:.1f} s" if b.compiled_now else "cached"
+        print(f"  {b.what}: {len(b.libraries)} problem(s), {state}")
+    print(f"cache: {codegen.cache_dir()}")
+    return 0 if all(lib is not None for b in built for lib in b.libraries) else 1
+
+
 def add_commands(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="run a scenario and write its results", epilog=(
         "Every ending writes metrics.json (its outcome and reason) and the record of the "
@@ -150,3 +170,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                         "seconds ends the run as aborted, naming what it lacked")
     p.add_argument("-q", "--quiet", action="store_true")
     p.set_defaults(func=cmd_run)
+    c = sub.add_parser("compile", help="compile a scenario's problems ahead of its runs",
+                       epilog=(
+        "Builds the compiled problems the scenario's agents load (the followers' and the "
+        "leader's) into the solver cache ($RDV_CACHE_DIR, else ~/.cache/rdv), so that a fleet "
+        "starts at once. A problem already cached is not built again. Exit codes: 0 every "
+        "problem compiled or cached; 1 one stays interpreted (no C compiler, or the build "
+        "failed); 2 a bad config."))
+    add_config_args(c)
+    c.set_defaults(func=cmd_compile)

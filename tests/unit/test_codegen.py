@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from agents import codegen
 from agents.config import load_config
 from agents.ocp import LeaderOCP, leader_reference
+
+CONFIGS = Path(__file__).resolve().parents[2] / "config"
 
 pytestmark = pytest.mark.skipif(codegen.compiler() is None, reason="no C compiler")
 
@@ -44,3 +48,38 @@ def test_without_a_compiler_the_functions_stay_interpreted(tmp_path, monkeypatch
     assert ocp.compiled is None and not list(tmp_path.iterdir())
     sol = ocp.solve(np.zeros(6), np.zeros((6, 6)))
     assert sol.status == "optimal"
+
+
+def test_prebuild_builds_each_problem_of_a_fleet_once(monkeypatch):
+    """Twelve followers with five slots: the slots' problem and the full one (11
+    neighbours), and the leader's (building the NLPs is real; compiling them, recorded
+    by key, is left out: it would take minutes)."""
+    from agents import ocp as ocp_mod
+    from agents.prebuild import prebuild
+
+    keys: list[str] = []
+    monkeypatch.setattr(ocp_mod, "compiled_library", lambda make, key: keys.append(key))
+    cfg = load_config(CONFIGS / "scale12.toml", ["safety.neighbour_slots=5"])
+    built = prebuild(cfg)
+    assert [(b.what, len(b.libraries)) for b in built] == [("follower", 2), ("leader", 1)]
+    assert len(keys) == len(set(keys)) == 3
+
+
+def test_rdv_compile_builds_then_finds_the_paper_problems_cached(capsys):
+    """The real compile (or the cache this session's first run filled): every problem is a
+    library, and a second call compiles nothing."""
+    from sim.cli.main import main
+
+    assert main(["compile", str(CONFIGS / "paper.toml")]) == 0
+    assert main(["compile", str(CONFIGS / "paper.toml")]) == 0
+    second = capsys.readouterr().out.split("cache:")[1]
+    assert second.count("cached") == 2 and "compiled now" not in second
+
+
+def test_rdv_compile_without_a_compiler_says_so(monkeypatch, capsys):
+    from sim.cli.main import main
+
+    monkeypatch.setattr(codegen, "compiler", lambda: None)
+    assert main(["compile", str(CONFIGS / "paper.toml")]) == 1
+    assert "no C compiler" in capsys.readouterr().err
+    assert main(["compile", str(CONFIGS / "paper.toml"), "--set", "solver.codegen=false"]) == 0

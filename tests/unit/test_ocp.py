@@ -424,3 +424,36 @@ def test_a_solve_reports_its_cpu_time_beside_its_wall_time(focp):
     assert 0.0 < sol.cpu_s <= sol.solve_s + 1e-3
     bad = focp.solve(*_problem(focp, (np.nan, 0.0, 5.0), (1.0, 0.0, 5.0)))
     assert bad.status == STATUS_FAILED and 0.0 <= bad.cpu_s <= bad.solve_s + 1e-3
+
+
+class _ReadsRecorder:
+    """A configuration that records which of its sections a builder reads."""
+
+    def __init__(self, cfg):
+        self._cfg, self.sections = cfg, set()
+
+    def __getattr__(self, name):
+        self.sections.add(name)
+        return getattr(self._cfg, name)
+
+
+@pytest.mark.parametrize("build", [lambda c: FollowerOCP(c, 2), LeaderOCP],
+                         ids=["follower", "leader"])
+def test_a_problem_reads_only_the_sections_its_compiled_key_names(build):
+    """The compiled library's key holds the sections `READS` names: a problem built from any
+    other would share a library with a different problem."""
+    rec = _ReadsRecorder(load_config(overrides=["solver.codegen=false"]))
+    problem = build(rec)
+    assert rec.sections and rec.sections <= set(type(problem).READS), rec.sections
+
+
+def test_the_leaders_compiled_key_ignores_the_followers_settings(monkeypatch):
+    """One leader library for every follower and safety setting; a leader setting is a new one."""
+    from agents import ocp as ocp_mod
+
+    keys = []
+    monkeypatch.setattr(ocp_mod, "compiled_library", lambda make, key: keys.append(key))
+    for extra in ([], ["follower.q=[5, 5, 5, 1, 1, 1, 0, 0, 0]", "safety.c_z=2.0",
+                       "platform.h_s=0.5", "plant.kind=\"autopilot\""], ["leader.r_rate=[2, 1]"]):
+        LeaderOCP(load_config(overrides=["solver.codegen=true", *extra]))
+    assert keys[0] == keys[1] != keys[2]
