@@ -6,8 +6,10 @@ for again. On the realtime clock an input of the last step proves a process runs
 its token says (a token can flap as a session reconnects), and nobody is waited for past the
 deadline. What flies for a missing agent: a gone follower's vehicle brakes to a hover (its
 autopilot's failsafe) from the step after the one it was found gone in; through that step,
-and for one that is only late, its last plan flies on. Pure bookkeeping: the liveliness set
-and the times are passed in.
+and for one that is only late, its last plan flies on — never a plan from before a brake: a
+vehicle that braked is not where that plan put it, and the plan's inputs are for another
+state (a follower back from a freeze and late with its first input brakes on). Pure
+bookkeeping: the liveliness set and the times are passed in.
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ class Attendance:
         self.events: list[str] = []  # "<agent>:gone:<step>" / "<agent>:back:<step>"
         self.last_plan: dict[str, tuple[int, np.ndarray]] = {}  # agent -> (step, u_plan)
         self.late = dict.fromkeys(self.agents, 0)  # inputs that came after their deadline
+        self.braked: dict[str, int] = {}  # follower -> the last step its vehicle braked
 
     def _planned_at(self, name: str) -> int:
         return self.last_plan.get(name, (-1, None))[0]
@@ -94,7 +97,8 @@ class Attendance:
         """A missing agent's input: its last plan shifted to t, else brake (a follower at
         state ``x``) or thrusters off (the leader)."""
         s_u = self.last_plan.get(name)
-        if s_u is not None and 0 <= t - s_u[0] < len(s_u[1]):
+        if (s_u is not None and 0 <= t - s_u[0] < len(s_u[1])
+                and s_u[0] > self.braked.get(name, -1)):
             return s_u[1][t - s_u[0]]
         if name == LEADER:
             return np.zeros(2)
@@ -107,6 +111,7 @@ class Attendance:
         if n in inputs:
             return inputs[n].u
         if n in self.gone_now and self.gone_step[n] < t:
+            self.braked[n] = t
             return brake_input(x, qp, fc)
         return self.stand_in(n, t, x, qp, fc)
 
@@ -114,7 +119,8 @@ class Attendance:
 
     def state(self) -> dict:
         return {"dead": self.dead, "gone_step": self.gone_step, "gone_now": self.gone_now,
-                "events": self.events, "last_plan": self.last_plan, "late": self.late}
+                "events": self.events, "last_plan": self.last_plan, "late": self.late,
+                "braked": self.braked}
 
     def restore(self, state: dict) -> None:
         self.dead, self.gone_step, self.gone_now = (state["dead"], state["gone_step"],
@@ -122,3 +128,4 @@ class Attendance:
         self.events[:] = state["events"]
         self.last_plan.update(state["last_plan"])
         self.late.update(state["late"])
+        self.braked.update(state.get("braked", {}))
