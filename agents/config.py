@@ -525,6 +525,12 @@ class RuntimeCfg:
     secure: bool = _f(False, doc="the secure Zenoh profile: mutual TLS with the run's own "
                                  "certificate authority (made with openssl) and the router's "
                                  "access control, each process publishing on its own keys only")
+    frozen: list = _f([], doc="one process (rdv run --inproc): followers whose controller "
+                              "stops as a SIGSTOP stops its process, [{agent, from_step, "
+                              "until_step}]: its vehicle flies its last plan through the "
+                              "liveliness lease (1 s), then brakes; the others find it gone "
+                              "when the lease runs out and back at until_step, when it plans "
+                              "again from the state it finds")
     min_step_s: float = _f(0.0, lo=0.0, hi=10.0,
                            doc="lockstep: a step lasts at least this long, s (slow motion, to "
                                "watch a run live or to fit a fuzz campaign into it)")
@@ -652,10 +658,18 @@ def validate(cfg: Config) -> None:
             f"measurements per step (dt = {cfg.scenario.dt} s) that divides plant.substeps "
             f"= {cfg.plant.substeps}")
     names = {f"f{i}" for i in range(1, cfg.scenario.followers + 1)} | {"leader"}
-    for i, item in enumerate(cfg.comm.silent):
-        key = f"comm.silent[{i}]"
-        if not isinstance(item, dict) or "agent" not in item:
-            raise ConfigError(f"{key}: expected a table with agent and from_step")
+    _validate_spans(cfg.comm.silent, "comm.silent", names, until=False)
+    _validate_spans(cfg.runtime.frozen, "runtime.frozen", names - {"leader"}, until=True)
+
+
+def _validate_spans(items: list, name: str, names: set[str], until: bool) -> None:
+    """[{agent, from_step, until_step}] tables (until_step required when `until`)."""
+    need = ("agent", "from_step", "until_step") if until else ("agent",)
+    for i, item in enumerate(items):
+        key = f"{name}[{i}]"
+        if not isinstance(item, dict) or not set(need) <= set(item):
+            raise ConfigError(f"{key}: expected a table with {', '.join(need)}"
+                              + ("" if until else " and from_step"))
         extra = set(item) - {"agent", "from_step", "until_step"}
         if extra:
             raise ConfigError(f"{key}: unknown key {sorted(extra)[0]}; "
@@ -666,6 +680,9 @@ def validate(cfg: Config) -> None:
             v = item.get(k, 0)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ConfigError(f"{key}.{k}: expected an integer >= 0, got {v!r}")
+        if until and item["until_step"] <= item["from_step"]:
+            raise ConfigError(f"{key}.until_step: {item['until_step']} is outside the allowed "
+                              f"range [from_step + 1 = {item['from_step'] + 1}, inf]")
 
 
 def _validate_external(cfg: Config) -> None:

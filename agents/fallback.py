@@ -1,4 +1,6 @@
-"""Safe plans for when an OCP solve fails: the shifted previous plan, then brake and hover."""
+"""Safe plans for when an OCP solve fails (the shifted previous plan, then brake and hover),
+and what a vehicle flies when its controller stops: its last plan, flown out, then the brake.
+"""
 
 from __future__ import annotations
 
@@ -27,6 +29,32 @@ def brake_input(x: np.ndarray, qp: models.QuadParams, fc: FollowerCfg,
     thrust = (qp.g + a[2]) / max(np.cos(phi) * np.cos(theta), 0.5)
     thrust = np.clip(thrust, fc.thrust_min_g * qp.g, fc.thrust_max_g * qp.g)
     return np.array([thrust, phi, theta, 0.0])
+
+
+def flyout_input(x: np.ndarray, plan: np.ndarray, inputs: np.ndarray, k: int,
+                 qp: models.QuadParams, fc: FollowerCfg, kp: float = 4.0,
+                 kd: float = 4.0) -> np.ndarray:
+    """Input that flies step k of a plan (states (N+1, 9), inputs (N, 4)) from state x, or
+    brakes once the plan is used up (k >= N): the plan's own input, its attitude and thrust
+    references moved by the acceleration kp e_p + kd e_v that pulls the vehicle back onto
+    the plan's state (a PD law, so the vehicle stays within the plan's tube under the
+    disturbances instead of drifting away from it open loop).
+
+    A vehicle holds the last plan its controller sent and flies it out when no new one comes
+    (a stopped or late controller): its neighbours, who avoid that plan, are not surprised.
+    """
+    if k < 0 or k >= inputs.shape[0]:
+        return brake_input(x, qp, fc)
+    a = kp * (plan[k, models.QPOS] - x[models.QPOS]) + kd * (plan[k, models.QVEL]
+                                                             - x[models.QVEL])
+    c, s = np.cos(x[8]), np.sin(x[8])
+    u = np.array(inputs[k], float)
+    u[0] += a[2]
+    u[1] -= (-s * a[0] + c * a[1]) / qp.g
+    u[2] += (c * a[0] + s * a[1]) / qp.g
+    u[1:3] = np.clip(u[1:3], -fc.tilt_max, fc.tilt_max)
+    u[0] = np.clip(u[0], fc.thrust_min_g * qp.g, fc.thrust_max_g * qp.g)
+    return u
 
 
 def brake_plan(x: np.ndarray, N: int, dt: float, qp: models.QuadParams,

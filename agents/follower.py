@@ -382,16 +382,24 @@ class FollowerAgent:
         """Mark neighbour `name`'s controller dead at step t (its process's liveliness was
         lost) or back.
 
-        A dead controller's last plan is no longer what its vehicle flies: the autopilot's
-        failsafe brakes it. Its plan is dropped and it is predicted braking from the state
-        that plan gave it at step t (see `_brake_track`); a restarted controller's new plans
-        are taken again.
+        A dead controller's vehicle flies its last plan out, then brakes, on the direct plant
+        (`_flyout_track`); under an autopilot the failsafe brakes it at once. Copies of its
+        plans still in flight are refused (its vehicle flies the one it held); a restarted
+        controller's new plans are taken again.
         """
         if name not in self.quads:
             raise ValueError(f"{self.name}: unknown neighbour {name!r}")
         if gone and name not in self.gone:
             self._gone_plan[name] = (int(t), self.collection.latest(name))
             self.collection.forget(name)
+        elif not gone and name in self.gone:
+            # back: on the direct plant its vehicle still flies its last plan out until its
+            # first new one comes (a step or two): believed so, not as a stranger known from
+            # measurements only (that would free every follower near it of its promise)
+            _, last = self._gone_plan.pop(name, (t, None))
+            if self.cfg.plant.kind == "direct" and last is not None \
+                    and 0 <= t - last.step < self.N:
+                self.collection.receive(last)
         (self.gone.add if gone else self.gone.discard)(name)
 
     # -- what the follower believes -----------------------------------------------------
@@ -447,6 +455,30 @@ class FollowerAgent:
         return Track(pos=pos, vel=vel, lam=_settled_lam(pred.lam_max, vel),
                      predicted=np.ones(self.N + 1, bool), age=None)
 
+    def _flyout_track(self, name: str, t: int) -> Track | None:
+        """A dead controller's vehicle on the direct plant: it flies its last plan out
+        (`fallback.flyout_input`: within a few cm of it, inside the tube a plan of that age
+        is avoided by anyway), then brakes from the plan's end. The plan's points are a
+        shifted plan of their age; the braking beyond is predicted, tightened by the EKF's
+        covariance (held once it hovers) and avoided over the whole horizon. None when the
+        plan is used up (then `_brake_track`), or under an autopilot, which brakes at once."""
+        if self.cfg.plant.kind != "direct":
+            return None
+        _, last = self._gone_plan.get(name, (t, None))
+        if last is None or last.kind != "follower" or not 0 <= t - last.step < self.N:
+            return None
+        pred = self._quad_prediction(name, t)
+        if self._on_deck(pred, self.leader_prediction(t)) is not None:
+            return None  # it had landed: the deck carries it (`_brake_track`)
+        a = t - last.step
+        states = np.asarray(last.states, float)
+        brake, _ = brake_plan(states[-1], a, self.dt, self.ocp.quad, self.cfg.follower)
+        full = np.vstack([states[a:], brake[1:]])
+        predicted = np.arange(self.N + 1) > self.N - a
+        vel = full[:, models.QVEL]
+        lam = np.where(predicted, _settled_lam(pred.lam_max, vel), 0.0)
+        return Track(pos=full[:, models.QPOS], vel=vel, lam=lam, predicted=predicted, age=a)
+
     def _failsafe_track(self, pred: Prediction, since: int, target: np.ndarray) -> Track:
         """A dead controller's vehicle under an autopilot: it flies to the last setpoint it
         was sent (x̂*(1|t) of the last plan) and holds there; the setpoint-loss failsafe
@@ -468,6 +500,9 @@ class FollowerAgent:
         if not self.cfg.predictor.use_ekf:
             return self._naive_track(name, t), "naive"
         if name in self.gone:
+            fly = self._flyout_track(name, t)
+            if fly is not None:
+                return fly, "flyout"
             return self._brake_track(name, t), "brake"
         pred, src_pred = None, "ekf"
         if self.collection.needs_prediction(name, t):
@@ -667,7 +702,7 @@ class FollowerAgent:
                     free = True
                 continue
             tracked.append((j, tr))
-            braking.append(src == "brake")
+            braking.append(src in ("brake", "flyout"))
         if tracked:  # all at once: 23 neighbours' points and radii in a few array operations
             idx = [j for j, _ in tracked]
             nb_pos[idx], nb_rad[idx] = self._radii(x, [tr for _, tr in tracked], own_pos,

@@ -1,26 +1,28 @@
 """Whom the sim waits for at a step, and what flies for those it does not wait for.
 
-A follower whose liveliness token is gone is not waited for (its vehicle holds); one that is
-back and keeps up (it sent an input of the last step: it has rejoined and planned) is waited
-for again. On the realtime clock an input of the last step proves a process runs, whatever
-its token says (a token can flap as a session reconnects), and nobody is waited for past the
-deadline. What flies for a missing agent: a gone follower's vehicle brakes to a hover (its
-autopilot's failsafe) from the step after the one it was found gone in; through that step,
-and for one that is only late, its last plan flies on — never a plan from before a brake: a
-vehicle that braked is not where that plan put it, and the plan's inputs are for another
-state (a follower back from a freeze and late with its first input brakes on). Pure
-bookkeeping: the liveliness set and the times are passed in.
+A follower whose liveliness token is gone is not waited for; one that is back and keeps up
+(it sent an input of the last step: it has rejoined and planned) is waited for again. On the
+realtime clock an input of the last step proves a process runs, whatever its token says (a
+token can flap as a session reconnects), and nobody is waited for past the deadline.
+
+What flies for a missing follower, late or gone: its vehicle flies its last plan out (it
+holds the whole plan; agents/fallback.py `flyout_input` tracks the plan's states, rolled out
+from where the vehicle was when the plan was made), then brakes to a hover: the plan its
+neighbours avoid is the path it keeps to. Never a plan from before a brake: a vehicle that
+braked is off that plan (a follower back from a long freeze and late with its first input
+brakes on). Pure bookkeeping: the liveliness set, the times and the states are passed in.
 """
 
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 
 import numpy as np
 
 from agents import wire
 from agents.config import FollowerCfg
-from agents.fallback import brake_input
+from agents.fallback import brake_input, flyout_input, rollout
 from agents.follower import LEADER
 from agents.models import QuadParams
 
@@ -32,8 +34,8 @@ __all__ = ["Attendance"]
 class Attendance:
     """The sim's account of the agents' inputs: who is gone, what each last planned."""
 
-    def __init__(self, names: list[str], realtime: bool) -> None:
-        self.names = names
+    def __init__(self, names: list[str], realtime: bool, dt: float) -> None:
+        self.names, self.dt = names, dt
         self.agents = [LEADER, *names]
         self.realtime = realtime
         self.gone_now: set[str] = set()
@@ -43,6 +45,7 @@ class Attendance:
         self.last_plan: dict[str, tuple[int, np.ndarray]] = {}  # agent -> (step, u_plan)
         self.late = dict.fromkeys(self.agents, 0)  # inputs that came after their deadline
         self.braked: dict[str, int] = {}  # follower -> the last step its vehicle braked
+        self._flown: dict[str, tuple[int, np.ndarray]] = {}  # follower -> (step, plan states)
 
     def _planned_at(self, name: str) -> int:
         return self.last_plan.get(name, (-1, None))[0]
@@ -60,7 +63,7 @@ class Attendance:
                 self.dead.setdefault(n, t)
                 self.gone_step[n] = t
                 self.events.append(f"{n}:gone:{t}")
-                log.warning("sim: %s is gone at step %d; its vehicle holds", n, t)
+                log.warning("sim: %s is gone at step %d; its vehicle flies its last plan out", n, t)
             elif n in self.gone_now and (
                     (self.realtime and (n in alive or running))
                     or (n in alive and self._planned_at(n) >= max(t - 1, 0)
@@ -93,27 +96,32 @@ class Attendance:
         return step == t
 
     def stand_in(self, name: str, t: int, x: np.ndarray | None, qp: QuadParams,
-                 fc: FollowerCfg) -> np.ndarray:
-        """A missing agent's input: its last plan shifted to t, else brake (a follower at
-        state ``x``) or thrusters off (the leader)."""
+                 fc: FollowerCfg, x_at: Callable[[int], np.ndarray] | None = None
+                 ) -> np.ndarray:
+        """A missing agent's input: the leader's last plan shifted to t, else thrusters off;
+        a follower's (at state ``x``; ``x_at(s)``: its vehicle's state at step s) last plan
+        flown out, else the brake."""
         s_u = self.last_plan.get(name)
-        if (s_u is not None and 0 <= t - s_u[0] < len(s_u[1])
-                and s_u[0] > self.braked.get(name, -1)):
-            return s_u[1][t - s_u[0]]
+        usable = s_u is not None and s_u[0] >= self.braked.get(name, -1)
         if name == LEADER:
-            return np.zeros(2)
-        return brake_input(x, qp, fc)
+            ok = usable and 0 <= t - s_u[0] < len(s_u[1])
+            return s_u[1][t - s_u[0]] if ok else np.zeros(2)
+        if not usable or x_at is None or not 0 <= t - s_u[0] < len(s_u[1]):
+            self.braked[name] = t
+            return brake_input(x, qp, fc)
+        step, u_plan = s_u
+        if self._flown.get(name, (None,))[0] != step:
+            self._flown[name] = (step, rollout(x_at(step), u_plan, self.dt, qp))
+        return flyout_input(x, self._flown[name][1], u_plan, t - step, qp, fc)
 
     def follower_input(self, i: int, t: int, inputs: dict, x: np.ndarray, qp: QuadParams,
-                       fc: FollowerCfg) -> np.ndarray:
-        """What follower i's vehicle flies over step t (state ``x``)."""
+                       fc: FollowerCfg, x_at: Callable[[int], np.ndarray]) -> np.ndarray:
+        """What follower i's vehicle flies over step t (state ``x``; ``x_at(s)`` its state
+        at step s)."""
         n = self.names[i]
         if n in inputs:
             return inputs[n].u
-        if n in self.gone_now and self.gone_step[n] < t:
-            self.braked[n] = t
-            return brake_input(x, qp, fc)
-        return self.stand_in(n, t, x, qp, fc)
+        return self.stand_in(n, t, x, qp, fc, x_at)
 
     # ------------------------------------------------------------------ checkpoint
 

@@ -20,7 +20,7 @@ from typing import Any
 
 from agents import codegen, wire
 from agents.bus import free_port
-from agents.config import Config
+from agents.config import Config, ConfigError
 from agents.follower import LEADER
 from agents.rendezvous import follower_names
 from sim.analysis.records import RunResult
@@ -294,6 +294,10 @@ def launch(cfg: Config, config_args: list[str], out: Path, timeout_s: float = 60
 
     `run` (the key prefix) and `port` (the router's, on 127.0.0.1) default to fresh ones.
     """
+    if cfg.runtime.frozen:
+        raise ConfigError("runtime.frozen: one process only (rdv run --inproc); through "
+                          "processes a controller is frozen by stopping its process "
+                          "(SIGSTOP, then SIGCONT)")
     _precompile()
     work = out / "procs"
     work.mkdir(parents=True, exist_ok=True)

@@ -9,16 +9,20 @@ Each follower steps through its policy (agents/policy.py), as in the agent daemo
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Callable
 
 import numpy as np
 
+from agents.bus import BusConfig
 from agents.collection import ReceivedPlan
 from agents.config import Config, ConfigError
+from agents.fallback import brake_input, flyout_input
 from agents.follower import LEADER, MODE_LANDED, FollowerAgent, StepOutput
 from agents.layout import QPOS
 from agents.leader import LeaderAgent
 from agents.links import CommModel, arrival_step
+from agents.models import Q_NX as QNX
 from agents.policy import FollowerPolicy
 from agents.rendezvous import follower_names, landing_spots, sequential_order
 from sim.analysis.records import RunResult, empty_record, finish_record
@@ -27,6 +31,8 @@ from sim.world.plant import World
 from sim.world.sensors import Measurements
 
 log = logging.getLogger(__name__)
+
+MODE_DEAD = "dead"  # no decision: the controller is stopped (as in a merged process record)
 
 __all__ = ["InprocRun", "run_inproc"]
 
@@ -58,6 +64,11 @@ class InprocRun:
         self.inflight: dict[int, list[tuple[str, ReceivedPlan]]] = {}  # arrival -> deliveries
         self.rec = empty_record(cfg, sc.max_steps)
         self.sub = cfg.plant.substeps
+        # frozen controllers (runtime.frozen): name -> (from_step, until_step); the others
+        # find one gone when its liveliness lease runs out, as the daemons do
+        self.frozen = {f["agent"]: (f["from_step"], f["until_step"]) for f in cfg.runtime.frozen}
+        self.lease_steps = math.ceil(BusConfig.lease_ms / 1e3 / sc.dt - 1e-9)
+        self.last_out: dict[str, tuple[int, StepOutput]] = {}  # the plan each flies
 
     def _feed(self, meas: Measurements) -> None:
         """Every observer's samples, fused as the agent daemons fuse a measurement message."""
@@ -122,10 +133,15 @@ class InprocRun:
             lout.plan, lout.u, lout.solve_ms)
         outs: dict[str, StepOutput] = {}
         sequential = t == 0 and self.cfg.comm.sequential_first
+        self._liveliness(t)
         for name in (sequential_order(names) if sequential else names):
+            if self._is_frozen(name, t):
+                outs[name] = self._stand_in(name, t)
+                continue
             policy = self.policies[name]
             out = policy.step(t, policy.state(world.x[names.index(name)].copy())).out
             outs[name] = out
+            self.last_out[name] = (t, out)
             self._send(ReceivedPlan(name, t, "follower", out.plan), handshake=sequential)
             if sequential:  # the later ones solve on this plan at once
                 self._deliver_due(t)
@@ -141,6 +157,34 @@ class InprocRun:
         rec["landed"][t + 1] = rec["landed"][t]
         self._feed(meas)
         return rec["landed"][t]
+
+    def _is_frozen(self, name: str, t: int) -> bool:
+        span = self.frozen.get(name)
+        return span is not None and span[0] <= t < span[1]
+
+    def _liveliness(self, t: int) -> None:
+        """A frozen follower's token lost once its lease runs out, back when it wakes."""
+        for name, (since, until) in self.frozen.items():
+            gone = since + self.lease_steps
+            if t == gone < until or (t == until and until > gone):
+                for other, agent in self.followers.items():
+                    if other != name:
+                        agent.set_gone(name, t == gone, t)
+
+    def _stand_in(self, name: str, t: int) -> StepOutput:
+        """What a frozen follower's vehicle flies: its last plan, flown out to its end, then
+        the brake (agents/fallback.py `flyout_input`, as the sim's stand-in for a late or
+        gone controller through processes)."""
+        last = self.last_out.get(name)
+        if last is not None and last[1].mode == MODE_LANDED:
+            return last[1]  # on the deck, which carries it
+        x = self.world.x[self.names.index(name)]
+        if last is None or last[1].inputs is None:
+            u = brake_input(x, self.world.qp, self.cfg.follower)
+        else:
+            u = flyout_input(x, last[1].plan, last[1].inputs, t - last[0], self.world.qp,
+                             self.cfg.follower)
+        return StepOutput(MODE_DEAD, u, np.full((self.sc.horizon + 1, QNX), np.nan))
 
     def _record(self, t: int, i: int, out: StepOutput) -> None:
         rec = self.rec

@@ -189,7 +189,7 @@ class SimDaemon:
         self.subs.append(self.pub.kept.serve(bus, run, wire.WORLD))
         self.asker = Asker(bus, run, self.inbox.recover)
         self.token = bus.declare_token(wire.key_alive(run, wire.WORLD))
-        self.att = Attendance(self.names, self.realtime)
+        self.att = Attendance(self.names, self.realtime, self.cfg.scenario.dt)
         self.rec = SimRecord(self.world.x, self.world.xl, self.world.platform_centre())
         self.need = set(self.agents) | ({wire.SHAPER} if rt.shaper else set()) \
             | ({wire.BRIDGE} if self.flown else set())
@@ -324,7 +324,9 @@ class SimDaemon:
         if self.autopilot:
             self._wait_targets(t, inputs, landed, end)
         fc = self.cfg.follower
-        u_f = {i: att.follower_input(i, t, inputs, world.x[i], world.qp, fc)
+        xs = self.rec.xs
+        u_f = {i: att.follower_input(i, t, inputs, world.x[i], world.qp, fc,
+                                     lambda s, i=i: xs[s][i])
                for i in range(len(names)) if not landed[i]}
         u_l = inputs[LEADER].u if LEADER in inputs else att.stand_in(LEADER, t, None,
                                                                      world.qp, fc)

@@ -108,10 +108,9 @@ def test_bad_messages_on_every_key_are_dropped_and_counted(tmp_path):
 
 def test_a_killed_follower_is_treated_as_silent_and_the_run_goes_on(tmp_path):
     """SIGKILL f3 mid-descent (step 14 of about 28): its liveliness loss is seen, the sim
-    holds its vehicle, the others predict it braking and keep their distance, and the
-    launcher reports it. (Killed earlier, while the fleet is still crossing, two live
-    followers swerving round the braking vehicle on each other's one-step-old plans can
-    come to 0.92 R: see docs/RELIABILITY.md.)"""
+    flies its vehicle's last plan out and then brakes it, the others predict it so (its
+    plan, then its failsafe's braking) and keep their distance, and the launcher reports
+    it."""
     import os
     import signal
     import threading
@@ -150,7 +149,7 @@ def test_a_killed_follower_is_treated_as_silent_and_the_run_goes_on(tmp_path):
     res = box["res"]
     assert set(res.dead) == {"f3"} and killed_at <= res.dead["f3"] <= killed_at + 2
     # every other follower saw f3's liveliness go within lease + 0.2 s, and from then on
-    # predicted its vehicle braking (its failsafe) instead of believing its last plan
+    # predicted its vehicle on its last plan flown out, then braking (its failsafe)
     procs = tmp_path / "run" / "procs"
     for n in ("f1", "f2", "f4", "f5", "f6"):
         a = np.load(procs / f"agent_{n}.npz")
@@ -160,14 +159,15 @@ def test_a_killed_follower_is_treated_as_silent_and_the_run_goes_on(tmp_path):
         after = [str(src[3]) for st, src, mode in zip(a["step"], a["sources"], a["mode"],
                                                       strict=True)
                  if st > res.dead["f3"] + 1 and mode != "landed"]
-        assert after and set(after) <= {"brake", "deck"}, (n, set(after))
+        assert after and set(after) <= {"flyout", "brake", "deck"}, (n, set(after))
+        assert after[0] == "flyout", (n, after)
     m = compute_metrics(res.record, cfg.to_dict(), res.messages)
     assert m["min_pair_distance_m"] >= m["R"]
     assert m["min_hc"] >= -0.05
     others = [a for n, a in m["agents"].items() if n != "f3"]
     assert all(a["landed"] for a in others)
     assert not m["agents"]["f3"]["landed"]
-    assert m["outcome"] == "safe_hold"  # f3's vehicle holds where its controller died
+    assert m["outcome"] == "safe_hold"  # f3's vehicle holds where its last plan ended
 
 
 def test_rdv_router_serves_two_clients_and_stops_on_sigterm():

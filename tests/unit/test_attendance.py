@@ -1,5 +1,5 @@
-"""What the sim flies for a missing follower: its last plan, then the brake; never a plan
-from before a brake."""
+"""What the sim flies for a missing follower: its last plan flown out, then the brake; never
+a plan from before a brake."""
 
 from __future__ import annotations
 
@@ -7,47 +7,69 @@ import numpy as np
 
 from agents import models, wire
 from agents.config import FollowerCfg
-from agents.fallback import brake_input
+from agents.fallback import brake_input, flyout_input, rollout
 from sim.runtime.attendance import Attendance
 
-QP, FC = models.QuadParams(), FollowerCfg()
+QP, FC, DT = models.QuadParams(), FollowerCfg(), 0.2
+X0 = np.array([0.0, 0.0, 5.0, 1.0, -0.5, -0.3, 0.0, 0.0, 0.0])  # at the plan's first step
 
 
 def _input(sender: str, step: int, u_plan: np.ndarray) -> wire.Input:
-    return wire.Input(header=wire.Header(sender=sender, seq=step, step=step, stamp=0.2 * step),
+    return wire.Input(header=wire.Header(sender=sender, seq=step, step=step, stamp=DT * step),
                       agent_kind="follower", u=u_plan[0], u_plan=u_plan, landed=0)
 
 
-def _plan(step: int) -> np.ndarray:
-    """A plan whose inputs name their step: input k is [10 + step + k, 0, 0, 0]."""
-    return np.array([[10.0 + step + k, 0.0, 0.0, 0.0] for k in range(20)])
+def _plan(n: int = 5) -> np.ndarray:
+    """A gentle plan's inputs: hover thrust, a small pitch and roll."""
+    return np.tile([QP.g, 0.03, 0.05, 0.0], (n, 1))
 
 
-def test_a_late_follower_flies_its_last_plan_on():
-    att = Attendance(["f1"], realtime=True)
-    att.heard(_input("f1", 4, _plan(4)), 4)
-    x = np.zeros(models.Q_NX)
-    np.testing.assert_array_equal(att.follower_input(0, 6, {}, x, QP, FC), _plan(4)[2])
+def test_a_missing_follower_flies_its_last_plan_out_then_brakes():
+    """Late, then gone: the vehicle tracks the plan's states (on them, the plan's own input;
+    off them, pulled back), and brakes once the plan is used up."""
+    att = Attendance(["f1"], realtime=True, dt=DT)
+    u_plan = _plan()
+    att.heard(_input("f1", 4, u_plan), 4)
+    states = rollout(X0, u_plan, DT, QP)
+    x_at = {4: X0}.__getitem__
+    for t in range(5, 9):
+        att.update(t, alive=set(), inputs={})
+        on = att.follower_input(0, t, {}, states[t - 4], QP, FC, x_at)
+        np.testing.assert_allclose(on, u_plan[t - 4], atol=1e-12)  # on the plan: its input
+    assert att.events == ["f1:gone:6"]  # gone, its vehicle flies the plan on all the same
+    off = states[3].copy()
+    off[0] -= 0.5  # half a metre behind the plan in x: pitched forward to catch up
+    u = att.follower_input(0, 7, {}, off, QP, FC, x_at)
+    assert u[2] > u_plan[3, 2]
+    np.testing.assert_allclose(u, flyout_input(off, states, u_plan, 3, QP, FC))
+    x = states[-1]
+    np.testing.assert_array_equal(att.follower_input(0, 9, {}, x, QP, FC, x_at),
+                                  brake_input(x, QP, FC))  # the plan is used up
 
 
 def test_a_follower_back_from_a_brake_never_flies_its_plan_from_before_it():
-    """Heard last at step 4, found gone at 6 (its input of 4 proved it ran through 5), its
-    vehicle brakes from 7; back at 10 and late with its first input: the vehicle brakes on
-    (the plan of step 4 is for where the vehicle no longer is); its first plan after the
-    brake flies."""
-    att = Attendance(["f1"], realtime=True)
-    att.heard(_input("f1", 4, _plan(4)), 4)
-    x = np.zeros(models.Q_NX)
-    x[models.QVEL] = [1.0, -0.5, -0.8]  # still moving: a brake is not a hover input
-    for t in range(5, 10):
+    """Its plan used up and its vehicle braked, it is back and late with its first input:
+    the vehicle brakes on; its first plan after the brake flies."""
+    att = Attendance(["f1"], realtime=True, dt=DT)
+    att.heard(_input("f1", 4, _plan()), 4)
+    x_at = {4: X0, 12: X0}.__getitem__
+    for t in range(5, 12):
         att.update(t, alive=set(), inputs={})
-        u = att.follower_input(0, t, {}, x, QP, FC)
-        want = _plan(4)[t - 4] if t <= 6 else brake_input(x, QP, FC)
-        np.testing.assert_array_equal(u, want)
-    assert att.events == ["f1:gone:6"]
-    att.update(10, alive={"f1"}, inputs={})
-    assert att.events[-1] == "f1:back:10"
-    brake = brake_input(x, QP, FC)
-    np.testing.assert_array_equal(att.follower_input(0, 10, {}, x, QP, FC), brake)
-    att.heard(_input("f1", 10, _plan(10)), 11)  # its first input after the brake, late
-    np.testing.assert_array_equal(att.follower_input(0, 11, {}, x, QP, FC), _plan(10)[1])
+        att.follower_input(0, t, {}, X0, QP, FC, x_at)
+    att.update(12, alive={"f1"}, inputs={})
+    assert att.events == ["f1:gone:6", "f1:back:12"]
+    late = att.follower_input(0, 12, {}, X0, QP, FC, x_at)
+    np.testing.assert_array_equal(late, brake_input(X0, QP, FC))
+    att.heard(_input("f1", 12, _plan()), 13)  # its first input after the brake, late
+    np.testing.assert_allclose(att.follower_input(0, 13, {}, X0, QP, FC, x_at),
+                               flyout_input(X0, rollout(X0, _plan(), DT, QP), _plan(), 1,
+                                            QP, FC))
+
+
+def test_the_leaders_stand_in_is_its_plan_then_thrusters_off():
+    att = Attendance(["f1"], realtime=False, dt=DT)
+    u = np.array([[10.0, 1.0], [20.0, 2.0]])
+    att.heard(wire.Input(header=wire.Header("leader", 3, 3, 0.6), agent_kind="leader",
+                         u=u[0], u_plan=u, landed=0), 3)
+    np.testing.assert_array_equal(att.stand_in("leader", 4, None, QP, FC), u[1])
+    np.testing.assert_array_equal(att.stand_in("leader", 5, None, QP, FC), np.zeros(2))

@@ -1,8 +1,10 @@
 """A neighbour whose controller died, and the fallback ladder's constraint check.
 
-A dead controller's last plan is not what its vehicle flies (its failsafe brakes it), so the
-follower drops that plan and predicts the vehicle braking; and a fallback plan is flown only
-if it keeps this step's collision constraints, else the clearest candidate is.
+On the direct plant a dead controller's vehicle flies its last plan out, then brakes; the
+follower predicts it so (the plan shifted, the braking beyond), and once that plan is used up,
+braking from where the EKF has it; under an autopilot the failsafe takes the vehicle at once.
+A fallback plan is flown only if it keeps this step's collision constraints, else the
+clearest candidate is.
 """
 
 from __future__ import annotations
@@ -44,13 +46,35 @@ def _plan_of(p: np.ndarray, v: np.ndarray, step: int, N: int) -> ReceivedPlan:
     return ReceivedPlan("f2", step, "follower", st)
 
 
-def test_a_gone_neighbour_is_predicted_braking_and_its_plans_are_refused(agent):
+def test_a_gone_neighbour_is_predicted_flying_its_plan_out_and_its_plans_are_refused(agent):
     t, N = 10, agent.N
     p = _fly_f2(agent, t)
     v = np.array([2.0, 0.0, -1.0])
-    assert agent.receive(_plan_of(p, v, t - 1, N))
+    plan = _plan_of(p - v * DT, v, t - 1, N)
+    assert agent.receive(plan)
+    assert agent.track("f2", t)[1] == "shift"  # alive: its plan is believed
+    agent.set_gone("f2", True, t)
     tr, src = agent.track("f2", t)
-    assert src == "shift"  # alive: its plan is believed
+    assert src == "flyout" and tr.age == 1
+    assert agent.collection.latest("f2") is None  # no copy of it is taken any more
+    np.testing.assert_allclose(tr.pos[:N], plan.states[1:, :3])  # its plan, flown out
+    assert not tr.predicted[:N].any() and np.all(tr.lam[:N] == 0.0)
+    # beyond the plan's end it brakes, predicted and tightened by the EKF's covariance
+    assert tr.predicted[N] and tr.lam[N] > 0.0
+    assert np.linalg.norm(tr.vel[N]) < np.linalg.norm(v)
+    assert not agent.receive(_plan_of(p, v, t + 1, N))  # a copy still in flight is refused
+    agent.set_gone("f2", False, t + 2)  # restarted: its new plans count again
+    assert agent.receive(_plan_of(p, v, t + 2, N))
+    assert agent.track("f2", t + 2)[1] == "plan"
+    with pytest.raises(ValueError, match="unknown neighbour"):
+        agent.set_gone("f9", True, t)
+
+
+def test_a_gone_neighbour_whose_plan_is_used_up_is_predicted_braking(agent):
+    t, N = 30, agent.N
+    p = _fly_f2(agent, t)
+    v = np.array([2.0, 0.0, -1.0])
+    assert agent.receive(_plan_of(p - v * N * DT, v, t - N, N))
     agent.set_gone("f2", True, t)
     tr, src = agent.track("f2", t)
     assert src == "brake"
@@ -67,12 +91,6 @@ def test_a_gone_neighbour_is_predicted_braking_and_its_plans_are_refused(agent):
     k = int(np.argmax(speed < 0.2))
     assert 0 < k < N and np.all(tr.lam[:k + 1] == free[:k + 1])
     assert np.all(tr.lam[k:] == tr.lam[k]) and tr.lam[-1] < free[-1]
-    assert not agent.receive(_plan_of(p, v, t + 1, N))  # a copy still in flight is refused
-    agent.set_gone("f2", False, t + 2)  # restarted: its new plans count again
-    assert agent.receive(_plan_of(p, v, t + 2, N))
-    assert agent.track("f2", t + 2)[1] == "plan"
-    with pytest.raises(ValueError, match="unknown neighbour"):
-        agent.set_gone("f9", True, t)
 
 
 def test_clearance_by_hand():

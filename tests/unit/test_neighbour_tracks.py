@@ -32,7 +32,7 @@ def _plan(name: str, p0, v, step: int, N: int) -> ReceivedPlan:
 
 def _scene(agent: FollowerAgent, t: int) -> None:
     """f2 with a plan of this step, f3 with one three steps old, f4 measured only, f5 resting
-    on the deck, f6 gone; the boat at rest at the origin."""
+    on the deck, f6 gone (its plan flown out); the boat at rest at the origin."""
     N = agent.N
     flights = {"f2": ((0.0, 5.0, 8.0), (1.0, 0.0, -0.5)), "f3": ((4.0, -3.0, 6.0), (0.0, 1.5, 0.0)),
                "f4": ((-6.0, 2.0, 5.0), (0.8, -0.4, 0.0)), "f5": ((0.4, -0.3, 0.05), (0, 0, 0)),
@@ -63,7 +63,7 @@ def test_all_neighbours_at_once_are_each_neighbours_track(cfg):
             np.testing.assert_array_equal(getattr(tr, field), getattr(one, field),
                                           err_msg=f"{name} {field}")
     # every kind of track was compared
-    assert sources == {"f2": "plan", "f3": "shift", "f4": "ekf", "f5": "deck", "f6": "brake"}
+    assert sources == {"f2": "plan", "f3": "shift", "f4": "ekf", "f5": "deck", "f6": "flyout"}
 
 
 def test_a_neighbour_never_measured_fails_as_its_own_track_does(cfg):

@@ -1,0 +1,74 @@
+"""A follower's controller frozen in one process (runtime.frozen), reproducible to the bit:
+what its vehicle flies, what the others believe of it, and whether the fleet keeps R and
+the funnel beside it (the realtime SIGSTOP test's case, tests/realtime/test_wallclock_runs.py,
+without the wall clock)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from support import safety_open
+
+from agents.config import load_config
+from sim.analysis.metrics import compute_metrics
+from sim.cli.main import main
+from sim.runtime.runner import run_inproc
+
+PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
+FREEZE = "runtime.frozen=[{agent='f3', from_step=9, until_step=24}]"
+
+
+def test_a_frozen_follower_flies_its_plan_out_and_rejoins():
+    """f3 stops after its step 8 (as the realtime test's SIGSTOP) and wakes at 24: its
+    vehicle flies its step-8 plan out, within a few cm of it; the others find it gone when
+    its lease runs out (step 14) and believe it on that plan ("flyout"), as before; it plans
+    on from there and lands; nobody comes closer than R, the funnel holds."""
+    cfg = load_config(PAPER, [FREEZE], seed=2)
+    res = run_inproc(cfg)
+    rec = res.record
+    i = 2
+    assert list(rec["modes"][9:24, i]) == ["dead"] * 15
+    assert rec["modes"][24, i] not in ("dead", "")
+    plan = rec["plans"][8, i]  # (N+1, 9): step 8 + k at row k
+    off = np.linalg.norm(rec["x"][9:25, i, :3] - plan[1:17, :3], axis=1)
+    assert off.max() < 0.1, off  # the plan flown out, closed loop
+    src = rec["sources"][:, :, 3]  # column 0 is the leader's
+    others = [j for j in range(cfg.scenario.followers) if j != i]
+    gone = src[14:24, others]
+    # on its plan; one whose last copy of it was an older plan, used up, predicts it braking
+    assert set(gone.ravel()) <= {"flyout", "brake"} and (gone == "flyout").mean() > 0.9, gone
+    assert set(src[12:14, others].ravel()) <= {"shift", "plan", "spot"}  # before: its plan
+    assert not {"flyout", "brake", "ekf"} & set(src[24:26, others].ravel())  # back: its plan
+    m = compute_metrics(rec, cfg.to_dict(), res.messages)
+    assert m["agents"]["f3"]["landed"] and m["all_landed"]
+    safety_open(m, "beside a frozen follower, one process")
+
+
+def test_a_follower_frozen_past_its_plan_brakes_and_is_predicted_braking():
+    """Frozen for 30 steps: its plan (20 steps) is flown out, then its vehicle brakes; the
+    others predict it by the failsafe's law once the plan is used up ("brake")."""
+    cfg = load_config(PAPER, ["runtime.frozen=[{agent='f5', from_step=12, until_step=42}]"],
+                      seed=1)
+    res = run_inproc(cfg)
+    rec = res.record
+    i, end = 4, 11 + cfg.scenario.horizon  # its last plan, of step 11, ends at step 31
+    plan = rec["plans"][11, i]
+    off = np.linalg.norm(rec["x"][12:end + 1, i, :3] - plan[1:, :3], axis=1)
+    assert off.max() < 0.1, off  # its plan, flown out
+    hover = rec["x"][end + 5:42, i]
+    assert np.linalg.norm(hover[:, 3:6], axis=1).max() < 0.25  # then a hover (disturbed)
+    assert np.ptp(hover[:, :3], axis=0).max() < 0.5
+    src, modes = rec["sources"][:, :, 5], rec["modes"]
+    flying = [(t, j) for t in range(end - 3, 42) for j in range(cfg.scenario.followers)
+              if j != i and modes[t, j] != "landed"]
+    assert flying  # someone still flies beside it
+    assert all(src[t, j] == ("flyout" if t < end else "brake") for t, j in flying)
+    m = compute_metrics(rec, cfg.to_dict(), res.messages)
+    assert m["agents"]["f5"]["landed"]
+    safety_open(m, "beside a follower frozen past its plan, one process")
+
+
+def test_a_frozen_controller_is_refused_through_processes(tmp_path, capsys):
+    rc = main(["run", str(PAPER), "--set", FREEZE, "--out", str(tmp_path / "r"), "-q"])
+    assert rc == 2 and "runtime.frozen: one process only" in capsys.readouterr().err
