@@ -148,3 +148,38 @@ def test_shifted_plan_does_not_modify_its_input():
     st[:] = -1.0
     np.testing.assert_array_equal(states, s0)
     np.testing.assert_array_equal(inputs, u0)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_plan_flown_out_stays_in_the_tube_its_neighbours_allow_it(seed):
+    """A stopped controller's vehicle tracks its last plan (flyout_input) under the
+    disturbance bound, a constant push in a random direction (the worst case): at every
+    step it is within the separation budget's spread for a plan of that age, which is what
+    its neighbours avoid; flown open loop, the same inputs leave it."""
+    from agents.config import load_config
+    from agents.fallback import flyout_input, rollout
+    from agents.separation import budget
+
+    cfg = load_config()
+    qp, fc, dt, N = models.QuadParams(), cfg.follower, cfg.scenario.dt, cfg.scenario.horizon
+    rng = np.random.default_rng(seed)
+    x0 = np.zeros(models.Q_NX)
+    x0[models.QPOS], x0[models.QVEL] = [0.0, 0.0, 6.0], rng.uniform(-1.0, 1.0, 3)
+    u = np.tile([qp.g, 0.0, 0.0, 0.0], (N, 1)) + rng.uniform(-1, 1, (N, 4)) * [0.5, 0.1, 0.1, 0]
+    plan = rollout(x0, u, dt, qp)
+    push = cfg.disturbance.quad_bound * np.sign(rng.uniform(-1.0, 1.0, 3))
+    bud = budget(cfg)
+    # the point one step ahead of a plan of age k is index k + 1 of the plan
+    spread = np.array([float(bud.spread(a, np.array(1.0))) for a in range(N)])
+    off = {}
+    for law in ("flyout", "open"):
+        x, err = x0.copy(), []
+        for k in range(N):
+            uk = flyout_input(x, plan, u, k, qp, fc) if law == "flyout" else u[k]
+            x = models.rk4_np(models.quad_rhs_np, x, uk, dt, qp)
+            x[models.QPOS] += 0.5 * push * dt * dt
+            x[models.QVEL] += push * dt
+            err.append(np.linalg.norm(x[models.QPOS] - plan[k + 1, models.QPOS]))
+        off[law] = np.array(err)
+    assert np.all(off["flyout"] <= spread + 1e-9), (off["flyout"], spread)
+    assert np.any(off["open"] > spread)
