@@ -1067,8 +1067,9 @@ class FollowerAgent:
 
         A fallback plan is checked against this step's collision constraints: the first rung
         that keeps them all is flown. When none does (a neighbour's vehicle has left its
-        plan: its controller died, its failsafe brakes it), the clearest of the shifted plan,
-        the braking plan and the failed solve's own inputs flown out is taken.
+        plan: its autopilot's failsafe took it, two followers are squeezed), the clearest of
+        the shifted plan, the braking plan and the failed solve's own inputs flown out is
+        taken.
         """
         stats = {"solve_ms": sol.solve_s * 1e3, "solve_cpu_ms": sol.cpu_s * 1e3,
                  "iterations": sol.iterations,
