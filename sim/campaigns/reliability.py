@@ -403,10 +403,13 @@ PROCESS_FAULTS: dict[str, ProcessFault] = {
 
 # What the campaign does not show and is known (kept with the document, not only in notes).
 KNOWN_LIMITS = (
-    "A follower killed early, while the fleet is still crossing (steps 7-12 of about 28), "
-    "can make two live followers that swerve round its braking vehicle, each planning on "
-    "the other's one-step-old plan, pass at 0.92-0.97 R (seeds 1-3, kill at step 8; "
-    "seed 2, kills at steps 5-18: at least 0.917 R). The kills here are at steps 14-20.",
+    "A killed follower's vehicle (direct plant) flies its last plan out to its spot and "
+    "the others keep R beside it (one process, `runtime.frozen` for good: seeds 1-3 "
+    "killed at step 8, seed 2 at steps 5-18, every pair at least 1.068 m; with the brake "
+    "at once, as before, at least 0.917 R), but nobody declares it landed and the world "
+    "has no contact with the deck: it stays at deck height over its spot while the deck "
+    "drifts under it, its own h_C down to -0.081 m by step 45. The kills here are at "
+    "steps 14-20.",
     "The sim resumes from its checkpoint with the direct plant only: under the autopilot "
     "plant (JSBSim state not checkpointed) a killed sim ends the run with an error.",
     "Scenarios drawn at random (`rdv campaign --random 300 --seed 0`, the distribution of "

@@ -8,10 +8,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 from support import safety_open
 
 from agents.config import load_config
 from sim.analysis.metrics import compute_metrics
+from sim.campaigns.faults import violations
 from sim.cli.main import main
 from sim.runtime.runner import run_inproc
 
@@ -72,3 +74,29 @@ def test_a_follower_frozen_past_its_plan_brakes_and_is_predicted_braking():
 def test_a_frozen_controller_is_refused_through_processes(tmp_path, capsys):
     rc = main(["run", str(PAPER), "--set", FREEZE, "--out", str(tmp_path / "r"), "-q"])
     assert rc == 2 and "runtime.frozen: one process only" in capsys.readouterr().err
+
+
+#: the campaign's freezes: (agent, from_step, until_step), each over seeds 0-9
+FREEZES = (("f3", 9, 24), ("f2", 5, 20), ("f5", 12, 40), ("f4", 3, 10))
+#: known and open, per (agent, seed), with the measured figure; the bar stays
+KNOWN_FROZEN = {
+    ("f5", 8): "measured: the frozen f5's own h_C -0.058 m at step 37: frozen for 28 steps, it "
+               "hovers where its plan ended while the deck drifts under it, open",
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", range(10))
+@pytest.mark.parametrize("freeze", FREEZES, ids=lambda f: f"{f[0]}_{f[1]}_{f[2]}")
+def test_frozen_follower_campaign(freeze, seed, request):
+    """Every freeze of FREEZES over seeds 0-9 (40 runs, about 3 minutes): R and the funnel
+    kept, every follower landed (with the brake at the lease's end, 24 of these 40 failed)."""
+    agent, a, b = freeze
+    if (agent, seed) in KNOWN_FROZEN:  # strict: a run that passes is reported
+        request.node.add_marker(pytest.mark.xfail(reason=KNOWN_FROZEN[(agent, seed)],
+                                                  strict=True))
+    cfg = load_config(PAPER, [f"runtime.frozen=[{{agent='{agent}', from_step={a}, "
+                              f"until_step={b}}}]"], seed=seed)
+    res = run_inproc(cfg)
+    m = compute_metrics(res.record, cfg.to_dict(), res.messages)
+    assert violations(m) == [], violations(m)
