@@ -26,9 +26,10 @@ def _launch_in_thread(cfg, args, out, run, port):
 
 
 def test_a_frozen_follower_rejoins_on_the_realtime_clock_without_stale_steps(tmp_path):
-    """SIGSTOP f3 for 3 s, then SIGCONT: the sim sees it go (lease) and come back, stands in
-    for it meanwhile, and f3 resumes on the current tick (it skips the ones it slept through,
-    never planning from stale data) and lands; nobody comes closer than R."""
+    """SIGSTOP f3 for 3 s, then SIGCONT: the sim sees it go (lease) and come back, flies its
+    vehicle's last plan out meanwhile, and f3 resumes on the current tick (it skips the ones
+    it slept through, never planning from stale data) and lands; nobody comes closer than
+    R."""
     import time
 
     from agents import wire
@@ -75,10 +76,12 @@ def test_a_frozen_follower_rejoins_on_the_realtime_clock_without_stale_steps(tmp
     assert res.runtime["agents"]["f3"]["missed"] >= 10
     m = compute_metrics(res.record, cfg.to_dict(), res.messages)
     assert m["agents"]["f3"]["landed"] and m["all_landed"]
-    # the freeze's timing is the wall clock's: in one run of six measured two followers met
-    # at 0.942 m, and in 5 of 14 runs on an idle machine two followers beside the frozen f3
-    # broke the funnel at its return (h_C -0.8 to -2.0 m, the same before and after the
-    # boat's changes); R and the funnel stay the bars, a miss is named as open
+    # the freeze's timing is the wall clock's. With the vehicle braked when the lease ran
+    # out, two followers beside the frozen f3 broke the funnel in 5 of 14 runs on an idle
+    # machine and in 4 of 8 under a CPU hog (h_C -0.5 to -2.0 m, pairs down to 0.15 m); with
+    # its plan flown out, 4 of 4 under the hog kept both (least pair 1.07 m); one run in
+    # five (idle, before) had f5 and f6 meet at 0.94 m on each other's shifted plans. R and
+    # the funnel stay the bars, a miss is named as open
     safety_open(m, "around a frozen follower, realtime")
 
 
