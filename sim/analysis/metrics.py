@@ -80,6 +80,9 @@ def _agent_metrics(rec: dict[str, np.ndarray], names: list[str], d: np.ndarray,
             "solve_cpu_ms": _pct(cpu[:, i]),
             "fallbacks": int(np.isin(modes, FALLBACK_MODES).sum()),
             "softened_steps": int((rec["max_slack"][:, i] > 1e-4).sum()),
+            # steps with no decision of its controller (frozen, dead): its vehicle flew its
+            # last plan out, then braked
+            "no_controller_steps": int((modes == "dead").sum()),
         }
     return agents
 

@@ -25,8 +25,10 @@ def summary(m: dict) -> str:
     for n, a in m["agents"].items():
         state = (f"landed at step {a['landing_step']:>3} (error {a['landing_error_m']:.3f} m)"
                  if a["landed"] else "NOT landed")
+        dead = a.get("no_controller_steps", 0)
         lines.append(f"  {n:>4}: {state}, min h_C {a['min_hc']:+.3f} m, "
-                     f"fallbacks {a['fallbacks']}")
+                     f"fallbacks {a['fallbacks']}"
+                     + (f", no controller for {dead} steps (its plan flown out)" if dead else ""))
     lines.append(f"  all landed: {m['all_landed']}   min pair distance "
                  f"{m['min_pair_distance_m']:.3f} m (R = {m['R']})   min h_C {m['min_hc']:+.3f} m")
     lines += violation_lines(m)

@@ -13,15 +13,17 @@ from support import safety_open
 
 from agents.config import load_config
 from sim.analysis.metrics import compute_metrics
+from sim.analysis.records import write_results
 from sim.campaigns.faults import violations
 from sim.cli.main import main
+from sim.cli.run import summary
 from sim.runtime.runner import run_inproc
 
 PAPER = Path(__file__).resolve().parents[2] / "config" / "paper.toml"
 FREEZE = "runtime.frozen=[{agent='f3', from_step=9, until_step=24}]"
 
 
-def test_a_frozen_follower_flies_its_plan_out_and_rejoins():
+def test_a_frozen_follower_flies_its_plan_out_and_rejoins(tmp_path):
     """f3 stops after its step 8 (as the realtime test's SIGSTOP) and wakes at 24: its
     vehicle flies its step-8 plan out, within a few cm of it; the others find it gone when
     its lease runs out (step 14) and believe it on that plan ("flyout"), as before; it plans
@@ -42,8 +44,11 @@ def test_a_frozen_follower_flies_its_plan_out_and_rejoins():
     assert set(gone.ravel()) <= {"flyout", "brake"} and (gone == "flyout").mean() > 0.9, gone
     assert set(src[12:14, others].ravel()) <= {"shift", "plan", "spot"}  # before: its plan
     assert not {"flyout", "brake", "ekf"} & set(src[24:26, others].ravel())  # back: its plan
-    m = compute_metrics(rec, cfg.to_dict(), res.messages)
+    m = write_results(res, tmp_path, 0.0, plots=False)  # metrics.json's content
     assert m["agents"]["f3"]["landed"] and m["all_landed"]
+    assert m["agents"]["f3"]["no_controller_steps"] == 15
+    assert [a["no_controller_steps"] for n, a in m["agents"].items() if n != "f3"] == [0] * 5
+    assert "f3: landed" in summary(m) and "no controller for 15 steps" in summary(m)
     safety_open(m, "beside a frozen follower, one process")
 
 
