@@ -350,13 +350,13 @@ class AutopilotCfg(Checked):
     max_target_accel_mps2: float = _f(20.0, lo=0.1, hi=100.0,
                                       doc="an acceleration target above this is invalid, m/s^2")
     signing: bool = _f(False, doc="MAVLink 2 signing on every bridge-autopilot link")
-    tracking_m: float = _f(0.06, lo=0.0, hi=10.0,
+    tracking_m: float = _f(0.13, lo=0.0, hi=10.0,
                            doc="bound on how far an autopilot's vehicle is from the MPC's plan "
                                "while it flies it, at rest, m (measured: docs/AUTOPILOT.md, "
                                "the autopilot plant): with safety.compat the followers plan "
-                               "from the plan's own state and the separation budget carries "
-                               "the bound")
-    tracking_per_acc_s2: float = _f(0.025, lo=0.0, hi=10.0,
+                               "from the plan's own state, the separation budget carries "
+                               "the bound and the funnel is kept by it across the ground")
+    tracking_per_acc_s2: float = _f(0.02, lo=0.0, hi=10.0,
                                     doc="what the tracking bound grows by per m/s^2 of the "
                                         "acceleration the plan asks for, s^2")
     gcs_out: str = _f("", doc="HOST:PORT of a ground station every vehicle sends its stream to "

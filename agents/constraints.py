@@ -27,6 +27,21 @@ def h_c(p, centre, h_s: float, beta: float, r: float, lib=np):
     return p[2] - h_s / (1 + ca.exp(-beta * (d2 - r * r)))
 
 
+def funnel_slope(p, centre, h_s: float, beta: float, r: float, lib=np):
+    """How steeply the funnel's height rises across the ground at p: |grad_xy| of
+    h_s / (1 + exp(-beta (d_xy^2 - r^2))), m per m. A vehicle within e of p horizontally is
+    above the funnel by at least h_c(p) - e * slope (to first order): what an autopilot's
+    tracking error costs at the rim, where the funnel is steep."""
+    if lib is np:
+        p, centre = np.asarray(p, float), np.asarray(centre, float)
+        dx, dy = p[..., 0] - centre[..., 0], p[..., 1] - centre[..., 1]
+        sig = 1.0 / (1.0 + np.exp(np.minimum(-beta * (dx * dx + dy * dy - r * r), 700.0)))
+        return 2.0 * beta * h_s * np.sqrt(dx * dx + dy * dy) * sig * (1.0 - sig)
+    dx, dy = p[0] - centre[0], p[1] - centre[1]
+    sig = 1 / (1 + ca.exp(-beta * (dx * dx + dy * dy - r * r)))
+    return 2 * beta * h_s * ca.sqrt(dx * dx + dy * dy + 1e-6) * sig * (1 - sig)
+
+
 def scaled_distance(pi, pj, c_z: float = 1.0, lib=np):
     """||C (p_i - p_j)|| with C = diag(1, 1, c_z), m. Shapes (..., 3)."""
     if lib is np:

@@ -638,6 +638,7 @@ class FollowerAgent:
         self._nb = (nb_pos, nb_rad, centre)  # what a fallback plan is checked against
         promise = {"own_pos": None, "own_rad": None} if free else \
             {"own_pos": own_pos, "own_rad": own_rad}
+        promise["funnel_slip"] = self._funnel_slip()
         sol, ocp, relevant = self._solve(t, x, xref, centre, nb_pos, nb_rad, u_prev, promise)
         sol = self._injected(sol)
         out_common.update(relevant=relevant, slots=ocp.nb)
@@ -777,8 +778,6 @@ class FollowerAgent:
             log.info("%s: step %d: %.2f m from its plan (tracking bound %.2f m): planned "
                      "from its measured state", self.name, t, gap, bound)
             return x
-        # where the vehicle is, flying the plan's velocity and attitude
-        nominal[models.QPOS] = x[models.QPOS]
         return nominal
 
     def _spot_cell(self, name: str, x: np.ndarray, track: Track, lead: Track,
@@ -849,8 +848,7 @@ class FollowerAgent:
                              self.dt)
         # the old plan reaches old step N-1, i.e. this plan's step N-1-b
         covered = self._taus + b <= self.N
-        acc = np.linalg.norm(np.diff(old[:, models.QVEL], axis=0), axis=-1)[:, None] / self.dt
-        return pos, np.where(covered, self.budget.compat(self._taus, acc), UNBOUND)
+        return pos, np.where(covered, self.budget.compat(self._taus), UNBOUND)
 
     def _radii(self, x: np.ndarray, tracks: list[Track], own_pos: np.ndarray | None,
                braking: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -896,13 +894,27 @@ class FollowerAgent:
             return np.zeros((N, 1)), np.zeros((n, N, 1))
         vel = np.stack([tr.vel for tr in tracks])
         acc_nb = np.linalg.norm(np.diff(vel, axis=1), axis=-1)[..., None] / self.dt
-        acc_own = np.zeros((N, 1))
-        if self.sent is not None:
-            step, states = self.sent
-            b = min(max(self._t_now - step, 0), N)
-            v = np.vstack([states[b:, models.QVEL], np.repeat(states[-1:, models.QVEL], b, 0)])
-            acc_own = np.linalg.norm(np.diff(v, axis=0), axis=-1)[:, None] / self.dt
-        return acc_own, acc_nb
+        return self._own_accelerations(), acc_nb
+
+    def _own_accelerations(self) -> np.ndarray:
+        """The accelerations (m/s^2) this follower's last plan asks for in every step of
+        this one's horizon, (N, 1) (the last step's repeated past its end; 0 before it)."""
+        N = self.N
+        if self.sent is None:
+            return np.zeros((N, 1))
+        step, states = self.sent
+        b = min(max(self._t_now - step, 0), N)
+        v = np.vstack([states[b:, models.QVEL], np.repeat(states[-1:, models.QVEL], b, 0)])
+        return np.linalg.norm(np.diff(v, axis=0), axis=-1)[:, None] / self.dt
+
+    def _funnel_slip(self) -> np.ndarray | None:
+        """How far an autopilot's vehicle may be from this plan at every constraint point,
+        (N, nf) m, by which the funnel is kept across the ground; None on the direct plant
+        (its drift is a few millimetres)."""
+        if self.budget.track <= 0.0 or not self.cfg.safety.compat:
+            return None
+        slip = self.budget.own(self._taus, self._own_accelerations())
+        return np.broadcast_to(slip, self._taus.shape).copy()
 
     def _chords(self, x: np.ndarray, tracks: list[Track], pos: np.ndarray,
                 own_pos: np.ndarray | None, steps: np.ndarray) -> np.ndarray:

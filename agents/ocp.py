@@ -24,7 +24,7 @@ import numpy as np
 from agents import models
 from agents.codegen import compiled_library, fingerprint
 from agents.config import Config
-from agents.constraints import CELL_RADIUS_M, h_c, hermite_point
+from agents.constraints import CELL_RADIUS_M, funnel_slope, h_c, hermite_point
 
 STATUS_OPTIMAL = "optimal"
 STATUS_ACCEPTABLE = "acceptable"
@@ -95,8 +95,10 @@ def _solver_options(cfg: Config, equality: list[bool]) -> tuple[str, dict]:
 # what never enters an NLP (it reaches the solver as parameter values, or not at all)
 _NOT_IN_NLP = {
     "scenario": ("seed", "max_steps", "name", "followers"),
+    # the box bounds on states and inputs reach the solver at each call (lbx, ubx)
     "follower": ("eps", "eps_sigmas", "start_radius", "start_height", "reference_velocity",
-                 "start_height_step"),
+                 "start_height_step", "tilt_max", "thrust_min_g", "thrust_max_g",
+                 "yaw_rate_max"),
     "leader": ("speed", "heading", "turn_rate"),
     "platform": ("spot_radius", "assignment", "r_safe", "rings", "landing_order"),
     "safety": ("p", "predicted_steps", "cell_steps", "tighten", "unheard", "keep_right",
@@ -341,8 +343,11 @@ class FollowerOCP(_StageNLP):
         P_up = ca.SX.sym("u_prev", self.nu_phys)
         P_own = ca.SX.sym("ownpos", 3, N * nf)  # the plan broadcast last, at these points
         P_cmp = ca.SX.sym("ownrad", N * nf)  # how far from it this plan may be, m
+        # how far the vehicle may be from the plan at each point (an autopilot's tracking
+        # bound; 0 on the direct plant): the funnel is kept by that much across the ground
+        P_slip = ca.SX.sym("funnelslip", N * nf)
         p = ca.vertcat(P_x0, ca.vec(P_ref), ca.vec(P_ctr), ca.vec(P_nb), P_rad, P_soft, P_up,
-                       ca.vec(P_own), P_cmp)
+                       ca.vec(P_own), P_cmp, P_slip)
 
         Q = ca.diag(ca.DM(fc.q))
         X = [ca.SX.sym(f"X{k}", self.nx if k < N else self.nx_last) for k in range(N + 1)]
@@ -361,7 +366,10 @@ class FollowerOCP(_StageNLP):
         def safety(pos, col, s_col, s_hc, s_cmp, s_cell):
             # The margin inflates the funnel height (h_s + margin): it guards the rim and the
             # obstacles around the platform but vanishes on the deck, where the spot is.
-            add(h_c(pos, P_ctr[:, col], pc.h_s + sf.hc_margin, pc.beta, pc.radius, lib=ca)
+            h_f = pc.h_s + sf.hc_margin
+            add(h_c(pos, P_ctr[:, col], h_f, pc.beta, pc.radius, lib=ca)
+                - P_slip[col] * funnel_slope(pos, P_ctr[:, col], h_f, pc.beta, pc.radius,
+                                             lib=ca)
                 + s_hc, 0.0, np.inf, False)
             if nb:
                 # every neighbour at once (one row each, in slot order): a 24-follower
@@ -470,7 +478,8 @@ class FollowerOCP(_StageNLP):
     def solve(self, x0: np.ndarray, xref: np.ndarray, centre: np.ndarray,
               nb_pos: np.ndarray, nb_rad: np.ndarray, u_prev: np.ndarray | None = None,
               guess: np.ndarray | None = None, own_pos: np.ndarray | None = None,
-              own_rad: np.ndarray | None = None) -> Solution:
+              own_rad: np.ndarray | None = None,
+              funnel_slip: np.ndarray | None = None) -> Solution:
         """One solve.
 
         x0: (9,) measured state; xref: (N+1, 9) reference; centre: (N, nf, 2) platform
@@ -478,7 +487,8 @@ class FollowerOCP(_StageNLP):
         neighbour positions; nb_rad: (nb, N, nf) collision radii, m (0 = slot unused);
         own_pos: (N, nf, 3) the plan broadcast last at the same points and own_rad (N, nf)
         how far from it this plan may be, m (None: no promise to keep, e.g. the first plan;
-        a radius of UNBOUND or more frees a point).
+        a radius of UNBOUND or more frees a point); funnel_slip (N, nf): how far the vehicle
+        may be from the plan at each point, m (None: 0, the direct plant).
         """
         N, nf = self.N, len(self.fractions)
         if own_pos is None or own_rad is None:
@@ -497,6 +507,8 @@ class FollowerOCP(_StageNLP):
             # a cell is the outside of a kilometre-wide sphere: its points are the soft ones
             (nb_rad >= 0.5 * CELL_RADIUS_M).astype(float).reshape(nbs * N * nf), u_prev,
             own_pos.reshape(N * nf, 3).ravel(), np.minimum(own_rad, UNBOUND).reshape(N * nf),
+            np.zeros(N * nf) if funnel_slip is None else np.asarray(funnel_slip,
+                                                                    float).reshape(N * nf),
         ])
         if guess is None:
             guess = self._guess if self._guess is not None else self.hover_guess(x0)

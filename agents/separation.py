@@ -63,20 +63,20 @@ class Budget:
         direct plant)."""
         return self.track + self.track_per_acc * np.abs(acc) if self.track > 0 else 0.0 * acc
 
-    def compat(self, tau: np.ndarray, acc: np.ndarray | float = 0.0) -> np.ndarray:
+    def compat(self, tau: np.ndarray) -> np.ndarray:
         """How far a new plan may be from the last broadcast one at tau (> 0), m.
 
         The old plan flown from the drifted start, its velocity error nulled once the
         attitude has turned (`settle` steps: a correction of drift_v over that time, a few
         hundredths of the tilt authority), stays within drift_p + drift_v min(tau, settle)
-        dt of it (so that path keeps the promise); under an autopilot the new plan
-        starts where the vehicle is, the old one moved by its tracking error (`slip`); with
-        Taylor inner points, their error and the Hermite points' come on top at the inner
-        points.
+        dt of it (so that path keeps the promise); under an autopilot the new plan starts on
+        the old one (`FollowerAgent._start`), so the old one shifted keeps it exactly and
+        the tracking error is the vehicle's alone (`flown`), not the plan's; with Taylor
+        inner points, their error and the Hermite points' come on top at the inner points.
         """
         tau = np.asarray(tau, float)
         extra = 0.0 if self.same_points else self.point + self.hermite
-        return (self.drift_p + self.slip(acc) + self.drift_v * np.minimum(tau, self.settle)
+        return (self.drift_p + self.drift_v * np.minimum(tau, self.settle)
                 * self.dt + np.where(_inner(tau), extra, 0.0))
 
     def flown(self, tau: np.ndarray, acc: np.ndarray | float = 0.0) -> np.ndarray:
@@ -115,11 +115,9 @@ class Budget:
         k = np.clip(np.ceil(self.settle - f), 0, n)
         lead = k * f + k * (k - 1) / 2.0 + (n - k) * self.settle
         between = n * self.drift_p + self.drift_v * self.dt * lead
-        # under an autopilot every past replanning also moved the plan to where the vehicle
-        # was (its tracking error); those to come are not counted (they would nest the
-        # sets in steps of the tracking error, more than a landing beside a neighbour
-        # leaves: the step flown now is bounded, later steps are planned again)
-        between = between + max(age, 0) * self.slip(acc)
+        # under an autopilot too: each plan starts on the one before (not where the vehicle
+        # is), so the tracking error does not pile up over the replannings; it is counted
+        # once, for the plan flown (`flown`)
         if not self.same_points:
             between = between + np.where(inner, (2 * n - 1).clip(0) * (self.point
                                                                          + self.hermite), 0)

@@ -71,9 +71,10 @@ def target_ned(c: Any, north: float, east: float, down: float, mask: int = POS_M
 
 def separation_open(d_min: float, R: float, where: str = "through the emulated autopilots"
                     ) -> None:
-    """The paper's bar is R. Through the emulated autopilots the fleet does not reach it yet
-    (docs/AUTOPILOT.md): below R a test ends as a known open failure naming the measured
-    distance (xfail), never as a pass. Called after every other assertion of the test."""
+    """The paper's bar is R. Where the fleet does not reach it yet for certain (outside
+    autopilots, a vehicle whose controller was killed): below R a test ends as a known open
+    failure naming the measured distance (xfail), never as a pass. Called after every other
+    assertion of the test."""
     if d_min < R:
         pytest.xfail(f"{where}: true minimum pair distance {d_min:.3f} m < R = {R} (open)")
 

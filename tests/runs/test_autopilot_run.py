@@ -49,15 +49,23 @@ def test_autopilot_plant_lands_the_paper_scenario(tmp_path) -> None:
     off = x[:, :2] - xl[None, :2] - res.record["spots"][:, :2]
     assert np.all(np.linalg.norm(off, axis=1) <= 0.3)
     assert np.all(np.abs(x[:, 2]) <= 0.02)
-    separation_open(m["min_pair_distance_m"], cfg.safety.R)
+    _check_safety(cfg, m)
+
+
+def _check_safety(cfg, m) -> None:
+    """The paper's bars through the autopilots: every pair >= R at every fine sample, the
+    funnel within its tolerance (lockstep seeds 0-9: 1.296-1.418 m, h_C >= -0.043 m)."""
+    assert m["separation_ok"] and m["min_pair_distance_m"] >= cfg.safety.R, \
+        m["separation_violations"][:3]
+    assert m["funnel_ok"] and m["min_hc"] >= -0.05, m["funnel_violations"][:3]
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", (1, 2))
+@pytest.mark.parametrize("seed", (1, 2, 7))
 def test_autopilot_plant_lands_other_seeds(seed: int, tmp_path) -> None:
     cfg, res, m = autopilot_run(seed, tmp_path / "run")
     _check_landing(cfg, res, m)
-    separation_open(m["min_pair_distance_m"], cfg.safety.R)
+    _check_safety(cfg, m)
 
 
 def test_inproc_refuses_the_autopilot_plant(tmp_path, capsys) -> None:

@@ -10,6 +10,7 @@ import pytest
 
 from agents.constraints import (
     chi2_scale,
+    funnel_slope,
     h_c,
     intersample_cut,
     scaled_distance,
@@ -159,3 +160,31 @@ def test_inside_the_buffer_the_plane_is_where_the_follower_stands():
     c, r = cell_sphere(pi, pj, 0.55, 1.0, 0.0)
     assert _outside(pi, c, r)  # satisfiable now
     assert not _outside(np.array([0.05, 0.0, 0.0]), c, r)  # but no closer
+
+
+def test_funnel_slope_is_the_gradient_of_the_funnel_across_the_ground():
+    """|grad_xy| of the funnel's height, numpy and casadi alike: a vehicle within e of a
+    point across the ground is above the funnel by h_c - e * slope, to first order."""
+    rng = np.random.default_rng(3)
+    h_s, beta, r = 2.1, 1.0, 2.5
+    p = ca.SX.sym("p", 3)
+    c = ca.SX.sym("c", 2)
+    f_ca = ca.Function("s", [p, c], [funnel_slope(p, c, h_s, beta, r, lib=ca)])
+    for _ in range(40):
+        pt = np.r_[rng.uniform(-4.0, 4.0, 2), rng.uniform(0.0, 3.0)]
+        ctr = rng.uniform(-0.5, 0.5, 2)
+        e = 1e-6
+        grad = [(h_c(pt + e * ax, ctr, h_s, beta, r) - h_c(pt - e * ax, ctr, h_s, beta, r))
+                / (2 * e) for ax in np.eye(3)[:2]]
+        slope = float(funnel_slope(pt, ctr, h_s, beta, r))
+        assert slope == pytest.approx(math.hypot(*grad), rel=1e-5, abs=1e-8)
+        assert float(f_ca(pt, ctr)) == pytest.approx(slope, rel=1e-6, abs=1e-6)
+        # the worst horizontal displacement of 1 mm costs what the slope says, to first
+        # order (the funnel's curvature, a few per metre at the rim, is the rest)
+        for ang in np.linspace(0.0, 2 * np.pi, 16, endpoint=False):
+            q = pt + 1e-3 * np.array([np.cos(ang), np.sin(ang), 0.0])
+            assert h_c(q, ctr, h_s, beta, r) >= h_c(pt, ctr, h_s, beta, r) - 1e-3 * slope - 5e-6
+    # steep at the rim, nearly flat at a landing spot and far out
+    assert funnel_slope(np.array([2.5, 0.0, 0.0]), np.zeros(2), h_s, beta, r) > 2.0
+    assert funnel_slope(np.array([1.5, 0.0, 0.0]), np.zeros(2), h_s, beta, r) < 0.15
+    assert funnel_slope(np.array([8.0, 0.0, 0.0]), np.zeros(2), h_s, beta, r) < 1e-6

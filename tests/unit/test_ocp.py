@@ -12,7 +12,7 @@ import pytest
 
 from agents import models
 from agents.config import load_config
-from agents.constraints import h_c, hermite_point
+from agents.constraints import funnel_slope, h_c, hermite_point
 from agents.ocp import (
     FAR,
     STATUS_FAILED,
@@ -205,6 +205,42 @@ def test_funnel_at_a_landing_spot_lets_the_follower_down_to_the_deck(focp, defau
     deck = (pc.h_s + sf.hc_margin) / (1 + math.exp(pc.beta * (pc.radius**2 - 1.5**2)))
     assert deck == pytest.approx(0.0378, abs=1e-4)
     assert sol.states[-1, 2] == pytest.approx(deck, abs=1e-2)
+
+
+def test_the_funnel_is_kept_by_the_vehicles_tracking_bound_across_the_ground(focp,
+                                                                             default_cfg):
+    """Asked down at the rim, where the funnel rises 2.5 m per metre across the ground: the
+    plan alone ends on the funnel; with a tracking bound of 0.15 m at every point, every
+    point keeps the bound's share of the slope, so a vehicle 0.15 m off the plan across the
+    ground is still above the funnel (to first order); at a landing spot, where the funnel
+    is flat, the same bound costs about a centimetre of height."""
+    pc, sf = default_cfg.platform, default_cfg.safety
+    h_f, N, nf = pc.h_s + sf.hc_margin, focp.N, len(focp.fractions)
+    slip = np.full((N, nf), 0.15)
+    rim = _problem(focp, (2.4, 0.0, 3.0), (2.4, 0.0, 0.0), centre=(0.0, 0.0))
+    focp.reset_warm_start()
+    plain = focp.solve(*rim)
+    focp.reset_warm_start()
+    kept = focp.solve(*rim, funnel_slip=slip)
+    assert plain.ok and kept.ok and kept.max_slack < 1e-4
+    for sol, share in ((plain, 0.0), (kept, 0.15)):
+        pts = _constraint_points(focp, sol)
+        need = share * funnel_slope(pts, np.zeros(2), h_f, pc.beta, pc.radius)
+        assert np.min(h_c(pts, np.zeros(2), h_f, pc.beta, pc.radius) - need) > -1e-3
+
+    def worst_off_plan(sol: Solution) -> float:  # the vehicle 0.15 m off the plan's end
+        ring = [sol.states[-1, :3] + 0.15 * np.array([np.cos(a), np.sin(a), 0.0])
+                for a in np.linspace(0.0, 2 * np.pi, 32, endpoint=False)]
+        return float(h_c(np.array(ring), np.zeros(2), h_f, pc.beta, pc.radius).min())
+
+    # (the rest beyond the first order is the funnel's curvature: within the -0.05 m the
+    # run's funnel figure allows)
+    assert worst_off_plan(plain) < -0.1 and worst_off_plan(kept) > -0.05
+    spot = _problem(focp, (1.5, 0.0, 2.0), (1.5, 0.0, 0.0), centre=(0.0, 0.0))
+    focp.reset_warm_start()
+    down = focp.solve(*spot, funnel_slip=slip)
+    deck = h_f / (1 + math.exp(pc.beta * (pc.radius**2 - 1.5**2)))
+    assert down.ok and deck < down.states[-1, 2] < deck + 0.02
 
 
 # --- (c') the promise and the speed bounds --------------------------------------------------

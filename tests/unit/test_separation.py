@@ -107,3 +107,20 @@ def test_without_compatibility_the_papers_radius():
     b = budget(load_config(PAPER, ("safety.compat=false", "safety.margin=0.1")))
     assert np.allclose(b.radius(3, np.array([0.5, 4.0]), np.ones(2)), 1.1)
     assert b.cell_buffer() == pytest.approx(0.55)
+
+
+def test_an_autopilots_tracking_error_is_counted_once_not_per_replanning():
+    """Under an autopilot each plan starts on the one before (FollowerAgent._start), so the
+    promise and the plans in between are the direct plant's; the vehicle's tracking error
+    (0.13 + 0.02 |a| by default) comes once, for the plan it flies, on each side of a pair."""
+    AP = Path(__file__).resolve().parents[2] / "config" / "autopilot.toml"
+    cfg = load_config(AP)
+    ap, direct = budget(cfg), budget(load_config(AP, ("plant.kind=direct",)))
+    taus = np.array([0.5, 1.0, 2.5, 4.0, 9.0])
+    acc = np.array([0.0, 1.0, 3.0, 6.0, 2.0])
+    assert np.allclose(ap.compat(taus), direct.compat(taus))
+    slip = cfg.autopilot.tracking_m + cfg.autopilot.tracking_per_acc_s2 * acc
+    assert np.allclose(ap.flown(taus, acc), slip)
+    for age in (0, 1, 3, 8):  # an older plan adds replannings, not tracking errors
+        extra = ap.spread(age, taus, acc) - direct.spread(age, taus, acc)
+        assert np.allclose(extra, slip - direct.flown(taus, acc))
