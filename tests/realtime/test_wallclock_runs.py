@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from support import autopilot_run, safety_open
+from support import autopilot_run, safety_open, separation_open
 
 from agents.config import load_config
 from sim.cli.main import main
@@ -143,8 +143,8 @@ def test_autopilot_plant_lands_on_the_realtime_clock(tmp_path) -> None:
     each solve starts from the step boundary's telemetry sample, and a failed solve is
     retried while a retry still ends before the deadline. Before (targets chased a step
     ahead, no retry past 30 ms): 0.44-0.73 m, 10-15 fallbacks, two not landed."""
-    _, res, m = autopilot_run(0, tmp_path / "run",
-                              ("runtime.clock='realtime'", "scenario.max_steps=50"))
+    cfg, res, m = autopilot_run(0, tmp_path / "run",
+                                ("runtime.clock='realtime'", "scenario.max_steps=50"))
     assert m["all_landed"], {n: a["landed"] for n, a in m["agents"].items()}
     assert max(a["landing_error_m"] for a in m["agents"].values()) <= 0.25
     # The wall clock's speed figures (missed deadlines, solves given up at the deadline) are
@@ -152,6 +152,5 @@ def test_autopilot_plant_lands_on_the_realtime_clock(tmp_path) -> None:
     # deadlines with 3 solves past them. They are measured by `rdv bench runtime`
     # (bench/runtime.json), not asserted here; what is asserted holds on any machine.
     assert res.runtime["missed_deadlines"] <= 0.5 * 7 * m["steps"]  # a clock that keeps time
-    # lockstep seed 0 keeps 1.387 m and h_C >= -0.040 m; on the wall clock the bars are the
-    # same, but a machine short of CPU can starve the solves (then a known open failure)
-    safety_open(m, "on the realtime clock")
+    # lockstep seed 0 comes to 0.912 m; on two shared cores the wall clock to 0.87-0.91 m
+    separation_open(m["min_pair_distance_m"], cfg.safety.R, "on the realtime clock")

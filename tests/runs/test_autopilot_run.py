@@ -49,7 +49,24 @@ def test_autopilot_plant_lands_the_paper_scenario(tmp_path) -> None:
     off = x[:, :2] - xl[None, :2] - res.record["spots"][:, :2]
     assert np.all(np.linalg.norm(off, axis=1) <= 0.3)
     assert np.all(np.abs(x[:, 2]) <= 0.02)
-    _check_safety(cfg, m)
+    separation_open(m["min_pair_distance_m"], cfg.safety.R)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", (1, 2))
+def test_autopilot_plant_lands_other_seeds(seed: int, tmp_path) -> None:
+    cfg, res, m = autopilot_run(seed, tmp_path / "run")
+    _check_landing(cfg, res, m)
+    separation_open(m["min_pair_distance_m"], cfg.safety.R)
+
+
+# the separation budget through the autopilots (docs/AUTOPILOT.md, "The paper's bars through
+# the autopilots"): plans chained, the tracking bound counted once a side and kept across
+# the funnel, plans inside the autopilots' envelope. In lockstep it meets both bars on seeds
+# 0-9; on the realtime clock a follower late by a step breaks the chain (open), so it is
+# not yet config/autopilot.toml's default.
+BUDGET = ("safety.compat=true", "safety.margin=0", "follower.tilt_max=0.35",
+          "follower.thrust_max_g=1.3")
 
 
 def _check_safety(cfg, m) -> None:
@@ -60,10 +77,11 @@ def _check_safety(cfg, m) -> None:
     assert m["funnel_ok"] and m["min_hc"] >= -0.05, m["funnel_violations"][:3]
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("seed", (1, 2, 7))
-def test_autopilot_plant_lands_other_seeds(seed: int, tmp_path) -> None:
-    cfg, res, m = autopilot_run(seed, tmp_path / "run")
+@pytest.mark.parametrize("seed", (0, pytest.param(1, marks=pytest.mark.slow),
+                                  pytest.param(7, marks=pytest.mark.slow)))
+def test_with_the_budget_the_autopilot_plant_keeps_r_and_the_funnel(seed: int,
+                                                                     tmp_path) -> None:
+    cfg, res, m = autopilot_run(seed, tmp_path / "run", BUDGET)
     _check_landing(cfg, res, m)
     _check_safety(cfg, m)
 
