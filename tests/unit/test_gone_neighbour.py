@@ -4,7 +4,7 @@ On the direct plant a dead controller's vehicle flies its last plan out, then br
 follower predicts it so (the plan shifted, the braking beyond), and once that plan is used up,
 braking from where the EKF has it; under an autopilot the failsafe takes the vehicle at once.
 A fallback plan is flown only if it keeps this step's collision constraints, else the
-clearest candidate is.
+clearest candidate is. Under an autopilot, where a follower's own plan starts.
 """
 
 from __future__ import annotations
@@ -231,3 +231,34 @@ def test_a_braking_neighbour_is_avoided_over_the_whole_horizon(agent, cfg):
     assert sources["f2"] == "brake"
     assert cfg.safety.predicted_steps < agent.N
     assert np.all(rad[j] >= cfg.safety.R)
+
+
+def test_under_an_autopilot_a_plan_starts_on_the_one_before_unless_the_vehicle_left_it():
+    """safety.compat under an autopilot: the plan of step t starts on the state the last
+    plan holds for t (position too: the tracking error is not moved into the plans), unless
+    the vehicle is farther from it than the tracking bound (then from where it is, counted);
+    with the budget off, or on the direct plant, from the measured state."""
+    cfg = load_config(overrides=["solver.codegen=false", "plant.kind=autopilot",
+                                 "safety.compat=true"])
+    names = [f"f{i + 1}" for i in range(cfg.scenario.followers)]
+    agent = FollowerAgent(cfg, "f1", landing_spots(cfg)[0], names[1:])
+    plan = np.zeros((agent.N + 1, models.Q_NX))
+    plan[:, 0] = 1.0 + 0.4 * np.arange(agent.N + 1)  # 2 m/s along x at 5 m
+    plan[:, 2], plan[:, 3] = 5.0, 2.0
+    agent.sent = (7, plan)
+    near = plan[1].copy()
+    near[0] += 0.05  # within the bound (0.13 m at rest)
+    start = agent._start(8, near)
+    np.testing.assert_array_equal(start, plan[1])
+    assert agent.reanchored == 0
+    far = plan[1].copy()
+    far[1] += 0.5
+    np.testing.assert_array_equal(agent._start(8, far), far)
+    assert agent.reanchored == 1
+    for over in (["safety.compat=false"], ["plant.kind=direct"]):
+        other = FollowerAgent(load_config(overrides=["solver.codegen=false",
+                                                     "plant.kind=autopilot",
+                                                     "safety.compat=true", *over]),
+                              "f1", landing_spots(cfg)[0], names[1:])
+        other.sent = (7, plan)
+        np.testing.assert_array_equal(other._start(8, near), near)
