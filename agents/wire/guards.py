@@ -133,6 +133,12 @@ class Ledger:
         h = msg.header
         who = (h.sender, KIND_TAGS[type(msg)])
         high = self._high.get(who)
+        if high is None:
+            # the first of its kind from a sender already heard: a process numbers all its
+            # puts from one counter, so its other kinds bound this one's seq too (else a
+            # moved copy that comes first would be held, and the genuine refused after it)
+            heard = [v for (sender, _kind), v in self._high.items() if sender == h.sender]
+            high = max(heard) if heard else None
         if high is not None and self.window is not None:
             fence = high[0] + self.window.puts_per_step * (max(h.step - high[1], 0) + 2)
             if h.seq > fence:

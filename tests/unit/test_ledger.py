@@ -66,6 +66,21 @@ def test_a_forged_high_seq_taken_first_cannot_get_the_genuine_stream_refused():
         assert refused(led, truth(101 + k, step)) is None, step
 
 
+def test_a_senders_other_kinds_are_the_baseline_of_its_first_message_of_a_kind():
+    """One process numbers all its puts from one counter: once any kind of a sender is
+    heard, a moved copy of its first message of another kind is refused (it once came
+    first, was held, and the genuine copy behind it was refused as a duplicate)."""
+    led = wire.Ledger(WINDOW)
+    assert refused(led, truth(100, 3)) is None
+    clock = wire.Clock(wire.Header("sim", 101 + 10**6, 3, 3 * DT), DT)
+    assert refused(led, clock, "rdv/r/clock") == "seq_jump"
+    genuine = wire.Clock(wire.Header("sim", 101, 3, 3 * DT), DT)
+    assert refused(led, genuine, "rdv/r/clock") is None
+    # a sender heard in nothing yet has no baseline (its first seq is its wall clock)
+    other = wire.Truth(wire.Header("f2", 7 * 10**12, 3, 3 * DT), "follower", np.zeros(9))
+    assert refused(led, other, "rdv/r/truth/f2") is None
+
+
 def test_a_sender_long_unheard_is_within_the_window_of_its_steps():
     """A receiver that heard nothing for 30 steps (frozen, or a lossy link) takes the
     sender's seq moved by 30 steps of its puts, not one more step's worth beyond."""
