@@ -33,10 +33,6 @@ LEADER = "leader"
 DECK_HEIGHT = 0.0  # m: the platform is at sea level (paper: heave neglected)
 DECK_HEIGHT_MAX = 0.15  # m above the deck: a neighbour this low over the platform has landed
 DECK_SPEED_MAX = 0.3  # m/s relative to the deck
-# ... as the displacement of its estimated place on the deck over this long: a velocity
-# averaged over 25 measurements (the EKF's own velocity of a vehicle at rest on a moving deck
-# wandered 0.07-0.81 m/s from one step to the next)
-DECK_REST_WINDOW_S = 1.0
 
 MODE_OPTIMAL = "optimal"
 MODE_ACCEPTABLE = "acceptable"
@@ -279,10 +275,6 @@ class FollowerAgent:
         self.landed_step: int | None = None
         self.deck_offset: np.ndarray | None = None
         self._lead_cache: tuple[int, Prediction] | None = None
-        # every predicted neighbour's estimated place relative to the platform, by step, over
-        # the last DECK_REST_WINDOW_S: how far it moved on the deck tells whether it rests
-        self._deck_rel: dict[str, dict[int, np.ndarray]] = {}
-        self._rest_steps = max(1, round(DECK_REST_WINDOW_S / self.dt))
 
     # -- inputs -------------------------------------------------------------------------
     def observe_leader(self, t_s: float, z: np.ndarray) -> None:
@@ -441,7 +433,7 @@ class FollowerAgent:
         EKF's covariance.
         """
         pred = self._quad_prediction(name, t)
-        deck = self._on_deck(name, t, pred, self.leader_prediction(t))
+        deck = self._on_deck(pred, self.leader_prediction(t))
         if deck is not None:  # it had landed: the deck carries it
             return Track(pos=np.asarray(deck.pos), vel=np.asarray(deck.vel),
                          lam=np.asarray(deck.lam_max, float).copy(),
@@ -476,7 +468,7 @@ class FollowerAgent:
         if last is None or last.kind != "follower" or not 0 <= t - last.step < self.N:
             return None
         pred = self._quad_prediction(name, t)
-        if self._on_deck(name, t, pred, self.leader_prediction(t)) is not None:
+        if self._on_deck(pred, self.leader_prediction(t)) is not None:
             return None  # it had landed: the deck carries it (`_brake_track`)
         a = t - last.step
         states = np.asarray(last.states, float)
@@ -518,7 +510,7 @@ class FollowerAgent:
                 pred = self.leader_prediction(t)
             else:
                 pred = self._quad_prediction(name, t)
-                deck = self._on_deck(name, t, pred, self.leader_prediction(t))
+                deck = self._on_deck(pred, self.leader_prediction(t))
                 if deck is not None:
                     pred, src_pred = deck, "deck"
         tr = self.collection.track(name, t, pred)
@@ -530,7 +522,7 @@ class FollowerAgent:
         plan of it is held: the EKF's N-step prediction (src "ekf"), or riding the deck."""
         pred = self._quad_prediction(name, t)
         src = "ekf"
-        deck = self._on_deck(name, t, pred, self.leader_prediction(t))
+        deck = self._on_deck(pred, self.leader_prediction(t))
         if deck is not None:
             pred, src = deck, "deck"
         n = self.N + 1
@@ -577,14 +569,11 @@ class FollowerAgent:
                 p_lam = self._honest(p_lam, [names[i] for i in need])
                 rel = p_pos[:, 0] - lead.pos[0]
                 # resting on the deck? (the exact test, on the few low over the platform)
-                low = (rel[:, 2] <= DECK_HEIGHT_MAX) & (
-                    np.hypot(rel[:, 0], rel[:, 1]) <= self.cfg.platform.radius)
-                for r in np.flatnonzero(~low):
-                    self._deck_sample(names[need[r]], t, rel[r])
-                for r in np.flatnonzero(low):
+                for r in np.flatnonzero((rel[:, 2] <= DECK_HEIGHT_MAX) & (
+                        np.hypot(rel[:, 0], rel[:, 1]) <= self.cfg.platform.radius)):
                     pred = Prediction(pos=p_pos[r], vel=p_vel[r],
                                       pos_cov=p_lam[r][:, None, None] * np.eye(3), lam=p_lam[r])
-                    deck = self._on_deck(names[need[r]], t, pred, lead)
+                    deck = self._on_deck(pred, lead)
                     if deck is not None:
                         p_pos[r], p_vel[r], p_lam[r] = deck.pos, deck.vel, deck.lam_max
                         src_pred[need[r]] = "deck"
@@ -602,40 +591,23 @@ class FollowerAgent:
                           src_pred[i] if a is None else ("plan" if a == 0 else "shift"))
         return out  # type: ignore[return-value]
 
-    def _on_deck(self, name: str, t: int, pred: Prediction,
-                 lead: Prediction) -> Prediction | None:
+    def _on_deck(self, pred: Prediction, lead: Prediction) -> Prediction | None:
         """A neighbour seen resting on the deck rides with it: predict it so.
 
         A silent follower that has landed keeps its place on the platform; predicting it
         with a free constant-velocity model would inflate its uncertainty over the horizon
-        and keep the followers beside it from settling on their spots. Resting: low over the
-        platform and slow relative to it, judged on how far its estimated place on the deck
-        moved over the last `DECK_REST_WINDOW_S` (the instantaneous estimate until there is
-        a sample that old).
+        and keep the followers beside it from settling on their spots.
         """
         rel = pred.pos[0] - lead.pos[0]
-        if not (rel[2] <= DECK_HEIGHT_MAX
-                and np.hypot(rel[0], rel[1]) <= self.cfg.platform.radius):
-            self._deck_sample(name, t, rel)
-            return None
-        before = self._deck_sample(name, t, rel)
-        speed = (np.hypot(*(rel - before)[:2]) / (self._rest_steps * self.dt)
-                 if before is not None else np.linalg.norm(pred.vel[0] - lead.vel[0]))
-        if speed > DECK_SPEED_MAX:
+        on_deck = (rel[2] <= DECK_HEIGHT_MAX
+                   and np.hypot(rel[0], rel[1]) <= self.cfg.platform.radius
+                   and np.linalg.norm(pred.vel[0] - lead.vel[0]) <= DECK_SPEED_MAX)
+        if not on_deck:
             return None
         n = pred.pos.shape[0]
         return Prediction(pos=lead.pos + rel, vel=lead.vel.copy(),
                           pos_cov=np.repeat(pred.pos_cov[:1], n, 0),
                           lam=np.full(n, float(pred.lam_max[0])))
-
-    def _deck_sample(self, name: str, t: int, rel: np.ndarray) -> np.ndarray | None:
-        """Keep neighbour `name`'s estimated place relative to the platform at step t; return
-        the one kept `_rest_steps` before (None if there is none)."""
-        hist = self._deck_rel.setdefault(name, {})
-        hist[t] = rel.copy()
-        for k in [k for k in hist if k < t - self._rest_steps]:
-            del hist[k]
-        return hist.get(t - self._rest_steps)
 
     # -- the step -----------------------------------------------------------------------
     def step(self, t: int, x: np.ndarray) -> StepOutput:
