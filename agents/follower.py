@@ -33,6 +33,10 @@ LEADER = "leader"
 DECK_HEIGHT = 0.0  # m: the platform is at sea level (paper: heave neglected)
 DECK_HEIGHT_MAX = 0.15  # m above the deck: a neighbour this low over the platform has landed
 DECK_SPEED_MAX = 0.3  # m/s relative to the deck
+# ... as the displacement of its estimated place on the deck over this long: a velocity
+# averaged over 25 measurements (the EKF's own velocity of a vehicle at rest on a moving deck
+# wandered 0.07-0.81 m/s from one step to the next)
+DECK_REST_WINDOW_S = 1.0
 
 MODE_OPTIMAL = "optimal"
 MODE_ACCEPTABLE = "acceptable"
@@ -275,6 +279,10 @@ class FollowerAgent:
         self.landed_step: int | None = None
         self.deck_offset: np.ndarray | None = None
         self._lead_cache: tuple[int, Prediction] | None = None
+        # every predicted neighbour's estimated place relative to the platform, by step, over
+        # the last DECK_REST_WINDOW_S: how far it moved on the deck tells whether it rests
+        self._deck_rel: dict[str, dict[int, np.ndarray]] = {}
+        self._rest_steps = max(1, round(DECK_REST_WINDOW_S / self.dt))
 
     # -- inputs -------------------------------------------------------------------------
     def observe_leader(self, t_s: float, z: np.ndarray) -> None:
@@ -423,8 +431,9 @@ class FollowerAgent:
             self._lead_cache = (t, self.boat.predict(t * self.dt, self.dt, self.N))
         return self._lead_cache[1]
 
-    def _brake_track(self, name: str, t: int) -> Track:
-        """A neighbour whose controller is dead, as its failsafe flies it: braking to a hover.
+    def _brake_track(self, name: str, t: int) -> tuple[Track, str]:
+        """A neighbour whose controller is dead, as its failsafe flies it: braking to a hover
+        (src "brake"), or riding the deck once it rests there ("deck").
 
         The braking starts from the state its last plan gave it when it died (velocity and
         attitude there are the plan's, better than a constant-velocity filter's lagging
@@ -433,15 +442,16 @@ class FollowerAgent:
         EKF's covariance.
         """
         pred = self._quad_prediction(name, t)
-        deck = self._on_deck(pred, self.leader_prediction(t))
+        deck = self._on_deck(name, t, pred, self.leader_prediction(t))
         if deck is not None:  # it had landed: the deck carries it
             return Track(pos=np.asarray(deck.pos), vel=np.asarray(deck.vel),
                          lam=np.asarray(deck.lam_max, float).copy(),
-                         predicted=np.ones(self.N + 1, bool), age=None)
+                         predicted=np.ones(self.N + 1, bool), age=None), "deck"
         t_gone, last = self._gone_plan.get(name, (t, None))
         if self.cfg.plant.kind in ("autopilot", "external") and last is not None \
                 and last.kind == "follower":
-            return self._failsafe_track(pred, t - t_gone, np.asarray(last.states)[1, :3])
+            return self._failsafe_track(pred, t - t_gone,
+                                        np.asarray(last.states)[1, :3]), "brake"
         x0 = np.zeros(models.Q_NX)
         x0[models.QPOS], x0[models.QVEL] = pred.pos[0], pred.vel[0]
         since = 0
@@ -453,7 +463,7 @@ class FollowerAgent:
         pos = states[:, models.QPOS] + (pred.pos[0] - states[0, models.QPOS])
         vel = states[:, models.QVEL]
         return Track(pos=pos, vel=vel, lam=_settled_lam(pred.lam_max, vel),
-                     predicted=np.ones(self.N + 1, bool), age=None)
+                     predicted=np.ones(self.N + 1, bool), age=None), "brake"
 
     def _flyout_track(self, name: str, t: int) -> Track | None:
         """A dead controller's vehicle on the direct plant: it flies its last plan out
@@ -468,7 +478,7 @@ class FollowerAgent:
         if last is None or last.kind != "follower" or not 0 <= t - last.step < self.N:
             return None
         pred = self._quad_prediction(name, t)
-        if self._on_deck(pred, self.leader_prediction(t)) is not None:
+        if self._on_deck(name, t, pred, self.leader_prediction(t)) is not None:
             return None  # it had landed: the deck carries it (`_brake_track`)
         a = t - last.step
         states = np.asarray(last.states, float)
@@ -503,14 +513,14 @@ class FollowerAgent:
             fly = self._flyout_track(name, t)
             if fly is not None:
                 return fly, "flyout"
-            return self._brake_track(name, t), "brake"
+            return self._brake_track(name, t)
         pred, src_pred = None, "ekf"
         if self.collection.needs_prediction(name, t):
             if name == LEADER:
                 pred = self.leader_prediction(t)
             else:
                 pred = self._quad_prediction(name, t)
-                deck = self._on_deck(pred, self.leader_prediction(t))
+                deck = self._on_deck(name, t, pred, self.leader_prediction(t))
                 if deck is not None:
                     pred, src_pred = deck, "deck"
         tr = self.collection.track(name, t, pred)
@@ -522,7 +532,7 @@ class FollowerAgent:
         plan of it is held: the EKF's N-step prediction (src "ekf"), or riding the deck."""
         pred = self._quad_prediction(name, t)
         src = "ekf"
-        deck = self._on_deck(pred, self.leader_prediction(t))
+        deck = self._on_deck(name, t, pred, self.leader_prediction(t))
         if deck is not None:
             pred, src = deck, "deck"
         n = self.N + 1
@@ -569,11 +579,14 @@ class FollowerAgent:
                 p_lam = self._honest(p_lam, [names[i] for i in need])
                 rel = p_pos[:, 0] - lead.pos[0]
                 # resting on the deck? (the exact test, on the few low over the platform)
-                for r in np.flatnonzero((rel[:, 2] <= DECK_HEIGHT_MAX) & (
-                        np.hypot(rel[:, 0], rel[:, 1]) <= self.cfg.platform.radius)):
+                low = (rel[:, 2] <= DECK_HEIGHT_MAX) & (
+                    np.hypot(rel[:, 0], rel[:, 1]) <= self.cfg.platform.radius)
+                for r in np.flatnonzero(~low):
+                    self._deck_sample(names[need[r]], t, rel[r])
+                for r in np.flatnonzero(low):
                     pred = Prediction(pos=p_pos[r], vel=p_vel[r],
                                       pos_cov=p_lam[r][:, None, None] * np.eye(3), lam=p_lam[r])
-                    deck = self._on_deck(pred, lead)
+                    deck = self._on_deck(names[need[r]], t, pred, lead)
                     if deck is not None:
                         p_pos[r], p_vel[r], p_lam[r] = deck.pos, deck.vel, deck.lam_max
                         src_pred[need[r]] = "deck"
@@ -591,23 +604,40 @@ class FollowerAgent:
                           src_pred[i] if a is None else ("plan" if a == 0 else "shift"))
         return out  # type: ignore[return-value]
 
-    def _on_deck(self, pred: Prediction, lead: Prediction) -> Prediction | None:
+    def _on_deck(self, name: str, t: int, pred: Prediction,
+                 lead: Prediction) -> Prediction | None:
         """A neighbour seen resting on the deck rides with it: predict it so.
 
         A silent follower that has landed keeps its place on the platform; predicting it
         with a free constant-velocity model would inflate its uncertainty over the horizon
-        and keep the followers beside it from settling on their spots.
+        and keep the followers beside it from settling on their spots. Resting: low over the
+        platform and slow relative to it, judged on how far its estimated place on the deck
+        moved over the last `DECK_REST_WINDOW_S` (the instantaneous estimate until there is
+        a sample that old).
         """
         rel = pred.pos[0] - lead.pos[0]
-        on_deck = (rel[2] <= DECK_HEIGHT_MAX
-                   and np.hypot(rel[0], rel[1]) <= self.cfg.platform.radius
-                   and np.linalg.norm(pred.vel[0] - lead.vel[0]) <= DECK_SPEED_MAX)
-        if not on_deck:
+        if not (rel[2] <= DECK_HEIGHT_MAX
+                and np.hypot(rel[0], rel[1]) <= self.cfg.platform.radius):
+            self._deck_sample(name, t, rel)
+            return None
+        before = self._deck_sample(name, t, rel)
+        speed = (np.hypot(*(rel - before)[:2]) / (self._rest_steps * self.dt)
+                 if before is not None else np.linalg.norm(pred.vel[0] - lead.vel[0]))
+        if speed > DECK_SPEED_MAX:
             return None
         n = pred.pos.shape[0]
         return Prediction(pos=lead.pos + rel, vel=lead.vel.copy(),
                           pos_cov=np.repeat(pred.pos_cov[:1], n, 0),
                           lam=np.full(n, float(pred.lam_max[0])))
+
+    def _deck_sample(self, name: str, t: int, rel: np.ndarray) -> np.ndarray | None:
+        """Keep neighbour `name`'s estimated place relative to the platform at step t; return
+        the one kept `_rest_steps` before (None if there is none)."""
+        hist = self._deck_rel.setdefault(name, {})
+        hist[t] = rel.copy()
+        for k in [k for k in hist if k < t - self._rest_steps]:
+            del hist[k]
+        return hist.get(t - self._rest_steps)
 
     # -- the step -----------------------------------------------------------------------
     def step(self, t: int, x: np.ndarray) -> StepOutput:
@@ -672,7 +702,9 @@ class FollowerAgent:
         nb_rad = np.zeros((len(self.neighbours), N, nf))
         sources: dict[str, str] = {}
         tracked: list[tuple[int, Track]] = []  # the neighbours constrained along a track
-        braking: list[bool] = []  # which of them are predicted by their failsafe's law
+        # which of them are avoided over the whole horizon: predicted by their failsafe's law,
+        # or resting on the deck (a plan's points or an EKF set that far would not be tight)
+        whole: list[bool] = []
         free = False
         for j, (name, (tr, src)) in enumerate(zip(self.neighbours, self.neighbour_tracks(t),
                                                   strict=True)):
@@ -703,11 +735,11 @@ class FollowerAgent:
                     free = True
                 continue
             tracked.append((j, tr))
-            braking.append(src in ("brake", "flyout"))
+            whole.append(src in ("brake", "flyout", "deck"))
         if tracked:  # all at once: 23 neighbours' points and radii in a few array operations
             idx = [j for j, _ in tracked]
             nb_pos[idx], nb_rad[idx] = self._radii(x, [tr for _, tr in tracked], own_pos,
-                                                   np.asarray(braking))
+                                                   np.asarray(whole))
         return nb_pos, nb_rad, centre, sources, free
 
     def _solve(self, t: int, x: np.ndarray, xref: np.ndarray, centre: np.ndarray,
@@ -851,7 +883,7 @@ class FollowerAgent:
         return pos, np.where(covered, self.budget.compat(self._taus), UNBOUND)
 
     def _radii(self, x: np.ndarray, tracks: list[Track], own_pos: np.ndarray | None,
-               braking: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+               whole: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The constraint points (n, N, nf, 3) and collision radii (n, N, nf) against
         neighbours followed along a track (a plan, shifted, or predicted).
 
@@ -859,8 +891,9 @@ class FollowerAgent:
         age; a point from the EKF by the same budget without the plan terms plus its
         tightening sqrt(s lambda_max(P)), and not at all beyond `safety.predicted_steps`
         (its set would swallow the platform; the receding horizon replans). A neighbour whose
-        controller died (`braking`) is predicted by its failsafe's own law, not as a free
-        flight, from a settled estimate: it is avoided over the whole horizon.
+        controller died is predicted by its failsafe's own law, not as a free flight, from a
+        settled estimate, and one resting on the deck rides it: those (`whole`) are avoided
+        over the whole horizon.
         """
         sf, N, bud = self.cfg.safety, self.N, self.budget
         fr, taus = self.ocp.fractions, self._taus
@@ -872,8 +905,8 @@ class FollowerAgent:
         pred = np.logical_or(predicted[:, :-1], predicted[:, 1:])
         lam = np.where(pred & sf.tighten, np.maximum(lam_k[:, :-1], lam_k[:, 1:]), 0.0)
         far = pred & (np.arange(N) >= sf.predicted_steps)
-        if braking is not None:
-            far &= ~np.asarray(braking, bool)[:, None]
+        if whole is not None:
+            far &= ~np.asarray(whole, bool)[:, None]
         chord = self._chords(x, tracks, pos, own_pos, ~far)
         acc_own, acc_nb = self._accelerations(tracks)
         rad = np.empty(pos.shape[:3])

@@ -43,13 +43,7 @@ ROWS: dict[str, tuple[str, ...]] = {
 
 # Known and open, per (row, seed), marked xfail (strict) by the tests, each with its measured
 # figures: the bar stays (R, h_C >= -0.05 m).
-KNOWN: dict[tuple[str, int], str] = {
-    ("9_two_silent", 9): "measured: min pair distance 0.989 m < R (f3 and f4 at step 31, each "
-                         "on the other's shifted plan, both free of their promises beside the "
-                         "silent f2 and f5: docs/CONCEPTS.md, where the argument does not "
-                         "hold; seed 5 met it at 0.997 m before the boat's controller and "
-                         "filter changed), open",
-}
+KNOWN: dict[tuple[str, int], str] = {}
 
 MIN_DISTANCE_R = 1.0  # true pairwise distance, between steps included, in units of R: the paper's R
 MIN_HC_M = -0.05       # true funnel margin h_C

@@ -12,6 +12,7 @@ import pytest
 from support import safety_open
 
 from agents.config import load_config
+from agents.follower import DECK_HEIGHT, DECK_HEIGHT_MAX
 from sim.analysis.metrics import compute_metrics
 from sim.analysis.records import write_results
 from sim.campaigns.faults import violations
@@ -26,8 +27,9 @@ FREEZE = "runtime.frozen=[{agent='f3', from_step=9, until_step=24}]"
 def test_a_frozen_follower_flies_its_plan_out_and_rejoins(tmp_path):
     """f3 stops after its step 8 (as the realtime test's SIGSTOP) and wakes at 24: its
     vehicle flies its step-8 plan out, within a few cm of it; the others find it gone when
-    its lease runs out (step 14) and believe it on that plan ("flyout"), as before; it plans
-    on from there and lands; nobody comes closer than R, the funnel holds."""
+    its lease runs out (step 14) and believe it on that plan ("flyout"), as before, until
+    the plan has set it down low and slow on its spot, where it rests on the deck ("deck");
+    it plans on from there and lands; nobody comes closer than R, the funnel holds."""
     cfg = load_config(PAPER, [FREEZE], seed=2)
     res = run_inproc(cfg)
     rec = res.record
@@ -40,8 +42,14 @@ def test_a_frozen_follower_flies_its_plan_out_and_rejoins(tmp_path):
     src = rec["sources"][:, :, 3]  # column 0 is the leader's
     others = [j for j in range(cfg.scenario.followers) if j != i]
     gone = src[14:24, others]
-    # on its plan; one whose last copy of it was an older plan, used up, predicts it braking
-    assert set(gone.ravel()) <= {"flyout", "brake"} and (gone == "flyout").mean() > 0.9, gone
+    # on its plan; one whose last copy of it was an older plan, used up, predicts it braking;
+    # resting on the deck only where it is that low (within a measurement's noise)
+    low = rec["x"][14:24, i, 2] - DECK_HEIGHT <= DECK_HEIGHT_MAX + cfg.predictor.sigma_p
+    assert low[-1] and not low[0], rec["x"][14:24, i, 2]
+    high = gone[~low]
+    assert set(high.ravel()) <= {"flyout", "brake"} and (high == "flyout").mean() > 0.9, gone
+    assert set(gone[low].ravel()) <= {"flyout", "deck"}, gone
+    assert (gone[-1] == "deck").all(), gone  # at rest on its spot, before it wakes
     assert set(src[12:14, others].ravel()) <= {"shift", "plan", "spot"}  # before: its plan
     assert not {"flyout", "brake", "ekf"} & set(src[24:26, others].ravel())  # back: its plan
     m = write_results(res, tmp_path, 0.0, plots=False)  # metrics.json's content
@@ -54,20 +62,23 @@ def test_a_frozen_follower_flies_its_plan_out_and_rejoins(tmp_path):
 
 def test_a_follower_frozen_past_its_plan_brakes_and_is_predicted_braking():
     """Frozen for 30 steps: its plan (20 steps) is flown out, then its vehicle brakes; the
-    others predict it by the failsafe's law once the plan is used up ("brake")."""
-    cfg = load_config(PAPER, ["runtime.frozen=[{agent='f5', from_step=12, until_step=42}]"],
-                      seed=1)
+    others predict it by the failsafe's law once the plan is used up ("brake"). Frozen
+    early, so that its plan ends in the air and the others still fly."""
+    a, b = 4, 34
+    cfg = load_config(PAPER, [f"runtime.frozen=[{{agent='f5', from_step={a}, "
+                              f"until_step={b}}}]"], seed=1)
     res = run_inproc(cfg)
     rec = res.record
-    i, end = 4, 11 + cfg.scenario.horizon  # its last plan, of step 11, ends at step 31
-    plan = rec["plans"][11, i]
-    off = np.linalg.norm(rec["x"][12:end + 1, i, :3] - plan[1:, :3], axis=1)
+    i, end = 4, a - 1 + cfg.scenario.horizon  # its last plan, of step 3, ends at step 23
+    plan = rec["plans"][a - 1, i]
+    off = np.linalg.norm(rec["x"][a:end + 1, i, :3] - plan[1:, :3], axis=1)
     assert off.max() < 0.1, off  # its plan, flown out
-    hover = rec["x"][end + 5:42, i]
+    assert rec["x"][end, i, 2] - DECK_HEIGHT > 2 * DECK_HEIGHT_MAX  # in the air
+    hover = rec["x"][end + 5:b, i]
     assert np.linalg.norm(hover[:, 3:6], axis=1).max() < 0.25  # then a hover (disturbed)
     assert np.ptp(hover[:, :3], axis=0).max() < 0.5
     src, modes = rec["sources"][:, :, 5], rec["modes"]
-    flying = [(t, j) for t in range(end - 3, 42) for j in range(cfg.scenario.followers)
+    flying = [(t, j) for t in range(end - 3, b) for j in range(cfg.scenario.followers)
               if j != i and modes[t, j] != "landed"]
     assert flying  # someone still flies beside it
     assert all(src[t, j] == ("flyout" if t < end else "brake") for t, j in flying)
