@@ -62,7 +62,7 @@ def test_peer_burst_in_order() -> None:
         n = 200
 
         def on(key: str, payload: bytes) -> None:
-            if key == "rdv/t/probe":
+            if payload == b"probe":
                 probe.set()
                 return
             got.append((key, payload))
@@ -70,10 +70,10 @@ def test_peer_burst_in_order() -> None:
                 all_in.set()
 
         b.subscribe("rdv/t/**", on)
-        # the data publisher is declared before the route is probed: a publisher declared
-        # later can lose its first samples while its own routes are set up
-        a.prepare(["rdv/t/data/a"])
-        _retry_put(a, "rdv/t/probe", probe)
+        # the route is probed through the data publisher itself: a publisher's first samples
+        # can be lost while its own routes are set up, and those of another publisher on a
+        # key the subscription also matches say nothing of it
+        _retry_put(a, "rdv/t/data/a", probe)
         body = os.urandom(2000)
         for i in range(n):
             a.put("rdv/t/data/a", i.to_bytes(4, "big") + body)
