@@ -173,13 +173,14 @@ class RecordingBus:
         self.close()
 
 
-def fault_cases(seeds: Iterable[int], marks: tuple = ()) -> list:
-    """(row, seed) parameters of the fault rows with `marks`, the known failures
-    (sim/campaigns/faults.py KNOWN) marked xfail (strict) as well."""
+def fault_cases(seeds: Iterable[int], marks: tuple = (),
+                rows: Iterable[str] | None = None) -> list:
+    """(row, seed) parameters of the fault rows (all, or `rows`) with `marks`, the known
+    failures (sim/campaigns/faults.py KNOWN) marked xfail (strict) as well."""
     from sim.campaigns.faults import KNOWN, ROWS
 
     def param(r: str, s: int):
         known = (pytest.mark.xfail(strict=True, reason=KNOWN[(r, s)]),) if (r, s) in KNOWN else ()
         return pytest.param(r, s, marks=(*marks, *known))
 
-    return [param(r, s) for r in sorted(ROWS) for s in seeds]
+    return [param(r, s) for r in sorted(ROWS if rows is None else rows) for s in seeds]

@@ -42,7 +42,7 @@ SESSIONS: dict[str, tuple[Callable[[Target], dict[str, Any]], bool, str]] = {
     "pymavlink_protocol": (protocol_session, False, "pymavlink"),
     "pymavlink_listen": (listen_session, False, "pymavlink"),
     "mavsdk_params": (params_session, False, "mavsdk"),
-    "mavproxy_guided": (mavproxy_guided, False, "MAVProxy"),
+    "mavproxy_guided": (mavproxy_guided, True, "MAVProxy"),
     "mavproxy_mission": (mavproxy_mission, True, "MAVProxy"),
     "pymavlink_guided": (guided_session, True, "pymavlink"),
     "mavsdk_action": (action_session, True, "mavsdk"),

@@ -1,8 +1,11 @@
 """The network fault rows through real processes: sim, shaper and seven agents over Zenoh on
 loopback, in lockstep. Row 10's changes go to the running shaper's control key.
 
-The default run takes seed 0 of every row (tests/runs/test_faults.py runs seeds 0-1 of each in
-one process); `pytest -m slow` runs seeds 1-9 as well.
+The default run takes seed 0 of the rows whose path through the runtime differs (the shaper's
+delay, reordering and duplication, a partition, silent agents, changes on the control key, and
+the paper's losses); the plain loss rows' seed 0, and seed 1 of every row, are slow (CI runs
+them in a step of their own), and `pytest -m slow` runs seeds 2-9 as well. Every row and seed
+also runs in one process (tests/runs/test_faults.py).
 """
 
 from __future__ import annotations
@@ -30,8 +33,16 @@ def run_row(row: str, seed: int, out: Path):
     return run_row_processes(PAPER, row, seed, out)
 
 
+#: the rows whose seed 0 the default run takes through processes
+THROUGH = ("2_paper", "6_delay_300_100", "7_reorder_20_dup_5", "8_partition_5s",
+           "9_two_silent", "10_changed_live")
+
+
 @pytest.mark.parametrize(("row", "seed"),
-                         fault_cases((0,)) + fault_cases((1,), (pytest.mark.slow,)))
+                         fault_cases((0,), rows=THROUGH)
+                         + fault_cases((0,), (pytest.mark.slow,),
+                                       rows=sorted(set(ROWS) - set(THROUGH)))
+                         + fault_cases((1,), (pytest.mark.slow,)))
 def test_fault_row_through_processes(row: str, seed: int, tmp_path) -> None:
     m, res, _ = run_row(row, seed, tmp_path)
     assert not violations(m)
