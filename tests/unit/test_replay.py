@@ -51,6 +51,7 @@ def test_animation_frames() -> None:
 
 
 def test_replay_redraws_every_plot_and_the_movie(run_dir: Path, tmp_path: Path) -> None:
+    run_dir = _first_steps(run_dir, tmp_path / "cut", 12)  # a dozen steps: a movie that moves
     out = tmp_path / "replay"
     t0 = time.perf_counter()
     replay(run_dir, tmp_path / "plots_only", animation=False)
