@@ -69,6 +69,10 @@ def test_peer_burst_in_order() -> None:
             if len(got) == n:
                 all_in.set()
 
+        # the transports a opens and closes meanwhile: a reset would explain a gap
+        events: list[str] = []
+        a._session.info.declare_transport_events_listener(
+            lambda e: events.append(f"{e.kind} {e.transport.zid}"), history=False)
         b.subscribe("rdv/t/**", on)
         # the route is probed through the data publisher itself: a publisher's first samples
         # can be lost while its own routes are set up, and those of another publisher on a
@@ -80,7 +84,8 @@ def test_peer_burst_in_order() -> None:
         if not all_in.wait(15.0):
             have = {int.from_bytes(p[:4], "big") for _, p in got}
             raise AssertionError(f"received {len(got)}/{n}; missing "
-                                 f"{sorted(set(range(n)) - have)[:10]}")
+                                 f"{sorted(set(range(n)) - have)[:10]}; transport events "
+                                 f"during the test: {events}")
         seqs = [int.from_bytes(p[:4], "big") for _, p in got]
         assert seqs == list(range(n))
         assert all(k == "rdv/t/data/a" and p[4:] == body for k, p in got)
