@@ -414,13 +414,12 @@ KNOWN_LIMITS = (
     "plant (JSBSim state not checkpointed) a killed sim ends the run with an error.",
     "Scenarios drawn at random (`rdv campaign --random 300 --seed 0`, the distribution of "
     "the README's \"Scenarios nobody tuned for\"): 288 of 300 draws pass the safety "
-    "acceptance; 7 lose R (0.553-0.991 R, every one beside a neighbour not heard: silent, "
-    "or its plans lost in a burst), 4 the funnel (h_C -0.059 to -0.101 m), 3 land outside "
-    "eps (0.100-0.107 m), so 96.0 % land within eps against 97 % required; the predictor's "
-    "sets hold the truth 0.900 / 0.910 of the time against p = 0.95. Before the boat's "
-    "controller weighed its inputs' change and its filter covered the current, 283 passed "
-    "and 10 landed outside eps (0.102-0.136 m: a slow boat's thrust switching between its "
-    "bounds under the current, every follower's filter lagging it together).",
+    "acceptance (numpy 2.4.6); 8 lose R (0.592-0.999 R, every one beside a neighbour not "
+    "heard: silent, or its plans lost in a burst), 2 the funnel (h_C -0.063 and -0.087 m), "
+    "3 land outside eps (0.100-0.107 m), so 96.0 % land within eps against 97 % required; "
+    "the predictor's sets hold the truth 0.900 / 0.908 of the time against p = 0.95. Before "
+    "a neighbour resting on the deck was judged over a second and avoided over the whole "
+    "horizon, 286 passed on the same machine (95.3 %).",
     "Through the emulated autopilots (config/autopilot.toml) the paper's scenario lands "
     "every seed but does not keep R: 0.73-0.96 R over seeds 0-9 in lockstep, min h_C down "
     "to -0.40 m.",
