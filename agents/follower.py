@@ -616,11 +616,10 @@ class FollowerAgent:
         a sample that old).
         """
         rel = pred.pos[0] - lead.pos[0]
+        before = self._deck_sample(name, t, rel)
         if not (rel[2] <= DECK_HEIGHT_MAX
                 and np.hypot(rel[0], rel[1]) <= self.cfg.platform.radius):
-            self._deck_sample(name, t, rel)
             return None
-        before = self._deck_sample(name, t, rel)
         speed = (np.hypot(*(rel - before)[:2]) / (self._rest_steps * self.dt)
                  if before is not None else np.linalg.norm(pred.vel[0] - lead.vel[0]))
         if speed > DECK_SPEED_MAX:
